@@ -1,0 +1,1 @@
+"""Benchmarks (pytest-benchmark) and the ``qnav bench`` helpers."""

@@ -1,0 +1,1 @@
+"""Export of the trained Q-network to a self-describing ONNX model."""

@@ -1,0 +1,1 @@
+"""qnav's deployable runtime: state builder, model loading, MAVLink loop. Never imports torch."""

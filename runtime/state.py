@@ -1,0 +1,90 @@
+"""The one state builder: training, evaluation, the sim bridge and the runtime all call this.
+
+State layout (version 1), 24 float32 values in raw map px::
+
+    [0:2]   robot x, y
+    [2:10]  range sensor i = 0..7 (bearing 45°·i clockwise from map up), capped at d_max
+    [10:22] obstacle slot j = 0..5: x, y
+    [22:24] goal x, y
+
+Obstacle slots hold the tracked dynamic obstacles ordered by distance from the robot, nearest first
+(ties keep the input order). With more than 6 obstacles the 6 nearest are kept; with fewer, the empty
+slots hold the dummy point :data:`PAD_POINT`, outside the arena. Observation normalisation is done by
+the network, so callers pass raw px.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+STATE_LAYOUT_VERSION = 1
+STATE_DIM = 24
+N_RANGES = 8
+N_OBSTACLE_SLOTS = 6
+#: Where an empty obstacle slot points: outside the arena, far enough never to look like a near ball.
+PAD_POINT = (-100.0, -100.0)
+
+ROBOT = slice(0, 2)
+RANGES = slice(2, 10)
+OBSTACLES = slice(10, 22)
+GOAL = slice(22, 24)
+
+
+def build_states(
+    robot: np.ndarray,
+    ranges: np.ndarray,
+    obstacles: np.ndarray,
+    goal: np.ndarray,
+    valid: np.ndarray | None = None,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Build a batch of states.
+
+    robot (N, 2), ranges (N, 8), obstacles (N, K, 2) for any K ≥ 0, goal (N, 2); ``valid`` (N, K) marks
+    which obstacle rows are real (default: all). Returns ``out`` (N, 24) float32.
+    """
+    robot = np.asarray(robot, dtype=np.float64)
+    obstacles = np.asarray(obstacles, dtype=np.float64)
+    n, k = obstacles.shape[0], obstacles.shape[1]
+    if out is None:
+        out = np.empty((n, STATE_DIM), dtype=np.float32)
+    out[:, ROBOT] = robot
+    out[:, RANGES] = ranges
+    out[:, GOAL] = goal
+    slots = out[:, OBSTACLES].reshape(n, N_OBSTACLE_SLOTS, 2)
+    slots[:] = PAD_POINT
+    if k == 0:
+        out[:, OBSTACLES] = slots.reshape(n, -1)
+        return out
+    dist2 = np.sum((obstacles - robot[:, None, :]) ** 2, axis=-1)
+    if valid is not None:
+        dist2 = np.where(valid, dist2, np.inf)
+    order = np.argsort(dist2, axis=1, kind="stable")[:, :N_OBSTACLE_SLOTS]
+    chosen = np.take_along_axis(obstacles, order[..., None], axis=1)
+    real = np.isfinite(np.take_along_axis(dist2, order, axis=1))
+    m = chosen.shape[1]
+    slots[:, :m] = np.where(real[..., None], chosen, PAD_POINT)
+    out[:, OBSTACLES] = slots.reshape(n, -1)
+    return out
+
+
+def build_state(
+    robot: np.ndarray,
+    ranges: np.ndarray,
+    obstacles: np.ndarray,
+    goal: np.ndarray,
+    valid: np.ndarray | None = None,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """One state (24,) from robot (2,), ranges (8,), obstacles (K, 2), goal (2,): :func:`build_states` of one."""
+    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(1, -1, 2)
+    batch_out = None if out is None else out.reshape(1, STATE_DIM)
+    res = build_states(
+        np.reshape(robot, (1, 2)),
+        np.reshape(ranges, (1, N_RANGES)),
+        obstacles,
+        np.reshape(goal, (1, 2)),
+        None if valid is None else np.reshape(valid, (1, -1)),
+        batch_out,
+    )
+    return res[0]

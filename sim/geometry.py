@@ -1,0 +1,369 @@
+"""Exact 2-D geometry, vectorised with numpy: the one module shared by the world, sim, runtime and planners.
+
+Obstacles are convex polygons (as half-planes ``n·x ≤ c``), discs and the arena walls. Every query takes
+arrays of points or segments and answers for all of them in one call. Contact is *closed*: touching an
+edge, a vertex or a disc's boundary counts as a hit.
+
+Rays and segments against polygons use one Cyrus–Beck clip: a segment ``p + t·d, t ∈ [0, t_max]``
+meets a convex polygon iff the interval of ``t`` satisfying every face's inequality is non-empty; its
+lower end is the first contact (0 when ``p`` is inside).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from qnav.sim.maps import Map
+
+#: Absolute slack (px) in the clip interval test, so that an exact vertex or edge graze counts as contact
+#: despite rounding.
+CONTACT_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class PolygonSet:
+    """All polygons of a map, padded to a common face count F.
+
+    normals (P, F, 2), offsets (P, F): face f of polygon p is ``normals[p, f]·x ≤ offsets[p, f]``; padding
+    faces are ``0·x ≤ 1`` (always true). starts/ends (P, F, 2): the edge segments (padding edges are a
+    repeated vertex, i.e. zero length).
+    """
+
+    normals: np.ndarray
+    offsets: np.ndarray
+    starts: np.ndarray
+    ends: np.ndarray
+
+    @property
+    def n_polygons(self) -> int:
+        return self.normals.shape[0]
+
+    @classmethod
+    def from_vertices(cls, polygons: list[np.ndarray] | tuple[np.ndarray, ...]) -> PolygonSet:
+        n_faces = max((len(p) for p in polygons), default=1)
+        n = len(polygons)
+        normals = np.zeros((n, n_faces, 2))
+        offsets = np.ones((n, n_faces))
+        starts = np.zeros((n, n_faces, 2))
+        ends = np.zeros((n, n_faces, 2))
+        for i, v in enumerate(polygons):
+            v = np.asarray(v, dtype=np.float64)
+            e = np.roll(v, -1, axis=0) - v
+            area2 = np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
+            # Outward normal: (e_y, −e_x) for positive shoelace area, the opposite otherwise.
+            nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * (1.0 if area2 > 0 else -1.0)
+            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+            k = len(v)
+            normals[i, :k] = nrm
+            offsets[i, :k] = np.sum(nrm * v, axis=1)
+            starts[i, :k] = v
+            ends[i, :k] = np.roll(v, -1, axis=0)
+            starts[i, k:] = v[-1]
+            ends[i, k:] = v[-1]
+        return cls(normals, offsets, starts, ends)
+
+    @classmethod
+    def from_map(cls, world_map: Map) -> PolygonSet:
+        return cls.from_vertices(world_map.polygons)
+
+
+def _clip(num: np.ndarray, den: np.ndarray, t_max: float) -> np.ndarray:
+    """First contact ``t`` per polygon for constraints ``den·t ≤ num`` over faces (last axis); inf if none.
+
+    The reduction over the (short) face axis is a Python loop of elementwise ops: numpy reduces a short
+    innermost axis slowly.
+    """
+    shape = np.broadcast_shapes(num.shape, den.shape)[:-1]
+    t_lo = np.zeros(shape)
+    t_hi = np.full(shape, float(t_max))
+    blocked = np.zeros(shape, dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for f in range(num.shape[-1]):
+            nf, df = num[..., f], den[..., f]
+            t = nf / df
+            np.maximum(t_lo, np.where(df < 0, t, 0.0), out=t_lo)
+            np.minimum(t_hi, np.where(df > 0, t, np.inf), out=t_hi)
+            blocked |= (df == 0) & (nf < 0)
+    hit = (t_lo <= t_hi + CONTACT_TOL) & ~blocked
+    return np.where(hit, t_lo, np.inf)
+
+
+def segment_polygon_contact(p0: np.ndarray, p1: np.ndarray, polys: PolygonSet) -> tuple[np.ndarray, np.ndarray]:
+    """First contact of segments p0→p1 (…, 2) with any polygon.
+
+    Returns ``(t, index)``: t ∈ [0, 1] the fraction of the segment at first contact (inf when the segment
+    is free) and the polygon index (−1 when free).
+    """
+    p0 = np.asarray(p0, dtype=np.float64)
+    d = np.asarray(p1, dtype=np.float64) - p0
+    if polys.n_polygons == 0:
+        shape = np.broadcast_shapes(p0.shape, d.shape)[:-1]
+        return np.full(shape, np.inf), np.full(shape, -1)
+    num = polys.offsets - np.einsum("...k,pfk->...pf", p0, polys.normals)
+    den = np.einsum("...k,pfk->...pf", d, polys.normals)
+    t = _clip(num, den, 1.0)
+    idx = np.argmin(t, axis=-1)
+    t_min = np.take_along_axis(t, idx[..., None], axis=-1)[..., 0]
+    return t_min, np.where(np.isfinite(t_min), idx, -1)
+
+
+def moving_disc_contact(
+    p0: np.ndarray, p1: np.ndarray, c0: np.ndarray, c1: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """First contact of a point moving p0→p1 (N, 2) with discs moving c0→c1 (N, K, 2), both linearly.
+
+    Exact continuous check in the relative frame: the first ``t ∈ [0, 1]`` with ``|r0 + t·v| ≤ radius``.
+    Returns ``(t, index)`` like :func:`segment_polygon_contact`. Static discs: pass ``c1 = c0``.
+    """
+    p0 = np.asarray(p0, dtype=np.float64)
+    c0 = np.asarray(c0, dtype=np.float64)
+    if c0.shape[-2] == 0:
+        shape = np.broadcast_shapes(p0.shape[:-1], c0.shape[:-2])
+        return np.full(shape, np.inf), np.full(shape, -1)
+    r0 = p0[..., None, :] - c0
+    v = (np.asarray(p1, dtype=np.float64) - p0)[..., None, :] - (np.asarray(c1, dtype=np.float64) - c0)
+    a = np.sum(v * v, axis=-1)
+    b = np.sum(r0 * v, axis=-1)
+    cc = np.sum(r0 * r0, axis=-1) - radius * radius
+    disc = b * b - a * cc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_enter = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+    hit_later = (cc > 0) & (a > 0) & (disc >= 0) & (t_enter >= 0) & (t_enter <= 1.0)
+    t = np.where(cc <= 0, 0.0, np.where(hit_later, t_enter, np.inf))
+    idx = np.argmin(t, axis=-1)
+    t_min = np.take_along_axis(t, idx[..., None], axis=-1)[..., 0]
+    return t_min, np.where(np.isfinite(t_min), idx, -1)
+
+
+def segment_wall_contact(p0: np.ndarray, p1: np.ndarray, width: float, height: float) -> np.ndarray:
+    """First ``t ∈ [0, 1]`` at which segments p0→p1 (…, 2), starting inside the arena, touch a wall."""
+    p0 = np.asarray(p0, dtype=np.float64)
+    d = np.asarray(p1, dtype=np.float64) - p0
+    size = np.array([width, height])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_low = np.where(d < 0, -p0 / d, np.inf)
+        t_high = np.where(d > 0, (size - p0) / d, np.inf)
+    t = np.minimum(t_low, t_high).min(axis=-1)
+    outside = ((p0 <= 0) | (p0 >= size)).any(axis=-1)
+    t = np.where(outside, 0.0, t)
+    return np.where(t <= 1.0, t, np.inf)
+
+
+def segments_hit_static(
+    p0: np.ndarray,
+    p1: np.ndarray,
+    polys: PolygonSet,
+    width: float,
+    height: float,
+    discs: np.ndarray | None = None,
+    radius: float = 0.0,
+) -> np.ndarray:
+    """True where segment p0→p1 (M, 2) touches a polygon, a static disc (K, 2) or a wall."""
+    p0 = np.asarray(p0, dtype=np.float64)
+    p1 = np.asarray(p1, dtype=np.float64)
+    hit = np.isfinite(segment_polygon_contact(p0, p1, polys)[0])
+    hit |= np.isfinite(segment_wall_contact(p0, p1, width, height))
+    if discs is not None and len(discs):
+        c = np.broadcast_to(np.asarray(discs, dtype=np.float64), (*p0.shape[:-1], *np.shape(discs)))
+        hit |= np.isfinite(moving_disc_contact(p0, p1, c, c, radius)[0])
+    return hit
+
+
+class RayCaster:
+    """Exact ray casting for a fixed set of unit directions (the 8 range sensors) on one map.
+
+    The per-direction terms (``n·u`` for every face, wall reciprocals) are computed once. Loops run over
+    the short axes (faces, polygons, discs) so that every numpy op works on a whole (N, R) batch.
+    """
+
+    def __init__(
+        self,
+        polys: PolygonSet,
+        width: float,
+        height: float,
+        directions: np.ndarray,
+        d_max: float,
+        dtype: type = np.float64,
+    ):
+        self.polys = polys
+        self.dtype = dtype
+        self.width = float(width)
+        self.height = float(height)
+        self.directions = np.asarray(directions, dtype=np.float64)
+        self.d_max = float(d_max)
+        den = np.einsum("rk,pfk->pfr", self.directions, polys.normals)  # (P, F, R)
+        with np.errstate(divide="ignore"):
+            inv = 1.0 / den
+        # Along a ray, face f of a polygon bounds t from below when n·u < 0 (entering), from above when
+        # n·u > 0 (exiting); a face parallel to the ray (n·u = 0) blocks it when the origin is outside it.
+        self._inv_in = np.where(den < 0, inv, 0.0)
+        self._inv_out = np.where(den > 0, inv, 0.0)
+        self._off_out = np.where(den > 0, 0.0, np.inf)  # non-exiting faces put no upper bound on t
+        self._parallel = den == 0
+        self._any_parallel = bool(self._parallel.any())
+        self._stride = polys.normals.shape[1]
+        self._n_faces = [int(np.count_nonzero(np.any(polys.normals[i] != 0, axis=1))) for i in range(polys.n_polygons)]
+        self._inv_in = self._inv_in.astype(self.dtype)
+        self._inv_out = self._inv_out.astype(self.dtype)
+        self._off_out = self._off_out.astype(self.dtype)
+        u = self.directions
+        with np.errstate(divide="ignore"):
+            self._wall_inv = np.where(u != 0, 1.0 / u, np.inf)
+        self._wall_ahead = np.where(u > 0, 1.0, 0.0) * np.array([self.width, self.height])
+
+    def cast(self, origins: np.ndarray, discs: np.ndarray | None = None, radius: float = 0.0) -> np.ndarray:
+        """Distances (N, R) from origins (N, 2) along each direction to the first obstacle, capped at d_max.
+
+        discs: (N, K, 2) disc centres per origin (or None). An origin inside an obstacle reads 0.
+        Internally arrays are (R, N): numpy's inner loops then run over the long batch axis.
+        """
+        p = np.asarray(origins, dtype=np.float64)
+        px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
+        best = self._walls(px, py)
+        if self.polys.n_polygons:
+            np.minimum(best, self._polygons(p), out=best)
+        if discs is not None and np.shape(discs)[-2] > 0:
+            np.minimum(best, self._discs(px, py, np.asarray(discs, dtype=np.float64), radius), out=best)
+        np.minimum(best, self.d_max, out=best)
+        return best.T
+
+    def _walls(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        best = np.full((len(self.directions), len(px)), np.inf, dtype=self.dtype)
+        for k, coord in enumerate((px, py)):
+            for r in range(len(self.directions)):
+                inv = self._wall_inv[r, k]
+                if np.isfinite(inv):
+                    np.minimum(best[r], (self._wall_ahead[r, k] - coord) * inv, out=best[r])
+        return np.maximum(best, 0.0, out=best)
+
+    def _polygons(self, p: np.ndarray) -> np.ndarray:
+        polys = self.polys
+        n, r = len(p), len(self.directions)
+        best = np.full((r, n), np.inf, dtype=self.dtype)
+        t_lo = np.empty((r, n), dtype=self.dtype)
+        t_hi = np.empty((r, n), dtype=self.dtype)
+        tmp = np.empty((r, n), dtype=self.dtype)
+        # (faces, N): the signed room n·x ≤ c leaves at each ray origin.
+        room = (polys.offsets.reshape(-1, 1) - polys.normals.reshape(-1, 2) @ p.T).astype(self.dtype)
+        for i, n_faces in enumerate(self._n_faces):
+            t_lo.fill(0.0)
+            t_hi.fill(self.d_max)
+            blocked = None
+            for f in range(n_faces):
+                num = room[i * self._stride + f][None, :]
+                np.multiply(self._inv_in[i, f][:, None], num, out=tmp)
+                np.maximum(t_lo, tmp, out=t_lo)
+                np.multiply(self._inv_out[i, f][:, None], num, out=tmp)
+                tmp += self._off_out[i, f][:, None]
+                np.minimum(t_hi, tmp, out=t_hi)
+                if self._parallel[i, f].any():
+                    b = (num < 0) & self._parallel[i, f][:, None]
+                    blocked = b if blocked is None else blocked | b
+            t_hi += CONTACT_TOL
+            hit = t_lo <= t_hi
+            if blocked is not None:
+                hit &= ~blocked
+            np.minimum(best, np.where(hit, t_lo, np.inf), out=best)
+        return best
+
+    def _discs(self, px: np.ndarray, py: np.ndarray, c: np.ndarray, radius: float) -> np.ndarray:
+        ux, uy = self.directions[:, 0:1], self.directions[:, 1:2]
+        best = np.full((len(self.directions), len(px)), np.inf)
+        r2 = radius * radius
+        with np.errstate(invalid="ignore"):
+            for k in range(c.shape[1]):
+                rx = c[:, k, 0] - px
+                ry = c[:, k, 1] - py
+                b = ux * rx + uy * ry  # (R, N): distance along the ray to the closest approach
+                cc = rx * rx + ry * ry - r2  # (N,): > 0 when the origin is outside the disc
+                disc = b * b - cc
+                t = b - np.sqrt(disc)  # NaN where the ray misses
+                t = np.where((disc >= 0) & (b >= 0), t, np.inf)
+                t = np.where(cc <= 0, 0.0, t)
+                np.minimum(best, t, out=best)
+        return best
+
+
+def point_polygon_distance(points: np.ndarray, polys: PolygonSet) -> np.ndarray:
+    """Euclidean distance (M, P) from points (M, 2) to each polygon; 0 inside or on the boundary."""
+    x = np.asarray(points, dtype=np.float64)
+    if polys.n_polygons == 0:
+        return np.full((*x.shape[:-1], 0), np.inf)
+    a, b = polys.starts, polys.ends
+    ab = b - a
+    ab2 = np.sum(ab * ab, axis=-1)
+    ax = x[..., None, None, :] - a  # (M, P, F, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.clip(np.sum(ax * ab, axis=-1) / ab2, 0.0, 1.0)
+    s = np.where(ab2 > 0, s, 0.0)
+    nearest = a + s[..., None] * ab
+    dist = np.sqrt(np.sum((x[..., None, None, :] - nearest) ** 2, axis=-1)).min(axis=-1)
+    inside = (np.einsum("...k,pfk->...pf", x, polys.normals) <= polys.offsets).all(axis=-1)
+    return np.where(inside, 0.0, dist)
+
+
+def point_wall_clearance(points: np.ndarray, width: float, height: float) -> np.ndarray:
+    """Distance from points (…, 2) to the nearest wall; negative outside the arena."""
+    x = np.asarray(points, dtype=np.float64)
+    return np.minimum(np.minimum(x[..., 0], width - x[..., 0]), np.minimum(x[..., 1], height - x[..., 1]))
+
+
+def static_clearance(points: np.ndarray, polys: PolygonSet, width: float, height: float) -> np.ndarray:
+    """Distance from points (…, 2) to the nearest polygon or wall (0 inside a polygon, < 0 outside)."""
+    wall = point_wall_clearance(points, width, height)
+    if polys.n_polygons == 0:
+        return wall
+    return np.minimum(wall, point_polygon_distance(points, polys).min(axis=-1))
+
+
+def clear_of_static(points: np.ndarray, polys: PolygonSet, width: float, height: float, margin: float) -> np.ndarray:
+    """True where points (M, 2) are at least ``margin`` from every polygon and wall (exact).
+
+    Same answer as ``static_clearance(points) >= margin``, but cheap for most points: the largest face
+    separation ``max_f(n·x − c)`` is a lower bound on the distance to a convex polygon, so only points
+    within ``margin`` of some face line need the exact edge distances.
+    """
+    x = np.asarray(points, dtype=np.float64)
+    ok = point_wall_clearance(x, width, height) >= margin
+    if polys.n_polygons == 0:
+        return ok
+    sep = (np.einsum("mk,pfk->mpf", x, polys.normals) - polys.offsets).max(axis=-1)
+    near = ok & (sep < margin).any(axis=-1)
+    if near.any():
+        ok[near] = point_polygon_distance(x[near], polys).min(axis=-1) >= margin
+    return ok
+
+
+class ClearanceGrid:
+    """Exact "is this point at least ``margin`` from every polygon and wall?" at the cost of a lookup.
+
+    The static clearance is 1-Lipschitz, so its value at a cell's centre bounds it over the whole cell
+    (± half the cell diagonal). Points in cells that are surely clear or surely blocked are answered from
+    the grid; only points in cells straddling the ``margin`` level set get the exact computation.
+    """
+
+    def __init__(self, polys: PolygonSet, width: float, height: float, cell: float = 2.0):
+        self.polys, self.width, self.height, self.cell = polys, float(width), float(height), float(cell)
+        self.nx, self.ny = int(np.ceil(width / cell)), int(np.ceil(height / cell))
+        xs = (np.arange(self.nx) + 0.5) * cell
+        ys = (np.arange(self.ny) + 0.5) * cell
+        centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+        values = np.concatenate(
+            [static_clearance(chunk, polys, width, height) for chunk in np.array_split(centres, 16)]
+        )
+        self.values = values.reshape(self.nx, self.ny)
+        self.half_diag = cell * np.sqrt(0.5)
+
+    def clear(self, points: np.ndarray, margin: float) -> np.ndarray:
+        x = np.asarray(points, dtype=np.float64)
+        inside = (x[:, 0] > 0) & (x[:, 0] < self.width) & (x[:, 1] > 0) & (x[:, 1] < self.height)
+        ix = np.clip((x[:, 0] / self.cell).astype(np.int64), 0, self.nx - 1)
+        iy = np.clip((x[:, 1] / self.cell).astype(np.int64), 0, self.ny - 1)
+        c = self.values[ix, iy]
+        ok = inside & (c >= margin + self.half_diag)
+        unsure = inside & ~ok & (c >= margin - self.half_diag)
+        if unsure.any():
+            ok[unsure] = clear_of_static(x[unsure], self.polys, self.width, self.height, margin)
+        return ok

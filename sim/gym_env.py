@@ -1,0 +1,132 @@
+"""Gymnasium front end: ``qnav/PathPlanning-v0`` and a vector env backed by the batch world.
+
+    import gymnasium as gym
+    import qnav.sim.gym_env  # registers the id
+    env = gym.make("qnav/PathPlanning-v0", map="default", noise=True, kappa=5.0, obstacles=4)
+    venv = gym.make_vec("qnav/PathPlanning-v0", num_envs=64, vectorization_mode="vector_entry_point")
+
+The single env is a :class:`~qnav.sim.world.BatchWorld` of one; the vector env is one batch world of
+N (not N Python env copies) with same-step autoreset. Seeding follows Gymnasium: ``reset(seed=s)`` on the
+vector env seeds sub-env i with ``s + i``, and a single env seeded ``s + i`` replays it exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from qnav.runtime import state as state_layout
+from qnav.sim import model
+from qnav.sim.maps import load_map
+from qnav.sim.world import BatchWorld, WorldConfig
+
+ENV_ID = "qnav/PathPlanning-v0"
+
+
+def make_config(
+    map: str = "default",
+    noise: bool = False,
+    kappa: float = 0.0,
+    obstacles: int = 4,
+    lam: float = math.inf,
+    max_steps: int = model.MAX_STEPS,
+    polygon_terminal: bool = True,
+) -> WorldConfig:
+    """The env's options as a validated :class:`WorldConfig` (clear errors for bad values)."""
+    cfg = WorldConfig(
+        map=map,
+        noise=bool(noise),
+        kappa=float(kappa),
+        n_balls=obstacles,
+        lam=float(lam),
+        max_steps=max_steps,
+        polygon_terminal=polygon_terminal,
+    )
+    cfg.validate()
+    return cfg
+
+
+def observation_space(config: WorldConfig) -> spaces.Box:
+    """Bounds of the 24-d state for a map: positions inside the arena, ranges in [0, d_max], pads."""
+    m = load_map(config.map)
+    size = max(m.width, m.height)
+    low = np.zeros(state_layout.STATE_DIM, dtype=np.float32)
+    high = np.full(state_layout.STATE_DIM, size, dtype=np.float32)
+    low[state_layout.OBSTACLES] = min(state_layout.PAD_POINT)
+    high[state_layout.RANGES] = config.d_max
+    return spaces.Box(low=low, high=high, dtype=np.float32)
+
+
+class PathPlanningEnv(gym.Env):
+    """The paper's path-planning MDP for one robot. Info carries ``outcome`` (a :class:`Outcome` name)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, **options: Any):
+        self.config = make_config(**options)
+        self.world = BatchWorld(1, self.config, seed=0, autoreset=False)
+        self.observation_space = observation_space(self.config)
+        self.action_space = spaces.Discrete(model.N_ACTIONS)
+        self._started = False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options and "lam" in options:
+            self.world.set_lambda(float(options["lam"]))
+        if seed is not None:
+            self.world.seed([seed])
+        elif self._started:
+            self.world.reset_envs(np.array([0]))
+        self._started = True
+        return self.world.obs[0].copy(), {"outcome": model.Outcome.RUNNING.name}
+
+    def step(self, action):
+        r = self.world.step(np.array([int(action)], dtype=np.int64))
+        info = {"outcome": model.Outcome(int(r.outcome[0])).name, "moved": float(r.moved[0])}
+        return r.obs[0].copy(), float(r.reward[0]), bool(r.terminated[0]), bool(r.truncated[0]), info
+
+
+class PathPlanningVectorEnv(VectorEnv):
+    """N episodes in one :class:`BatchWorld`, same-step autoreset (``infos['final_obs']``)."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int = 1, **options: Any):
+        self.config = make_config(**options)
+        self.num_envs = num_envs
+        self.world = BatchWorld(num_envs, self.config, seed=0, autoreset=True)
+        self.single_observation_space = observation_space(self.config)
+        self.single_action_space = spaces.Discrete(model.N_ACTIONS)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if options and "lam" in options:
+            self.world.set_lambda(float(options["lam"]))
+        if seed is not None:
+            self.world.seed(seed)
+        else:
+            self.world.reset_envs(np.arange(self.num_envs))
+        return self.world.obs.copy(), {}
+
+    def step(self, actions):
+        r = self.world.step(np.asarray(actions, dtype=np.int64))
+        infos: dict[str, Any] = {"outcome": r.outcome.copy(), "moved": r.moved}
+        if r.final_obs is not None:
+            done = r.terminated | r.truncated
+            infos["final_obs"] = np.array([r.final_obs[i] if done[i] else None for i in range(self.num_envs)])
+            infos["_final_obs"] = done
+        return r.obs.copy(), r.reward.astype(np.float64), r.terminated.copy(), r.truncated.copy(), infos
+
+
+if ENV_ID not in gym.registry:
+    gym.register(
+        id=ENV_ID,
+        entry_point="qnav.sim.gym_env:PathPlanningEnv",
+        vector_entry_point="qnav.sim.gym_env:PathPlanningVectorEnv",
+    )

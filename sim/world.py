@@ -1,0 +1,357 @@
+"""The paper's world as a batch: N independent episodes stepped in one numpy call.
+
+Step (eq. 1 and eq. 4), for every env at once:
+
+1. the robot moves ``q' = q + B·a + w`` with ``w ~ N(0, P_w)`` (noise optional);
+2. every ball moves ``c' = c + κ·u``, u uniform over the 8 unit directions, reflected at the walls;
+3. the swept motion is checked exactly: the segment q→q' against the polygons, the walls and the balls
+   (in the relative frame, both moving linearly), and the earliest contact wins;
+4. a collision stops the robot at the contact point and ends the episode (−10); in the training mode
+   ``polygon_terminal=False`` a polygon collision blocks the move instead (robot stays at q, −10, the
+   episode continues — the paper's §6.5); reaching the goal ball ends it (+10); any other step costs
+   −0.01; ``max_steps`` truncates;
+5. sensors and the 24-d state are computed for the new positions.
+
+Every env draws its random numbers from its own counter-based stream (:mod:`qnav.sim.rng`), so env i
+of a batch built with ``seeds`` behaves exactly like a single world seeded with ``seeds[i]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from qnav.runtime import state as state_layout
+from qnav.runtime.errors import QnavError
+from qnav.sim import geometry, model, rng
+from qnav.sim.maps import Map, load_map
+from qnav.sim.model import Outcome
+
+#: Attempts per rejection-sampling loop before the world declares the map too crowded.
+MAX_SAMPLING_ATTEMPTS = 200
+#: Candidates proposed per env in one rejection-sampling attempt.
+CANDIDATES = 16
+
+
+@functools.lru_cache(maxsize=8)
+def _clearance_grid(world_map: Map) -> geometry.ClearanceGrid:
+    return geometry.ClearanceGrid(geometry.PolygonSet.from_map(world_map), world_map.width, world_map.height)
+
+
+class WorldConfigError(QnavError):
+    """An invalid world option."""
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Options of the world. Defaults are the paper's static environment with 4 balls and no noise."""
+
+    map: str = "default"
+    """Built-in map name or path of a map JSON file."""
+    n_balls: int = 4
+    """Number of dynamic ball obstacles k1 (0..6, the paper's bound and the state's slot count)."""
+    kappa: float = 0.0
+    """Ball step length κ in px per step (0: static balls). The moving scenario uses 5."""
+    ball_radius: float = model.BALL_RADIUS
+    """Ball radius in px."""
+    noise: bool = False
+    """Add process noise w ~ N(0, P_w), P_w = 5 I, to every robot step."""
+    lam: float = math.inf
+    """Curriculum bound λ: start and goal satisfy ‖q0 − q_goal‖ < λ (inf: anywhere on the map)."""
+    max_steps: int = model.MAX_STEPS
+    """Step limit; the episode is truncated when reached."""
+    polygon_terminal: bool = True
+    """End the episode on a polygon collision (evaluation). False: block the move, −10, continue."""
+    goal_radius: float = model.GOAL_RADIUS
+    """Goal ball radius in px."""
+    d_max: float = model.D_MAX
+    """Range sensor maximum in px."""
+
+    def validate(self) -> None:
+        if not isinstance(self.n_balls, int) or self.n_balls < 0:
+            raise WorldConfigError(f"obstacle count must be a non-negative integer, got {self.n_balls!r}")
+        if self.n_balls > model.MAX_BALLS:
+            raise WorldConfigError(
+                f"obstacle count {self.n_balls} exceeds the state's {state_layout.N_OBSTACLE_SLOTS} "
+                "obstacle slots (the paper's k1 ≤ 6)"
+            )
+        if not (self.kappa >= 0 and math.isfinite(self.kappa)):
+            raise WorldConfigError(f"kappa must be a finite number ≥ 0, got {self.kappa!r}")
+        if not self.lam > 0:
+            raise WorldConfigError(f"lambda must be > 0, got {self.lam!r}")
+        if self.lam <= model.MIN_START_GOAL:
+            raise WorldConfigError(
+                f"lambda must exceed the goal radius plus 1 px ({model.MIN_START_GOAL:g}), got {self.lam!r}"
+            )
+        if not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise WorldConfigError(f"max_steps must be a positive integer, got {self.max_steps!r}")
+        for name in ("ball_radius", "goal_radius", "d_max"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise WorldConfigError(f"{name} must be a positive finite number, got {value!r}")
+
+    def replace(self, **changes: object) -> WorldConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class StepResult:
+    """What one batch step returns. Arrays have the batch size N as first axis."""
+
+    obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    outcome: np.ndarray
+    #: Euclidean length moved this step (px).
+    moved: np.ndarray
+    #: For envs that finished this step and were auto-reset: their final observation (else NaN rows).
+    final_obs: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+
+class BatchWorld:
+    """N episodes of the paper's world, stepped together.
+
+    ``seeds`` (N ints) fixes every env's stream; ``seed`` alone gives env i the seed ``seed + i`` (the
+    Gymnasium vector convention). With ``autoreset`` a finished env starts its next episode in the same
+    step and its final observation is returned in :attr:`StepResult.final_obs`.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        config: WorldConfig | None = None,
+        seed: int = 0,
+        seeds: np.ndarray | list[int] | None = None,
+        autoreset: bool = True,
+    ):
+        self.config = config or WorldConfig()
+        self.config.validate()
+        if n < 1:
+            raise WorldConfigError(f"number of envs must be ≥ 1, got {n}")
+        self.n = n
+        self.map: Map = load_map(self.config.map)
+        self.polys = geometry.PolygonSet.from_map(self.map)
+        self.clearance = _clearance_grid(self.map)
+        self.size = np.array([self.map.width, self.map.height])
+        self.caster = geometry.RayCaster(
+            self.polys, self.map.width, self.map.height, model.SENSOR_DIRECTIONS, self.config.d_max
+        )
+        self.autoreset = autoreset
+        self.lam = np.full(n, float(self.config.lam))
+        k = self.config.n_balls
+        self.pos = np.zeros((n, 2))
+        self.goal = np.zeros((n, 2))
+        self.balls = np.zeros((n, k, 2))
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.episode = np.zeros(n, dtype=np.int64)
+        self.keys = np.zeros(n, dtype=np.uint64)
+        self.obs = np.zeros((n, state_layout.STATE_DIM), dtype=np.float32)
+        self.seed(seed if seeds is None else seeds)
+
+    # ------------------------------------------------------------------ seeding and resets
+    def seed(self, seeds: int | np.ndarray | list[int], envs: np.ndarray | None = None) -> None:
+        """Re-seed envs (default all) and reset them to episode 0 of their new streams."""
+        idx = np.arange(self.n) if envs is None else np.asarray(envs)
+        if np.ndim(seeds) == 0:
+            seeds = [int(seeds) + int(i) for i in range(len(idx))]
+        self.keys[idx] = rng.seed_keys(seeds)
+        self.episode[idx] = 0
+        self.reset_envs(idx, advance=False)
+
+    def set_lambda(self, lam: float | np.ndarray) -> None:
+        """Curriculum bound for the next episodes (scalar or per env)."""
+        lam_arr = np.broadcast_to(np.asarray(lam, dtype=np.float64), (self.n,))
+        if np.any(~(lam_arr > model.MIN_START_GOAL)):
+            raise WorldConfigError(f"lambda must exceed {model.MIN_START_GOAL:g} px, got {lam!r}")
+        self.lam = lam_arr.copy()
+
+    def reset_envs(self, envs: np.ndarray, advance: bool = True) -> None:
+        """Start a new episode in the given envs (the next one of their streams when ``advance``)."""
+        envs = np.asarray(envs, dtype=np.int64)
+        if envs.size == 0:
+            return
+        if advance:
+            self.episode[envs] += 1
+        keys = rng.derive(self.keys[envs], self.episode[envs], rng.STREAM_RESET)
+        balls = self._sample_balls(keys)
+        start = self._sample_start(keys, balls)
+        goal = self._sample_goal(keys, start, balls, self.lam[envs])
+        self.balls[envs] = balls
+        self.pos[envs] = start
+        self.goal[envs] = goal
+        self.steps[envs] = 0
+        self.obs[envs] = self._observe(start, balls, goal)
+
+    def _sample_points(self, keys: np.ndarray, tag: int, accept, propose) -> np.ndarray:
+        """Vectorised rejection sampling, :data:`CANDIDATES` proposals per env and attempt.
+
+        ``propose(u, rows)`` maps uniforms (M, 2) to candidates; ``accept(cand, rows)`` returns a mask;
+        ``rows`` index the envs being sampled. Each env takes its first accepted candidate.
+        """
+        n = len(keys)
+        out = np.zeros((n, 2))
+        pending = np.arange(n)
+        for attempt in range(MAX_SAMPLING_ATTEMPTS):
+            u = rng.uniform(rng.derive(keys[pending], tag, attempt), 2 * CANDIDATES).reshape(-1, 2)
+            rows = np.repeat(pending, CANDIDATES)
+            cand = propose(u, rows)
+            ok = accept(cand, rows).reshape(-1, CANDIDATES)
+            found = ok.any(axis=1)
+            first = np.argmax(ok, axis=1)
+            chosen = cand.reshape(-1, CANDIDATES, 2)[np.arange(len(pending)), first]
+            out[pending[found]] = chosen[found]
+            pending = pending[~found]
+            if pending.size == 0:
+                return out
+        raise WorldConfigError(
+            f"could not place the episode on map {self.map.name!r} after {MAX_SAMPLING_ATTEMPTS} tries "
+            "(map too crowded for these options)"
+        )
+
+    def _uniform_in_arena(self, u: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return u * self.size
+
+    def _sample_balls(self, keys: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        k = cfg.n_balls
+        balls = np.zeros((len(keys), k, 2))
+        r = cfg.ball_radius
+        gap = model.LAMBDA_MIN_GAP
+        for j in range(k):
+
+            def accept(c: np.ndarray, rows: np.ndarray, j: int = j) -> np.ndarray:
+                ok = self.clearance.clear(c, r + gap)
+                if j:
+                    d = np.linalg.norm(balls[rows, :j] - c[:, None, :], axis=-1)
+                    ok &= (d >= 2 * r + gap).all(axis=1)
+                return ok
+
+            balls[:, j] = self._sample_points(keys, 100 + j, accept, self._uniform_in_arena)
+        return balls
+
+    def _sample_start(self, keys: np.ndarray, balls: np.ndarray) -> np.ndarray:
+        r = self.config.ball_radius
+
+        def accept(q: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            ok = self.clearance.clear(q, model.START_CLEARANCE)
+            if balls.shape[1]:
+                d = np.linalg.norm(balls[rows] - q[:, None, :], axis=-1)
+                ok &= (d >= r + model.START_BALL_GAP).all(axis=1)
+            return ok
+
+        return self._sample_points(keys, 200, accept, self._uniform_in_arena)
+
+    def _sample_goal(self, keys: np.ndarray, start: np.ndarray, balls: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        r = self.config.ball_radius
+        diag = float(np.hypot(*self.size))
+
+        def propose(u: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            # Uniform in the disc of radius λ around the start (or the whole arena when λ covers it).
+            rad = lam[rows] * np.sqrt(u[:, 0])
+            ang = 2 * np.pi * u[:, 1]
+            disc = start[rows] + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+            return np.where((lam[rows] >= diag)[:, None], u * self.size, disc)
+
+        def accept(g: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            dist = np.linalg.norm(g - start[rows], axis=1)
+            ok = (dist > model.MIN_START_GOAL) & (dist < lam[rows])
+            ok &= self.clearance.clear(g, model.GOAL_CLEARANCE)
+            if balls.shape[1]:
+                d = np.linalg.norm(balls[rows] - g[:, None, :], axis=-1)
+                ok &= (d >= r + model.GOAL_BALL_GAP).all(axis=1)
+            return ok
+
+        return self._sample_points(keys, 300, accept, propose)
+
+    # ------------------------------------------------------------------ stepping
+    def _observe(self, pos: np.ndarray, balls: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        ranges = self.caster.cast(pos, balls, self.config.ball_radius)
+        return state_layout.build_states(pos, ranges, balls, goal)
+
+    def sensors(self) -> np.ndarray:
+        """Current range readings (N, 8)."""
+        return self.caster.cast(self.pos, self.balls, self.config.ball_radius)
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Advance every env by one action (ints 0..7, shape (N,))."""
+        cfg = self.config
+        a = np.asarray(actions)
+        if a.shape != (self.n,) or not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"actions must be an int array of shape ({self.n},)")
+        if np.any((a < 0) | (a >= model.N_ACTIONS)):
+            raise ValueError("actions must be in 0..7")
+        step_keys = rng.derive(self.keys, self.episode, self.steps)
+        p0 = self.pos
+        p1 = p0 + model.B_GAIN * model.ACTIONS[a]
+        if cfg.noise:
+            p1 = p1 + model.NOISE_STD * rng.normal(rng.derive(step_keys, rng.STREAM_NOISE), 2)
+        c0 = self.balls
+        c1 = self._move_balls(c0, step_keys)
+
+        t_poly, _ = geometry.segment_polygon_contact(p0, p1, self.polys)
+        t_wall = geometry.segment_wall_contact(p0, p1, *self.size)
+        t_ball, _ = geometry.moving_disc_contact(p0, p1, c0, c1, cfg.ball_radius)
+        t_hit = np.minimum(np.minimum(t_poly, t_wall), t_ball)
+        hit = np.isfinite(t_hit)
+        outcome = np.full(self.n, Outcome.RUNNING, dtype=np.int8)
+        # Earliest contact decides; ties prefer ball, then polygon, then wall.
+        outcome[hit & (t_wall == t_hit)] = Outcome.WALL
+        outcome[hit & (t_poly == t_hit)] = Outcome.POLYGON
+        outcome[hit & (t_ball == t_hit)] = Outcome.BALL
+        if not cfg.polygon_terminal:
+            outcome[outcome == Outcome.POLYGON] = Outcome.POLYGON_CONTINUE
+        blocked = outcome == Outcome.POLYGON_CONTINUE
+        t_stop = np.where(hit, t_hit, 1.0)
+        new_pos = p0 + t_stop[:, None] * (p1 - p0)
+        new_pos[blocked] = p0[blocked]
+        reached = (~hit) & (np.linalg.norm(new_pos - self.goal, axis=1) <= cfg.goal_radius)
+        outcome[reached] = Outcome.GOAL
+
+        self.steps += 1
+        terminated = np.isin(outcome, (Outcome.GOAL, Outcome.BALL, Outcome.POLYGON, Outcome.WALL))
+        truncated = (~terminated) & (self.steps >= cfg.max_steps)
+        outcome[truncated] = Outcome.TIMEOUT
+        reward = np.full(self.n, model.REWARD_STEP)
+        reward[hit] = model.REWARD_COLLISION
+        reward[reached] = model.REWARD_GOAL
+
+        moved = np.linalg.norm(new_pos - p0, axis=1)
+        self.pos = new_pos
+        self.balls = c1
+        self.obs = self._observe(new_pos, c1, self.goal)
+        result = StepResult(
+            obs=self.obs, reward=reward, terminated=terminated, truncated=truncated, outcome=outcome, moved=moved
+        )
+        done = np.flatnonzero(terminated | truncated)
+        if self.autoreset and done.size:
+            result.final_obs = np.full_like(self.obs, np.nan)
+            result.final_obs[done] = self.obs[done]
+            self.reset_envs(done)
+            result.obs = self.obs
+        return result
+
+    def _move_balls(self, c0: np.ndarray, step_keys: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        k = cfg.n_balls
+        if k == 0 or cfg.kappa == 0:
+            return c0
+        u = rng.uniform(rng.derive(step_keys, rng.STREAM_BALLS), k)
+        direction = np.minimum((u * model.N_ACTIONS).astype(np.int64), model.N_ACTIONS - 1)
+        c1 = c0 + cfg.kappa * model.BALL_DIRECTIONS[direction]
+        lo = cfg.ball_radius
+        hi = self.size - cfg.ball_radius
+        c1 = np.where(c1 < lo, 2 * lo - c1, c1)
+        c1 = np.where(c1 > hi, 2 * hi - c1, c1)
+        return c1
+
+    def ball_directions(self) -> np.ndarray:
+        """The direction indices (N, K) the balls will take on the next step (for statistics tests)."""
+        step_keys = rng.derive(self.keys, self.episode, self.steps)
+        u = rng.uniform(rng.derive(step_keys, rng.STREAM_BALLS), self.config.n_balls)
+        return np.minimum((u * model.N_ACTIONS).astype(np.int64), model.N_ACTIONS - 1)

@@ -1,0 +1,1 @@
+"""Dueling Double DQN with prioritized replay and a distance curriculum (needs the ``train`` extra)."""
