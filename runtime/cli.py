@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
-import argparse
-import sys
-from collections.abc import Callable, Sequence
-from importlib import metadata
+import os
 
-from qnav.runtime.errors import QnavError
+# numpy's OpenBLAS threads busy-wait between calls and fight torch's threads for the 2 cores; qnav's own
+# numpy work is small-matrix, so one BLAS thread is fastest. Must happen before numpy is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
+from importlib import metadata  # noqa: E402
+
+from qnav.runtime.errors import QnavError  # noqa: E402
 
 
 class _Parser(argparse.ArgumentParser):

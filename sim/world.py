@@ -144,6 +144,9 @@ class BatchWorld:
         )
         self.autoreset = autoreset
         self.lam = np.full(n, float(self.config.lam))
+        #: Per-env process noise switch and ball speed κ (from the config; a trainer may mix them).
+        self.noise = np.full(n, bool(self.config.noise))
+        self.kappa = np.full(n, float(self.config.kappa))
         k = self.config.n_balls
         self.pos = np.zeros((n, 2))
         self.goal = np.zeros((n, 2))
@@ -286,11 +289,24 @@ class BatchWorld:
             raise ValueError(f"actions must be an int array of shape ({self.n},)")
         if np.any((a < 0) | (a >= model.N_ACTIONS)):
             raise ValueError("actions must be in 0..7")
+        return self.step_moves(model.B_GAIN * model.ACTIONS[a])
+
+    def step_moves(self, moves: np.ndarray) -> StepResult:
+        """Advance every env by a commanded displacement (N, 2) px, clipped per axis to ±B.
+
+        This is eq. 1 with a continuous action ``a ∈ [−1, 1]²``: the SITL vehicle steps towards its
+        position setpoint with it, and ``moves = B·ACTIONS[a]`` reproduces the discrete actions exactly.
+        """
+        cfg = self.config
+        d = np.asarray(moves, dtype=np.float64)
+        if d.shape != (self.n, 2) or not np.all(np.isfinite(d)):
+            raise ValueError(f"moves must be a finite float array of shape ({self.n}, 2)")
         step_keys = rng.derive(self.keys, self.episode, self.steps)
         p0 = self.pos
-        p1 = p0 + model.B_GAIN * model.ACTIONS[a]
-        if cfg.noise:
-            p1 = p1 + model.NOISE_STD * rng.normal(rng.derive(step_keys, rng.STREAM_NOISE), 2)
+        p1 = p0 + np.clip(d, -model.B_GAIN, model.B_GAIN)
+        if self.noise.any():
+            w = model.NOISE_STD * rng.normal(rng.derive(step_keys, rng.STREAM_NOISE), 2)
+            p1 = p1 + np.where(self.noise[:, None], w, 0.0)
         c0 = self.balls
         c1 = self._move_balls(c0, step_keys)
 
@@ -336,14 +352,34 @@ class BatchWorld:
             result.obs = self.obs
         return result
 
+    def set_episode(
+        self,
+        env: int,
+        start: np.ndarray | None = None,
+        goal: np.ndarray | None = None,
+        balls: np.ndarray | None = None,
+    ) -> None:
+        """Override parts of env's current episode (scenario files, dynamic goals); refreshes its state."""
+        if start is not None:
+            self.pos[env] = np.asarray(start, dtype=np.float64)
+        if goal is not None:
+            self.goal[env] = np.asarray(goal, dtype=np.float64)
+        if balls is not None:
+            b = np.asarray(balls, dtype=np.float64).reshape(-1, 2)
+            if b.shape != self.balls.shape[1:]:
+                raise WorldConfigError(f"expected {self.balls.shape[1]} balls, got {len(b)}")
+            self.balls[env] = b
+        i = np.array([env])
+        self.obs[env] = self._observe(self.pos[i], self.balls[i], self.goal[i])[0]
+
     def _move_balls(self, c0: np.ndarray, step_keys: np.ndarray) -> np.ndarray:
         cfg = self.config
         k = cfg.n_balls
-        if k == 0 or cfg.kappa == 0:
+        if k == 0 or not self.kappa.any():
             return c0
         u = rng.uniform(rng.derive(step_keys, rng.STREAM_BALLS), k)
         direction = np.minimum((u * model.N_ACTIONS).astype(np.int64), model.N_ACTIONS - 1)
-        c1 = c0 + cfg.kappa * model.BALL_DIRECTIONS[direction]
+        c1 = c0 + self.kappa[:, None, None] * model.BALL_DIRECTIONS[direction]
         lo = cfg.ball_radius
         hi = self.size - cfg.ball_radius
         c1 = np.where(c1 < lo, 2 * lo - c1, c1)

@@ -1,0 +1,107 @@
+"""The ONNX model's self-description: one JSON document in ``metadata_props['qnav']``, schema version 1.
+
+Fields (all required unless marked optional)::
+
+    schema                 1
+    state_layout_version   runtime.state.STATE_LAYOUT_VERSION
+    state_dim              24
+    input / outputs        "state" [N, 24] float32 raw px → "q" [N, 8] float32, "action" [N] int64
+    actions                the action table [[0, 1], [0, -1], ...] (paper order)
+    b_px                   B: px moved per action unit
+    px_to_m                metres per px of the LOCAL_NED transform
+    map_name, map_hash     the map the model was trained on (content hash, sha256 hex)
+    obstacle_slots         6; pad_point [x, y]; d_max (px); goal_radius (px)
+    architecture           network description (dueling, hidden sizes, input features)
+    train_config_hash      hash of the TrainConfig; seed
+    eval                   the model card's evaluation results (optional: {} if none)
+    qnav_version           version of qnav that exported it
+
+:func:`check_fits` is what the runtime calls before it drives anything.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from qnav.runtime import state as S
+from qnav.runtime.errors import QnavError
+
+METADATA_KEY = "qnav"
+METADATA_SCHEMA = 1
+INPUT_NAME = "state"
+Q_OUTPUT = "q"
+ACTION_OUTPUT = "action"
+
+
+class ModelMetadataError(QnavError):
+    """An ONNX model whose qnav metadata is missing, of an unknown version, or does not fit."""
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    schema: int
+    state_layout_version: int
+    state_dim: int
+    actions: list[list[float]]
+    b_px: float
+    px_to_m: float
+    map_name: str
+    map_hash: str
+    obstacle_slots: int
+    pad_point: list[float]
+    d_max: float
+    goal_radius: float
+    architecture: dict[str, Any]
+    train_config_hash: str
+    seed: int
+    qnav_version: str
+    eval: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model") -> ModelMetadata:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError:
+            raise ModelMetadataError(f"{source}: qnav metadata is not valid JSON") from None
+        if not isinstance(data, dict):
+            raise ModelMetadataError(f"{source}: qnav metadata must be a JSON object")
+        if data.get("schema") != METADATA_SCHEMA:
+            raise ModelMetadataError(
+                f"{source}: unknown qnav metadata schema {data.get('schema')!r} (this runtime reads {METADATA_SCHEMA})"
+            )
+        names = set(cls.__dataclass_fields__)
+        required = names - {"eval"}
+        missing = sorted(required - set(data))
+        if missing:
+            raise ModelMetadataError(f"{source}: qnav metadata lacks field(s): {', '.join(missing)}")
+        meta = cls(**{k: data[k] for k in names if k in data})
+        meta.check_layout(source)
+        return meta
+
+    def check_layout(self, source: str = "model") -> None:
+        """The state layout this runtime builds must be the one the model was trained on."""
+        if self.state_layout_version != S.STATE_LAYOUT_VERSION or self.state_dim != S.STATE_DIM:
+            raise ModelMetadataError(
+                f"{source}: model expects state layout v{self.state_layout_version} ({self.state_dim} values), "
+                f"this runtime builds v{S.STATE_LAYOUT_VERSION} ({S.STATE_DIM})"
+            )
+        if self.obstacle_slots != S.N_OBSTACLE_SLOTS or list(self.pad_point) != list(S.PAD_POINT):
+            raise ModelMetadataError(f"{source}: model's obstacle slots/padding differ from this runtime's")
+        if len(self.actions) != 8:
+            raise ModelMetadataError(f"{source}: model must have 8 actions, has {len(self.actions)}")
+
+    def check_fits(self, map_hash: str | None = None, px_to_m: float | None = None, source: str = "model") -> None:
+        """Refuse a model trained for another map or frame scale."""
+        if map_hash is not None and not (map_hash == self.map_hash or self.map_hash.startswith(map_hash)
+                                         or map_hash.startswith(self.map_hash)):
+            raise ModelMetadataError(
+                f"{source}: model was trained on map {self.map_name!r} ({self.map_hash[:16]}), "
+                f"the vehicle's map is {map_hash[:16]}"
+            )
+        if px_to_m is not None and abs(px_to_m - self.px_to_m) > 1e-12:
+            raise ModelMetadataError(f"{source}: model uses {self.px_to_m} m/px, the vehicle {px_to_m} m/px")

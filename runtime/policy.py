@@ -1,0 +1,101 @@
+"""Policies the runtime, evaluation and planners can run: ONNX (torch-free) or a torch checkpoint.
+
+``load_policy(path)`` picks by suffix: ``.onnx`` → :class:`OnnxPolicy` (onnxruntime, CPU, one thread,
+full graph optimisation, metadata validated); ``.pt`` → the training side's torch policy (needs torch).
+Every policy has ``q_values(states (N, 24)) -> (N, 8)`` and ``act(states) -> (N,)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from qnav.runtime import state as S
+from qnav.runtime.errors import QnavError
+from qnav.runtime.model_metadata import (
+    ACTION_OUTPUT,
+    INPUT_NAME,
+    METADATA_KEY,
+    Q_OUTPUT,
+    ModelMetadata,
+    ModelMetadataError,
+)
+
+
+class ModelLoadError(QnavError):
+    """A model file that is missing or cannot be loaded."""
+
+
+def session_options(intra_threads: int = 1, optimized_path: str | None = None):
+    """onnxruntime settings for single-step latency: one thread, sequential, full graph optimisation."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = intra_threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0" if intra_threads == 1 else "1")
+    so.log_severity_level = 3
+    if optimized_path:
+        so.optimized_model_filepath = str(optimized_path)
+    return so
+
+
+class OnnxPolicy:
+    """An exported qnav model run by onnxruntime on the CPU."""
+
+    def __init__(self, path: str | Path, intra_threads: int = 1, optimized_path: str | None = None):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ModelLoadError(f"model not found: {self.path}")
+        try:
+            self.session = ort.InferenceSession(
+                str(self.path), session_options(intra_threads, optimized_path), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types for a bad file
+            first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+            raise ModelLoadError(f"cannot load ONNX model {self.path}: {first}") from None
+        props = self.session.get_modelmeta().custom_metadata_map
+        if METADATA_KEY not in props:
+            raise ModelMetadataError(f"{self.path}: no qnav metadata (not exported by `qnav export`?)")
+        self.metadata = ModelMetadata.from_json(props[METADATA_KEY], str(self.path))
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
+            raise ModelMetadataError(f"{self.path}: expected one input named {INPUT_NAME!r}")
+        shape = inputs[0].shape
+        if len(shape) != 2 or shape[1] != S.STATE_DIM or inputs[0].type != "tensor(float)":
+            raise ModelMetadataError(f"{self.path}: input must be float32 [N, {S.STATE_DIM}], got {inputs[0].type} {shape}")
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        if Q_OUTPUT not in outputs or len(outputs[Q_OUTPUT].shape) != 2 or outputs[Q_OUTPUT].shape[1] != 8:
+            raise ModelMetadataError(f"{self.path}: expected output {Q_OUTPUT!r} float32 [N, 8]")
+        self.has_action = ACTION_OUTPUT in outputs
+        self._q_only = [Q_OUTPUT]
+
+    def q_values(self, states: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(states, dtype=np.float32).reshape(-1, S.STATE_DIM)
+        return self.session.run(self._q_only, {INPUT_NAME: x})[0]
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        return self.q_values(states).argmax(axis=1)
+
+    __call__ = act
+
+
+def load_policy(path: str | Path):
+    """Load an ``.onnx`` model (torch-free) or a ``.pt`` checkpoint (needs the train extra)."""
+    p = Path(path)
+    if p.suffix == ".onnx":
+        return OnnxPolicy(p)
+    if p.suffix == ".pt":
+        try:
+            from qnav.train.dqn import load_torch_policy
+        except ImportError:
+            raise ModelLoadError(f"{p}: torch checkpoints need the train extra (pip install 'qnav[train]')") from None
+        return load_torch_policy(p)[0]
+    if not p.exists():
+        raise ModelLoadError(f"model not found: {p}")
+    raise ModelLoadError(f"{p}: unknown model type (expected .onnx or .pt)")

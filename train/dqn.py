@@ -1,0 +1,425 @@
+"""Dueling Double DQN with prioritized replay and a λ curriculum — the paper's Algorithm 1, on a batch world.
+
+Read top to bottom: :func:`train` builds everything from one :class:`TrainConfig`, then loops
+collect → store → learn → (evaluate, checkpoint, log). Collection steps ``n_envs`` episodes at once with
+ε-greedy actions; the replay ratio ``updates_per_step`` sets how many gradient updates follow each batch
+step. Targets are Double-DQN: the online net picks ``a* = argmax Q(s', ·)``, the target net values it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from qnav.runtime import state as S
+from qnav.runtime.errors import QnavError
+from qnav.sim import model
+from qnav.sim.world import BatchWorld, WorldConfig
+from qnav.train import evaluate as ev
+from qnav.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from qnav.train.config import TrainConfig
+from qnav.train.network import DuelingQNet
+from qnav.train.nstep import NStepBuffer
+from qnav.train.replay import PrioritizedReplay
+
+#: Training env i of a run with seed s uses world seed s·2²⁰ + i (disjoint from the evaluation seeds).
+TRAIN_SEED_STRIDE = 2**20
+
+
+# ----------------------------------------------------------------------------- small pure pieces
+def epsilon_at(cfg: TrainConfig, env_steps: int) -> float:
+    """Linear ε schedule from eps_start to eps_end over eps_decay_steps env steps, then constant."""
+    frac = min(1.0, env_steps / max(1, cfg.eps_decay_steps))
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+def beta_at(cfg: TrainConfig, env_steps: int) -> float:
+    """Importance-sampling exponent, annealed linearly from per_beta_start to 1 over the run."""
+    frac = min(1.0, env_steps / max(1, cfg.total_env_steps))
+    return cfg.per_beta_start + frac * (1.0 - cfg.per_beta_start)
+
+
+def lambda_at(cfg: TrainConfig, episodes: int, diagonal: float) -> float:
+    """Curriculum bound λ_i = λ_0 + Δλ·i; unbounded (inf) once it covers the map diagonal."""
+    lam = cfg.lambda_start + cfg.lambda_step * episodes
+    return math.inf if lam >= diagonal else lam
+
+
+def double_dqn_targets(
+    online: torch.nn.Module, target: torch.nn.Module, reward: torch.Tensor, next_obs: torch.Tensor,
+    discount: torch.Tensor,
+) -> torch.Tensor:
+    """y = r + γᵏ·Q_target(s', argmax_a Q_online(s', a)); ``discount`` is 0 for terminal transitions."""
+    with torch.no_grad():
+        best = online(next_obs).argmax(dim=1, keepdim=True)
+        q_next = target(next_obs).gather(1, best).squeeze(1)
+        return reward + discount * q_next
+
+
+def potential(obs: np.ndarray, weight: float) -> np.ndarray:
+    """Shaping potential Φ(s) = −weight·‖q − goal‖/B (in steps)."""
+    return -weight * np.linalg.norm(obs[:, S.GOAL] - obs[:, S.ROBOT], axis=1) / model.B_GAIN
+
+
+def world_config(cfg: TrainConfig, noise: bool | None = None, kappa: float | None = None) -> WorldConfig:
+    return WorldConfig(
+        map=cfg.map, n_balls=cfg.n_balls, kappa=cfg.kappa if kappa is None else kappa,
+        noise=cfg.noise if noise is None else noise, lam=cfg.lambda_start, max_steps=cfg.max_steps,
+        polygon_terminal=cfg.polygon_terminal,
+    )
+
+
+class TorchPolicy:
+    """Greedy policy of a torch Q-network: ``act(states) -> actions``."""
+
+    def __init__(self, net: DuelingQNet):
+        self.net = net.eval()
+
+    def q_values(self, states: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.net(torch.as_tensor(states, dtype=torch.float32)).numpy()
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        return self.q_values(states).argmax(axis=1)
+
+    __call__ = act
+
+
+def network_from_checkpoint(ckpt: dict, source: str = "checkpoint") -> DuelingQNet:
+    """Rebuild the Q-network of a checkpoint; another architecture is a clear error."""
+    arch = ckpt.get("arch")
+    if not isinstance(arch, dict):
+        raise CheckpointError(f"{source}: no network architecture recorded")
+    try:
+        net = DuelingQNet(**arch)
+        net.load_state_dict(ckpt["model"])
+    except (TypeError, RuntimeError, KeyError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{source}: checkpoint does not fit the qnav Q-network ({first})") from None
+    return net.eval()
+
+
+def load_torch_policy(path: str | Path) -> tuple[TorchPolicy, dict]:
+    ckpt = load_checkpoint(path)
+    return TorchPolicy(network_from_checkpoint(ckpt, str(path))), ckpt
+
+
+# ----------------------------------------------------------------------------- the trainer
+@dataclass
+class Counters:
+    env_steps: int = 0
+    batch_steps: int = 0
+    updates: int = 0
+    episodes: int = 0
+    successes_window: list = field(default_factory=list)
+    update_budget: float = 0.0
+    wall_time: float = 0.0
+    best_success: float = -1.0
+    time_to_95: float | None = None
+
+
+class Trainer:
+    """Holds the whole training state so that it can be checkpointed and resumed exactly."""
+
+    def __init__(self, cfg: TrainConfig, out: Path):
+        cfg.validate()
+        self.cfg, self.out = cfg, out
+        torch.set_num_threads(cfg.torch_threads)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        wc = world_config(cfg)
+        seeds = [cfg.seed * TRAIN_SEED_STRIDE + i for i in range(cfg.n_envs)]
+        self.world = BatchWorld(cfg.n_envs, wc, seeds=seeds, autoreset=True)
+        # Mixed training: the first noise_fraction of the envs get noise, the last moving_fraction get κ.
+        n_noisy = cfg.n_envs if cfg.noise else int(round(cfg.noise_fraction * cfg.n_envs))
+        self.world.noise[:n_noisy] = True
+        n_moving = int(round(cfg.moving_fraction * cfg.n_envs))
+        if n_moving:
+            self.world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
+        self.diagonal = float(np.hypot(*self.world.size))
+        m = self.world.map
+        self.net = DuelingQNet(cfg.hidden, m.width, m.height, wc.d_max, cfg.relative_features)
+        self.target = DuelingQNet(cfg.hidden, m.width, m.height, wc.d_max, cfg.relative_features)
+        self.target.load_state_dict(self.net.state_dict())
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, foreach=True)
+        self.replay = PrioritizedReplay(cfg.buffer_size, S.STATE_DIM, cfg.per_alpha, cfg.per_eps, self.rng)
+        self.nstep = NStepBuffer(cfg.n_step, cfg.n_envs, S.STATE_DIM, cfg.gamma)
+        self.c = Counters()
+        self.obs = self.world.obs.copy()
+        self.last_loss = float("nan")
+        self.metrics: list[dict] = []
+        self.evals: list[dict] = []
+
+    # ---------------------------------------------------------------- collection
+    def collect(self) -> np.ndarray:
+        cfg, n = self.cfg, self.cfg.n_envs
+        eps = epsilon_at(cfg, self.c.env_steps)
+        with torch.no_grad():
+            greedy = self.net(torch.from_numpy(self.obs)).argmax(dim=1).numpy()
+        explore = self.rng.random(n) < eps
+        actions = np.where(explore, self.rng.integers(0, model.N_ACTIONS, n), greedy)
+        r = self.world.step(actions)
+        done = r.terminated | r.truncated
+        next_obs = r.obs if r.final_obs is None else np.where(done[:, None], r.final_obs, r.obs)
+        reward = r.reward.astype(np.float64)
+        if cfg.shaping:
+            phi_next = np.where(r.terminated, 0.0, potential(next_obs, cfg.shaping))
+            reward = reward + cfg.gamma * phi_next - potential(self.obs, cfg.shaping)
+        tr = self.nstep.push(self.obs, actions, reward, next_obs, r.terminated, r.truncated)
+        if tr is not None:
+            self.replay.add(*tr)
+        self.c.env_steps += n
+        self.c.batch_steps += 1
+        if done.any():
+            self.c.episodes += int(done.sum())
+            self.c.successes_window.extend((r.outcome[done] == model.Outcome.GOAL).tolist())
+            del self.c.successes_window[:-500]
+            self.world.set_lambda(lambda_at(cfg, self.c.episodes, self.diagonal))
+        self.obs = r.obs.copy()
+        return r.outcome
+
+    # ---------------------------------------------------------------- learning
+    def update(self) -> float:
+        cfg = self.cfg
+        idx, weights = self.replay.sample(cfg.batch_size, beta_at(cfg, self.c.env_steps))
+        rp = self.replay
+        obs = torch.from_numpy(rp.obs[idx])
+        action = torch.from_numpy(rp.action[idx])
+        reward = torch.from_numpy(rp.reward[idx])
+        next_obs = torch.from_numpy(rp.next_obs[idx])
+        discount = torch.from_numpy(rp.discount[idx])
+        y = double_dqn_targets(self.net, self.target, reward, next_obs, discount)
+        q = self.net(obs).gather(1, action[:, None]).squeeze(1)
+        td = y - q
+        elementwise = F.smooth_l1_loss(q, y, reduction="none") if cfg.huber else td.pow(2)
+        loss = (torch.from_numpy(weights) * elementwise).mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        rp.update_priorities(idx, td.detach().abs().numpy())
+        self.c.updates += 1
+        if self.c.updates % cfg.target_update == 0:
+            self.target.load_state_dict(self.net.state_dict())
+        return float(loss.item())
+
+    def train_step(self) -> None:
+        """Collect one batch step, then run the updates the replay ratio allows."""
+        self.collect()
+        if self.replay.size >= self.cfg.learning_starts:
+            self.c.update_budget += self.cfg.updates_per_step
+            while self.c.update_budget >= 1.0:
+                self.last_loss = self.update()
+                self.c.update_budget -= 1.0
+
+    # ---------------------------------------------------------------- evaluation
+    def evaluate(self, episodes: int | None = None) -> dict:
+        policy = TorchPolicy(self.net)
+        wc = world_config(self.cfg, noise=False, kappa=0.0).replace(lam=math.inf, polygon_terminal=True,
+                                                                   max_steps=model.MAX_STEPS)
+        summary, _ = ev.evaluate(policy.act, wc, episodes or self.cfg.eval_episodes, seed=ev.PERIODIC_EVAL_SEED)
+        self.net.train()
+        return summary
+
+    # ---------------------------------------------------------------- checkpoints
+    def state_payload(self, with_replay: bool) -> dict:
+        w = self.world
+        payload = {
+            "arch": self.net.arch,
+            "model": self.net.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "config": self.cfg.to_dict(),
+            "config_hash": self.cfg.hash(),
+            "map": {"name": w.map.name, "hash": w.map.hash},
+            "counters": {k: v for k, v in vars(self.c).items()},
+            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
+            "world": {"pos": w.pos, "goal": w.goal, "balls": w.balls, "steps": w.steps, "episode": w.episode,
+                      "keys": w.keys, "lam": w.lam, "obs": w.obs},
+            "obs": self.obs,
+            "nstep": self.nstep.state_dict(),
+            "last_eval": self.evals[-1] if self.evals else None,
+            "qnav_train": {"python": platform.python_version(), "torch": torch.__version__},
+        }
+        if with_replay:
+            payload["replay"] = self.replay.state_dict()
+        return payload
+
+    def load_payload(self, ck: dict, source: str) -> None:
+        if ck.get("config_hash") != self.cfg.hash():
+            raise CheckpointError(f"{source}: checkpoint was made with another config (hash {ck.get('config_hash')})")
+        self.net.load_state_dict(ck["model"])
+        self.target.load_state_dict(ck["target"])
+        self.optimizer.load_state_dict(ck["optimizer"])
+        self.c = Counters(**ck["counters"])
+        self.rng.bit_generator.state = ck["rng"]["numpy"]
+        torch.set_rng_state(ck["rng"]["torch"])
+        w, ws = self.world, ck["world"]
+        w.pos, w.goal, w.balls = ws["pos"].copy(), ws["goal"].copy(), ws["balls"].copy()
+        w.steps, w.episode, w.keys = ws["steps"].copy(), ws["episode"].copy(), ws["keys"].copy()
+        w.lam, w.obs = ws["lam"].copy(), ws["obs"].copy()
+        self.obs = ck["obs"].copy()
+        self.nstep.load_state_dict(ck["nstep"])
+        if "replay" in ck:
+            self.replay.load_state_dict(ck["replay"])
+        if ck.get("last_eval"):
+            self.evals.append(ck["last_eval"])
+
+
+# ----------------------------------------------------------------------------- files
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    buf = io.StringIO()
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    writer = csv.DictWriter(buf, fieldnames=keys)
+    writer.writeheader()
+    writer.writerows(rows)
+    _atomic_write_text(path, buf.getvalue())
+
+
+def machine_description() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+
+
+def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: bool = True) -> dict:
+    """Run training into ``out`` (config.toml, metrics.csv, checkpoint.pt, best.pt, eval.json)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    trainer = Trainer(cfg, out)
+    ckpt_path, best_path = out / "checkpoint.pt", out / "best.pt"
+    if resume:
+        if not ckpt_path.is_file():
+            raise QnavError(f"--resume: no checkpoint in {out}")
+        trainer.load_payload(load_checkpoint(ckpt_path), str(ckpt_path))
+        if (out / "metrics.csv").is_file():
+            with open(out / "metrics.csv") as fh:
+                trainer.metrics = list(csv.DictReader(fh))
+    elif ckpt_path.exists():
+        raise QnavError(f"{out} already holds a run; use --resume or another --out")
+    _atomic_write_text(out / "config.toml", cfg.to_toml())
+    tb = _tensorboard(out)
+    bar = _progress(cfg, progress, trainer.c.env_steps)
+    t0 = time.perf_counter() - trainer.c.wall_time
+    last_eval = last_ckpt = last_log = time.perf_counter()
+
+    def elapsed() -> float:
+        return time.perf_counter() - t0
+
+    def do_eval() -> dict:
+        summary = trainer.evaluate()
+        summary.update(env_steps=trainer.c.env_steps, updates=trainer.c.updates, wall_time=elapsed())
+        trainer.evals.append(summary)
+        if summary["success"] >= 0.95 and trainer.c.time_to_95 is None:
+            trainer.c.time_to_95 = elapsed()
+        if tb:
+            for k in ("success", "collision", "timeout", "mean_steps"):
+                tb.add_scalar(f"eval/{k}", summary[k], trainer.c.env_steps)
+        _atomic_write_text(out / "eval.json", json.dumps(trainer.evals, indent=1))
+        return summary
+
+    def do_checkpoint() -> None:
+        trainer.c.wall_time = elapsed()
+        save_checkpoint(ckpt_path, trainer.state_payload(cfg.save_replay))
+
+    try:
+        while trainer.c.env_steps < cfg.total_env_steps:
+            if cfg.time_limit_s and elapsed() >= cfg.time_limit_s:
+                break
+            trainer.train_step()
+            now = time.perf_counter()
+            if now - last_log >= 5.0:
+                last_log = now
+                win = trainer.c.successes_window
+                row = {
+                    "wall_time": round(elapsed(), 2), "env_steps": trainer.c.env_steps,
+                    "updates": trainer.c.updates, "episodes": trainer.c.episodes,
+                    "train_success": round(float(np.mean(win)), 4) if win else "",
+                    "epsilon": round(epsilon_at(cfg, trainer.c.env_steps), 4),
+                    "lambda": float(trainer.world.lam[0]), "loss": round(trainer.last_loss, 5),
+                    "updates_per_s": round(trainer.c.updates / max(elapsed(), 1e-9), 1),
+                }
+                trainer.metrics.append(row)
+                _write_csv(out / "metrics.csv", trainer.metrics)
+                if tb:
+                    for k in ("train_success", "epsilon", "lambda", "loss", "updates_per_s"):
+                        if row[k] != "":
+                            tb.add_scalar(f"train/{k}", row[k], trainer.c.env_steps)
+                if bar is not None:
+                    bar.set_postfix_str(
+                        f"ep {row['episodes']} succ {row['train_success'] or 0:.2f} eps {row['epsilon']:.2f} "
+                        f"λ {row['lambda']:.0f} loss {row['loss']:.3f} upd/s {row['updates_per_s']:.0f}"
+                        + (f" eval {trainer.evals[-1]['success']:.3f}" if trainer.evals else "")
+                    )
+            if bar is not None:
+                bar.update(cfg.n_envs)
+            if cfg.eval_every_s and now - last_eval >= cfg.eval_every_s and trainer.c.updates > 0:
+                last_eval = now
+                summary = do_eval()
+                if summary["success"] > trainer.c.best_success:
+                    trainer.c.best_success = summary["success"]
+                    trainer.c.wall_time = elapsed()
+                    save_checkpoint(best_path, trainer.state_payload(False))
+            if cfg.checkpoint_every_s and now - last_ckpt >= cfg.checkpoint_every_s:
+                last_ckpt = now
+                do_checkpoint()
+        summary = do_eval()
+        if summary["success"] > trainer.c.best_success:
+            trainer.c.best_success = summary["success"]
+            trainer.c.wall_time = elapsed()
+            save_checkpoint(best_path, trainer.state_payload(False))
+        do_checkpoint()
+    finally:
+        if bar is not None:
+            bar.close()
+        if tb:
+            tb.close()
+    return {"final_eval": trainer.evals[-1], "counters": vars(trainer.c), "wall_time": elapsed(),
+            "machine": machine_description()}
+
+
+def _tensorboard(out: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # noqa: BLE001 - tensorboard is optional
+        return None
+    return SummaryWriter(str(out / "tb"))
+
+
+def _progress(cfg: TrainConfig, enabled: bool, initial: int):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=cfg.total_env_steps, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True,
+                desc="qnav train")

@@ -1,0 +1,112 @@
+"""Greedy evaluation of any policy on seeded episodes of the batch world (torch-free).
+
+A policy is anything with ``act(states (N, 24) float32) -> actions (N,) int``. Episode i of an
+evaluation uses env seed ``seed + i`` (episode 0 of its stream), so evaluations are reproducible and the
+same episodes can be replayed through the SITL and the runtime.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from qnav.sim import lattice
+from qnav.sim.model import Outcome
+from qnav.sim.world import BatchWorld, WorldConfig
+
+#: Default seed base of `qnav eval`: far from the training seeds (seed·2²⁰ + env) and the periodic
+#: evaluation seeds (2⁴⁰ + i).
+EVAL_SEED = 2**41
+#: Seeds of the fixed held-out episodes used for periodic evaluation during training.
+PERIODIC_EVAL_SEED = 2**40
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class EpisodeRecord:
+    seed: int
+    outcome: str
+    steps: int
+    cost: float
+    start: list[float]
+    goal: list[float]
+    lattice_cost: float | None = None
+
+
+def run_episodes(
+    act: ActFn, config: WorldConfig, episodes: int, seed: int = EVAL_SEED, record_paths: bool = False
+) -> tuple[list[EpisodeRecord], list[np.ndarray] | None, BatchWorld]:
+    """Roll ``act`` out greedily on ``episodes`` seeded episodes (all in one batch world)."""
+    world = BatchWorld(episodes, config, seeds=[seed + i for i in range(episodes)], autoreset=False)
+    start, goal, balls0 = world.pos.copy(), world.goal.copy(), world.balls.copy()
+    active = np.ones(episodes, dtype=bool)
+    outcome = np.full(episodes, Outcome.RUNNING, dtype=np.int8)
+    steps = np.zeros(episodes, dtype=np.int64)
+    cost = np.zeros(episodes)
+    paths = [[p.copy()] for p in start] if record_paths else None
+    obs = world.obs
+    while active.any():
+        actions = np.asarray(act(obs), dtype=np.int64)
+        r = world.step(actions)
+        cost[active] += r.moved[active]
+        steps[active] += 1
+        finished = active & (r.terminated | r.truncated)
+        outcome[finished] = r.outcome[finished]
+        if paths is not None:
+            for i in np.flatnonzero(active):
+                paths[i].append(world.pos[i].copy())
+        active &= ~finished
+        obs = r.obs
+    records = [
+        EpisodeRecord(seed + i, Outcome(int(outcome[i])).name, int(steps[i]), float(cost[i]),
+                      start[i].tolist(), goal[i].tolist())
+        for i in range(episodes)
+    ]
+    world.balls = balls0  # restore the t = 0 balls for lattice comparisons
+    world.pos, world.goal = start, goal
+    return records, ([np.array(p) for p in paths] if paths is not None else None), world
+
+
+def summarize(records: list[EpisodeRecord]) -> dict:
+    n = len(records)
+    count = {o.name: sum(r.outcome == o.name for r in records) for o in Outcome}
+    success = [r for r in records if r.outcome == "GOAL"]
+    ratios = [r.cost / r.lattice_cost for r in success if r.lattice_cost and math.isfinite(r.lattice_cost)]
+    return {
+        "episodes": n,
+        "success": count["GOAL"] / n,
+        "collision": (count["BALL"] + count["POLYGON"] + count["WALL"]) / n,
+        "collision_ball": count["BALL"] / n,
+        "collision_polygon": count["POLYGON"] / n,
+        "collision_wall": count["WALL"] / n,
+        "timeout": count["TIMEOUT"] / n,
+        "mean_steps": float(np.mean([r.steps for r in records])),
+        "mean_steps_success": float(np.mean([r.steps for r in success])) if success else None,
+        "mean_path_cost_success": float(np.mean([r.cost for r in success])) if success else None,
+        "mean_cost_over_lattice": float(np.mean(ratios)) if ratios else None,
+        "lattice_compared": len(ratios),
+    }
+
+
+def evaluate(
+    act: ActFn,
+    config: WorldConfig,
+    episodes: int = 1000,
+    seed: int = EVAL_SEED,
+    with_lattice: bool = False,
+) -> tuple[dict, list[EpisodeRecord]]:
+    """Success / collision / timeout rates, steps and path cost; optionally against the lattice optimum."""
+    records, _, world = run_episodes(act, config, episodes, seed)
+    if with_lattice:
+        for i, rec in enumerate(records):
+            if rec.outcome == "GOAL":
+                best = lattice.lattice_shortest_path(
+                    world.pos[i], world.goal[i], world.polys, *world.size, world.balls[i],
+                    config.ball_radius, config.goal_radius,
+                )
+                rec.lattice_cost = best.cost
+    return summarize(records), records
