@@ -11,6 +11,7 @@ lower end is the first contact (0 when ``p`` is inside).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,9 @@ from qnav.sim.maps import Map
 #: Absolute slack (px) in the clip interval test, so that an exact vertex or edge graze counts as contact
 #: despite rounding.
 CONTACT_TOL = 1e-9
+#: Extra distance (px) a polygon or disc is kept in a query by the bounding-circle culls: far more than any
+#: rounding, so culling never changes an answer.
+_CULL_SLACK = 1.0
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,18 @@ class PolygonSet:
     def from_map(cls, world_map: Map) -> PolygonSet:
         return cls.from_vertices(world_map.polygons)
 
+    @functools.cached_property
+    def face_counts(self) -> tuple[int, ...]:
+        """Number of real (non-padding) faces of each polygon; padding faces come last."""
+        return tuple(int(np.count_nonzero(np.any(n != 0, axis=1))) for n in self.normals)
+
+    @functools.cached_property
+    def bounding_circles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (P, 2) and radii (P,) of circles containing each polygon (for culling far queries)."""
+        centres = 0.5 * (self.starts.min(axis=1) + self.starts.max(axis=1))
+        radii = np.linalg.norm(self.starts - centres[:, None, :], axis=-1).max(axis=1)
+        return centres, radii
+
 
 def _clip(num: np.ndarray, den: np.ndarray, t_max: float) -> np.ndarray:
     """First contact ``t`` per polygon for constraints ``den·t ≤ num`` over faces (last axis); inf if none.
@@ -90,7 +106,9 @@ def _clip(num: np.ndarray, den: np.ndarray, t_max: float) -> np.ndarray:
     return np.where(hit, t_lo, np.inf)
 
 
-def segment_polygon_contact(p0: np.ndarray, p1: np.ndarray, polys: PolygonSet) -> tuple[np.ndarray, np.ndarray]:
+def segment_polygon_contact(
+    p0: np.ndarray, p1: np.ndarray, polys: PolygonSet
+) -> tuple[np.ndarray, np.ndarray]:
     """First contact of segments p0→p1 (…, 2) with any polygon.
 
     Returns ``(t, index)``: t ∈ [0, 1] the fraction of the segment at first contact (inf when the segment
@@ -101,6 +119,8 @@ def segment_polygon_contact(p0: np.ndarray, p1: np.ndarray, polys: PolygonSet) -
     if polys.n_polygons == 0:
         shape = np.broadcast_shapes(p0.shape, d.shape)[:-1]
         return np.full(shape, np.inf), np.full(shape, -1)
+    if p0.ndim == 2 and d.shape == p0.shape:
+        return _segment_polygon_contact_culled(p0, d, polys)
     num = polys.offsets - np.einsum("...k,pfk->...pf", p0, polys.normals)
     den = np.einsum("...k,pfk->...pf", d, polys.normals)
     t = _clip(num, den, 1.0)
@@ -109,32 +129,81 @@ def segment_polygon_contact(p0: np.ndarray, p1: np.ndarray, polys: PolygonSet) -
     return t_min, np.where(np.isfinite(t_min), idx, -1)
 
 
+def _segment_polygon_contact_culled(
+    p0: np.ndarray, d: np.ndarray, polys: PolygonSet
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`segment_polygon_contact` for (M, 2) segments: the same clip, run only on the segments that
+    reach a polygon's bounding circle (a step rarely comes near more than one polygon)."""
+    m = len(p0)
+    px, py, dx, dy = p0[:, 0], p0[:, 1], d[:, 0], d[:, 1]
+    length = np.sqrt(dx * dx + dy * dy)
+    centres, radii = polys.bounding_circles
+    t_min = np.full(m, np.inf)
+    idx = np.full(m, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for i, n_faces in enumerate(polys.face_counts):
+            ox, oy = px - centres[i, 0], py - centres[i, 1]
+            reach = length + (radii[i] + _CULL_SLACK)
+            near = np.flatnonzero(ox * ox + oy * oy <= reach * reach)
+            if near.size == 0:
+                continue
+            qx, qy, ex, ey = px[near], py[near], dx[near], dy[near]
+            t_lo = np.zeros(near.size)
+            t_hi = np.ones(near.size)
+            blocked = np.zeros(near.size, dtype=bool)
+            for f in range(n_faces):
+                nx, ny = polys.normals[i, f]
+                num = polys.offsets[i, f] - (nx * qx + ny * qy)
+                den = nx * ex + ny * ey
+                t = num / den
+                np.maximum(t_lo, np.where(den < 0, t, 0.0), out=t_lo)
+                np.minimum(t_hi, np.where(den > 0, t, np.inf), out=t_hi)
+                blocked |= (den == 0) & (num < 0)
+            hit = (t_lo <= t_hi + CONTACT_TOL) & ~blocked
+            t = np.where(hit, t_lo, np.inf)
+            better = t < t_min[near]
+            t_min[near[better]] = t[better]
+            idx[near[better]] = i
+    return t_min, idx
+
+
 def moving_disc_contact(
     p0: np.ndarray, p1: np.ndarray, c0: np.ndarray, c1: np.ndarray, radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """First contact of a point moving p0→p1 (N, 2) with discs moving c0→c1 (N, K, 2), both linearly.
 
     Exact continuous check in the relative frame: the first ``t ∈ [0, 1]`` with ``|r0 + t·v| ≤ radius``.
-    Returns ``(t, index)`` like :func:`segment_polygon_contact`. Static discs: pass ``c1 = c0``.
+    Returns ``(t, index)`` like :func:`segment_polygon_contact`. Static discs: pass ``c1 = c0``. The
+    disc arrays broadcast against the points (e.g. (K, 2) discs shared by all N points).
     """
     p0 = np.asarray(p0, dtype=np.float64)
+    p1 = np.asarray(p1, dtype=np.float64)
     c0 = np.asarray(c0, dtype=np.float64)
-    if c0.shape[-2] == 0:
-        shape = np.broadcast_shapes(p0.shape[:-1], c0.shape[:-2])
-        return np.full(shape, np.inf), np.full(shape, -1)
-    r0 = p0[..., None, :] - c0
-    v = (np.asarray(p1, dtype=np.float64) - p0)[..., None, :] - (np.asarray(c1, dtype=np.float64) - c0)
-    a = np.sum(v * v, axis=-1)
-    b = np.sum(r0 * v, axis=-1)
-    cc = np.sum(r0 * r0, axis=-1) - radius * radius
-    disc = b * b - a * cc
+    c1 = np.asarray(c1, dtype=np.float64)
+    shape = np.broadcast_shapes(p0.shape[:-1], p1.shape[:-1], c0.shape[:-2], c1.shape[:-2])
+    t_min = np.full(shape, np.inf)
+    idx = np.full(shape, -1)
+    px, py = p0[..., 0], p0[..., 1]
+    dpx, dpy = p1[..., 0] - px, p1[..., 1] - py
+    r2 = radius * radius
+    # One disc at a time on (N,) arrays: the same arithmetic as on (N, K, 2), without short-axis reductions.
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_enter = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
-    hit_later = (cc > 0) & (a > 0) & (disc >= 0) & (t_enter >= 0) & (t_enter <= 1.0)
-    t = np.where(cc <= 0, 0.0, np.where(hit_later, t_enter, np.inf))
-    idx = np.argmin(t, axis=-1)
-    t_min = np.take_along_axis(t, idx[..., None], axis=-1)[..., 0]
-    return t_min, np.where(np.isfinite(t_min), idx, -1)
+        for k in range(c0.shape[-2]):
+            cx, cy = c0[..., k, 0], c0[..., k, 1]
+            rx, ry = px - cx, py - cy
+            vx = dpx - (c1[..., k, 0] - cx)
+            vy = dpy - (c1[..., k, 1] - cy)
+            a = vx * vx + vy * vy
+            b = rx * vx + ry * vy
+            cc = (rx * rx + ry * ry) - r2
+            disc = b * b - a * cc
+            t_enter = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+            hit_later = (cc > 0) & (a > 0) & (disc >= 0) & (t_enter >= 0) & (t_enter <= 1.0)
+            t = np.where(cc <= 0, 0.0, np.where(hit_later, t_enter, np.inf))
+            better = t < t_min
+            t_min = np.where(better, t, t_min)
+            idx = np.where(better, k, idx)
+    return t_min, idx
 
 
 def segment_wall_contact(p0: np.ndarray, p1: np.ndarray, width: float, height: float) -> np.ndarray:
@@ -204,7 +273,7 @@ class RayCaster:
         self._parallel = den == 0
         self._any_parallel = bool(self._parallel.any())
         self._stride = polys.normals.shape[1]
-        self._n_faces = [int(np.count_nonzero(np.any(polys.normals[i] != 0, axis=1))) for i in range(polys.n_polygons)]
+        self._n_faces = list(polys.face_counts)
         self._inv_in = self._inv_in.astype(self.dtype)
         self._inv_out = self._inv_out.astype(self.dtype)
         self._off_out = self._off_out.astype(self.dtype)
@@ -242,17 +311,27 @@ class RayCaster:
         polys = self.polys
         n, r = len(p), len(self.directions)
         best = np.full((r, n), np.inf, dtype=self.dtype)
-        t_lo = np.empty((r, n), dtype=self.dtype)
-        t_hi = np.empty((r, n), dtype=self.dtype)
-        tmp = np.empty((r, n), dtype=self.dtype)
-        # (faces, N): the signed room n·x ≤ c leaves at each ray origin.
-        room = (polys.offsets.reshape(-1, 1) - polys.normals.reshape(-1, 2) @ p.T).astype(self.dtype)
+        px, py = p[:, 0], p[:, 1]
+        centres, radii = polys.bounding_circles
         for i, n_faces in enumerate(self._n_faces):
-            t_lo.fill(0.0)
-            t_hi.fill(self.d_max)
+            # Only origins within d_max of the polygon's bounding circle can see it.
+            ox, oy = px - centres[i, 0], py - centres[i, 1]
+            reach = radii[i] + self.d_max + _CULL_SLACK
+            near = np.flatnonzero(ox * ox + oy * oy <= reach * reach)
+            if near.size == 0:
+                continue
+            every = near.size == n
+            qx, qy = (px, py) if every else (px[near], py[near])
+            shape = (r, len(qx))
+            t_lo = np.zeros(shape, dtype=self.dtype)
+            t_hi = np.full(shape, self.d_max, dtype=self.dtype)
+            tmp = np.empty(shape, dtype=self.dtype)
             blocked = None
             for f in range(n_faces):
-                num = room[i * self._stride + f][None, :]
+                # The signed room n·x ≤ c leaves at each ray origin (elementwise, never a matmul: BLAS
+                # picks size-dependent kernels, and env i's readings must not depend on the batch size).
+                nx, ny = polys.normals[i, f]
+                num = (polys.offsets[i, f] - (nx * qx + ny * qy)).astype(self.dtype)[None, :]
                 np.multiply(self._inv_in[i, f][:, None], num, out=tmp)
                 np.maximum(t_lo, tmp, out=t_lo)
                 np.multiply(self._inv_out[i, f][:, None], num, out=tmp)
@@ -265,24 +344,39 @@ class RayCaster:
             hit = t_lo <= t_hi
             if blocked is not None:
                 hit &= ~blocked
-            np.minimum(best, np.where(hit, t_lo, np.inf), out=best)
+            first = np.where(hit, t_lo, np.inf)
+            if every:
+                np.minimum(best, first, out=best)
+            else:
+                best[:, near] = np.minimum(best[:, near], first)
         return best
 
     def _discs(self, px: np.ndarray, py: np.ndarray, c: np.ndarray, radius: float) -> np.ndarray:
         ux, uy = self.directions[:, 0:1], self.directions[:, 1:2]
         best = np.full((len(self.directions), len(px)), np.inf)
         r2 = radius * radius
+        reach = self.d_max + radius + _CULL_SLACK
         with np.errstate(invalid="ignore"):
             for k in range(c.shape[1]):
                 rx = c[:, k, 0] - px
                 ry = c[:, k, 1] - py
+                d2 = rx * rx + ry * ry
+                near = np.flatnonzero(d2 <= reach * reach)  # discs beyond d_max cannot be seen
+                if near.size == 0:
+                    continue
+                every = near.size == len(px)
+                if not every:
+                    rx, ry, d2 = rx[near], ry[near], d2[near]
                 b = ux * rx + uy * ry  # (R, N): distance along the ray to the closest approach
-                cc = rx * rx + ry * ry - r2  # (N,): > 0 when the origin is outside the disc
+                cc = d2 - r2  # (N,): > 0 when the origin is outside the disc
                 disc = b * b - cc
                 t = b - np.sqrt(disc)  # NaN where the ray misses
                 t = np.where((disc >= 0) & (b >= 0), t, np.inf)
                 t = np.where(cc <= 0, 0.0, t)
-                np.minimum(best, t, out=best)
+                if every:
+                    np.minimum(best, t, out=best)
+                else:
+                    best[:, near] = np.minimum(best[:, near], t)
         return best
 
 
@@ -291,6 +385,8 @@ def point_polygon_distance(points: np.ndarray, polys: PolygonSet) -> np.ndarray:
     x = np.asarray(points, dtype=np.float64)
     if polys.n_polygons == 0:
         return np.full((*x.shape[:-1], 0), np.inf)
+    if x.ndim == 2:
+        return _point_polygon_distance_flat(x, polys)
     a, b = polys.starts, polys.ends
     ab = b - a
     ab2 = np.sum(ab * ab, axis=-1)
@@ -302,6 +398,29 @@ def point_polygon_distance(points: np.ndarray, polys: PolygonSet) -> np.ndarray:
     dist = np.sqrt(np.sum((x[..., None, None, :] - nearest) ** 2, axis=-1)).min(axis=-1)
     inside = (np.einsum("...k,pfk->...pf", x, polys.normals) <= polys.offsets).all(axis=-1)
     return np.where(inside, 0.0, dist)
+
+
+def _point_polygon_distance_flat(x: np.ndarray, polys: PolygonSet) -> np.ndarray:
+    """:func:`point_polygon_distance` for (M, 2) points on (M, P·F) arrays: the same arithmetic, fewer
+    and smaller temporaries."""
+    n_poly, n_faces = polys.offsets.shape
+    a = polys.starts.reshape(-1, 2)
+    b = polys.ends.reshape(-1, 2)
+    ax_, ay_ = a[:, 0], a[:, 1]
+    abx, aby = b[:, 0] - ax_, b[:, 1] - ay_
+    ab2 = abx * abx + aby * aby
+    px, py = x[:, 0:1], x[:, 1:2]
+    dx, dy = px - ax_, py - ay_
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (dx * abx + dy * aby) / ab2
+    s = np.minimum(np.maximum(s, 0.0), 1.0)
+    s = np.where(ab2 > 0, s, 0.0)
+    ex = px - (ax_ + s * abx)
+    ey = py - (ay_ + s * aby)
+    dist = np.sqrt(ex * ex + ey * ey).reshape(-1, n_poly, n_faces).min(axis=-1)
+    nrm = polys.normals.reshape(-1, 2)
+    inside = (nrm[:, 0] * px + nrm[:, 1] * py <= polys.offsets.reshape(-1)).reshape(-1, n_poly, n_faces)
+    return np.where(inside.all(axis=-1), 0.0, dist)
 
 
 def point_wall_clearance(points: np.ndarray, width: float, height: float) -> np.ndarray:
@@ -318,7 +437,9 @@ def static_clearance(points: np.ndarray, polys: PolygonSet, width: float, height
     return np.minimum(wall, point_polygon_distance(points, polys).min(axis=-1))
 
 
-def clear_of_static(points: np.ndarray, polys: PolygonSet, width: float, height: float, margin: float) -> np.ndarray:
+def clear_of_static(
+    points: np.ndarray, polys: PolygonSet, width: float, height: float, margin: float
+) -> np.ndarray:
     """True where points (M, 2) are at least ``margin`` from every polygon and wall (exact).
 
     Same answer as ``static_clearance(points) >= margin``, but cheap for most points: the largest face
@@ -329,7 +450,9 @@ def clear_of_static(points: np.ndarray, polys: PolygonSet, width: float, height:
     ok = point_wall_clearance(x, width, height) >= margin
     if polys.n_polygons == 0:
         return ok
-    sep = (np.einsum("mk,pfk->mpf", x, polys.normals) - polys.offsets).max(axis=-1)
+    nrm = polys.normals.reshape(-1, 2)
+    sep = nrm[:, 0] * x[:, 0:1] + nrm[:, 1] * x[:, 1:2] - polys.offsets.reshape(-1)
+    sep = sep.reshape(len(x), *polys.offsets.shape).max(axis=-1)
     near = ok & (sep < margin).any(axis=-1)
     if near.any():
         ok[near] = point_polygon_distance(x[near], polys).min(axis=-1) >= margin
@@ -344,6 +467,9 @@ class ClearanceGrid:
     the grid; only points in cells straddling the ``margin`` level set get the exact computation.
     """
 
+    #: :meth:`classify` answers: surely closer than the margin, surely clear, or needs the exact check.
+    BLOCKED, CLEAR, UNSURE = 0, 1, 2
+
     def __init__(self, polys: PolygonSet, width: float, height: float, cell: float = 2.0):
         self.polys, self.width, self.height, self.cell = polys, float(width), float(height), float(cell)
         self.nx, self.ny = int(np.ceil(width / cell)), int(np.ceil(height / cell))
@@ -355,15 +481,45 @@ class ClearanceGrid:
         )
         self.values = values.reshape(self.nx, self.ny)
         self.half_diag = cell * np.sqrt(0.5)
+        self._tables: dict[float, np.ndarray] = {}
+
+    def _table(self, margin: float) -> np.ndarray:
+        """Per-cell :meth:`classify` answers for one margin (flat, int8), built on first use."""
+        table = self._tables.get(margin)
+        if table is None:
+            c = self.values.reshape(-1)
+            table = np.where(c >= margin - self.half_diag, self.UNSURE, self.BLOCKED).astype(np.int8)
+            table[c >= margin + self.half_diag] = self.CLEAR
+            self._tables[margin] = table
+        return table
+
+    def classify(self, points: np.ndarray, margin: float) -> np.ndarray:
+        """Per point (M, 2): :attr:`CLEAR`, :attr:`BLOCKED` or :attr:`UNSURE` (int8) for ``margin``.
+
+        Points on or outside the arena boundary are BLOCKED. Resolve UNSURE ones with
+        :meth:`clear_exact`; :meth:`clear` does both.
+        """
+        x = np.asarray(points, dtype=np.float64)
+        px, py = x[:, 0], x[:, 1]
+        inside = (px > 0) & (px < self.width) & (py > 0) & (py < self.height)
+        ix = np.minimum(np.maximum((px / self.cell).astype(np.int64), 0), self.nx - 1)
+        iy = np.minimum(np.maximum((py / self.cell).astype(np.int64), 0), self.ny - 1)
+        ix *= self.ny
+        ix += iy
+        status = self._table(float(margin))[ix]
+        status[~inside] = self.BLOCKED
+        return status
+
+    def clear_exact(self, points: np.ndarray, margin: float) -> np.ndarray:
+        """The exact answer for any points (M, 2): at least ``margin`` from every polygon and wall."""
+        return clear_of_static(points, self.polys, self.width, self.height, margin)
 
     def clear(self, points: np.ndarray, margin: float) -> np.ndarray:
         x = np.asarray(points, dtype=np.float64)
-        inside = (x[:, 0] > 0) & (x[:, 0] < self.width) & (x[:, 1] > 0) & (x[:, 1] < self.height)
-        ix = np.clip((x[:, 0] / self.cell).astype(np.int64), 0, self.nx - 1)
-        iy = np.clip((x[:, 1] / self.cell).astype(np.int64), 0, self.ny - 1)
-        c = self.values[ix, iy]
-        ok = inside & (c >= margin + self.half_diag)
-        unsure = inside & ~ok & (c >= margin - self.half_diag)
+        status = self.classify(x, margin)
+        ok = status == self.CLEAR
+        unsure = status == self.UNSURE
         if unsure.any():
-            ok[unsure] = clear_of_static(x[unsure], self.polys, self.width, self.height, margin)
+            ok[unsure] = self.clear_exact(x[unsure], margin)
         return ok
+

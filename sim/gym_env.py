@@ -119,7 +119,12 @@ class PathPlanningVectorEnv(VectorEnv):
         infos: dict[str, Any] = {"outcome": r.outcome.copy(), "moved": r.moved}
         if r.final_obs is not None:
             done = r.terminated | r.truncated
-            infos["final_obs"] = np.array([r.final_obs[i] if done[i] else None for i in range(self.num_envs)])
+            # An object array (Gymnasium's convention): a row per finished env, None elsewhere. Built
+            # element by element: np.array() of a mixed list fails, and of an all-done list is 2-D.
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(done):
+                final_obs[i] = r.final_obs[i].copy()
+            infos["final_obs"] = final_obs
             infos["_final_obs"] = done
         return r.obs.copy(), r.reward.astype(np.float64), r.terminated.copy(), r.truncated.copy(), infos
 

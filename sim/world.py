@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,10 +32,33 @@ from qnav.sim import geometry, model, rng
 from qnav.sim.maps import Map, load_map
 from qnav.sim.model import Outcome
 
-#: Attempts per rejection-sampling loop before the world declares the map too crowded.
-MAX_SAMPLING_ATTEMPTS = 200
 #: Candidates proposed per env in one rejection-sampling attempt.
 CANDIDATES = 16
+#: Attempts of one sampling stage (one ball, the start or the goal) before the env's whole episode is
+#: redrawn. Redrawing matters: a start can leave no room for any goal (a corner next to a ball with a
+#: small λ), and retrying only the goal would then never end.
+STAGE_ATTEMPTS = 25
+#: Redraws of a whole episode before the world declares the map too crowded.
+EPISODE_TRIES = 8
+#: Total attempts per stage before giving up (for messages).
+MAX_SAMPLING_ATTEMPTS = STAGE_ATTEMPTS * EPISODE_TRIES
+#: Counter tag of episode redraws (distinct from the stage tags 100+j, 200 and 300).
+_TAG_REDRAW = 1000
+
+
+#: Ball attempts evaluated together: ball positions are accepted rarely (about 1 in 8 on the default
+#: map), so one round of 3 attempts almost always places every env's ball.
+BALL_BATCH = 3
+
+
+def _all_far(centres: np.ndarray, points: np.ndarray, min_dist: float) -> np.ndarray:
+    """True where points (M, 2) are at least min_dist from each of their centres (M, K, 2)."""
+    ok = np.ones(len(points), dtype=bool)
+    for j in range(centres.shape[1]):
+        dx = centres[:, j, 0] - points[:, 0]
+        dy = centres[:, j, 1] - points[:, 1]
+        ok &= np.sqrt(dx * dx + dy * dy) >= min_dist
+    return ok
 
 
 @functools.lru_cache(maxsize=8)
@@ -182,75 +206,133 @@ class BatchWorld:
         if advance:
             self.episode[envs] += 1
         keys = rng.derive(self.keys[envs], self.episode[envs], rng.STREAM_RESET)
-        balls = self._sample_balls(keys)
-        start = self._sample_start(keys, balls)
-        goal = self._sample_goal(keys, start, balls, self.lam[envs])
+        balls, start, goal = self._sample_episodes(keys, self.lam[envs])
         self.balls[envs] = balls
         self.pos[envs] = start
         self.goal[envs] = goal
         self.steps[envs] = 0
         self.obs[envs] = self._observe(start, balls, goal)
 
-    def _sample_points(self, keys: np.ndarray, tag: int, accept, propose) -> np.ndarray:
+    def _sample_episodes(
+        self, keys: np.ndarray, lam: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Balls, start and goal (eqs. 18–20) for each key; an env whose stages fail is redrawn whole."""
+        n = len(keys)
+        balls = np.zeros((n, self.config.n_balls, 2))
+        start = np.zeros((n, 2))
+        goal = np.zeros((n, 2))
+        pending = np.arange(n)
+        for attempt in range(EPISODE_TRIES):
+            k = keys[pending] if attempt == 0 else rng.derive(keys[pending], _TAG_REDRAW, attempt)
+            b, ok = self._sample_balls(k)
+            rows = np.flatnonzero(ok)
+            s, ok_s = self._sample_start(k[rows], b[rows])
+            rows = rows[ok_s]
+            g, ok_g = self._sample_goal(k[rows], s[ok_s], b[rows], lam[pending[rows]])
+            rows = rows[ok_g]
+            done = pending[rows]
+            balls[done] = b[rows]
+            start[done] = s[ok_s][ok_g]
+            goal[done] = g[ok_g]
+            pending = np.setdiff1d(pending, done, assume_unique=True)
+            if pending.size == 0:
+                return balls, start, goal
+        raise WorldConfigError(
+            f"could not place the episode on map {self.map.name!r} after {EPISODE_TRIES} redraws of "
+            f"{STAGE_ATTEMPTS} x {CANDIDATES} candidates (map too crowded for these options)"
+        )
+
+    def _sample_points(
+        self,
+        keys: np.ndarray,
+        tag: int,
+        margin: float,
+        accept: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
+        propose: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        batch: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised rejection sampling, :data:`CANDIDATES` proposals per env and attempt.
 
-        ``propose(u, rows)`` maps uniforms (M, 2) to candidates; ``accept(cand, rows)`` returns a mask;
-        ``rows`` index the envs being sampled. Each env takes its first accepted candidate.
+        A candidate is accepted when it is at least ``margin`` from every polygon and wall and
+        ``accept(cand, rows)`` (the other conditions; None: none) holds; ``propose(u, rows)`` maps
+        uniforms (M, 2) to candidates; ``rows`` index the envs being sampled. Each env takes its first
+        accepted candidate in attempt order. ``batch`` attempts are evaluated together (the answer is
+        the same as one by one, the calls fewer). Returns the points and which envs found one within
+        :data:`STAGE_ATTEMPTS` attempts.
         """
         n = len(keys)
         out = np.zeros((n, 2))
+        found = np.zeros(n, dtype=bool)
         pending = np.arange(n)
-        for attempt in range(MAX_SAMPLING_ATTEMPTS):
-            u = rng.uniform(rng.derive(keys[pending], tag, attempt), 2 * CANDIDATES).reshape(-1, 2)
-            rows = np.repeat(pending, CANDIDATES)
+        attempt = 0
+        while pending.size and attempt < STAGE_ATTEMPTS:
+            a = min(batch, STAGE_ATTEMPTS - attempt)
+            m, width = len(pending), a * CANDIDATES
+            counters = np.tile(np.arange(attempt, attempt + a), m)
+            attempt_keys = rng.derive(np.repeat(keys[pending], a), tag, counters)
+            u = rng.uniform(attempt_keys, 2 * CANDIDATES).reshape(-1, 2)
+            rows = np.repeat(pending, width)
             cand = propose(u, rows)
-            ok = accept(cand, rows).reshape(-1, CANDIDATES)
-            found = ok.any(axis=1)
+            status = self.clearance.classify(cand, margin)
+            if accept is not None:
+                status[~accept(cand, rows)] = geometry.ClearanceGrid.BLOCKED
+            status = status.reshape(m, width)
+            # Only unsure candidates before an env's first surely accepted one can change its pick.
+            sure = status == geometry.ClearanceGrid.CLEAR
+            first_sure = np.where(sure.any(axis=1), np.argmax(sure, axis=1), width)
+            need = (status == geometry.ClearanceGrid.UNSURE) & (np.arange(width) < first_sure[:, None])
+            if need.any():
+                flat = np.flatnonzero(need)
+                exact = self.clearance.clear_exact(cand[flat], margin)
+                grid = geometry.ClearanceGrid
+                status.reshape(-1)[flat] = np.where(exact, grid.CLEAR, grid.BLOCKED)
+            ok = status == geometry.ClearanceGrid.CLEAR
+            got = ok.any(axis=1)
             first = np.argmax(ok, axis=1)
-            chosen = cand.reshape(-1, CANDIDATES, 2)[np.arange(len(pending)), first]
-            out[pending[found]] = chosen[found]
-            pending = pending[~found]
-            if pending.size == 0:
-                return out
-        raise WorldConfigError(
-            f"could not place the episode on map {self.map.name!r} after {MAX_SAMPLING_ATTEMPTS} tries "
-            "(map too crowded for these options)"
-        )
+            chosen = cand.reshape(m, width, 2)[np.arange(m), first]
+            out[pending[got]] = chosen[got]
+            found[pending[got]] = True
+            pending = pending[~got]
+            attempt += a
+        return out, found
 
     def _uniform_in_arena(self, u: np.ndarray, rows: np.ndarray) -> np.ndarray:
         return u * self.size
 
-    def _sample_balls(self, keys: np.ndarray) -> np.ndarray:
+    def _sample_balls(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
         k = cfg.n_balls
         balls = np.zeros((len(keys), k, 2))
+        found = np.ones(len(keys), dtype=bool)
         r = cfg.ball_radius
         gap = model.LAMBDA_MIN_GAP
         for j in range(k):
+            idx = np.flatnonzero(found)
+            placed = balls[idx, :j]
 
-            def accept(c: np.ndarray, rows: np.ndarray, j: int = j) -> np.ndarray:
-                ok = self.clearance.clear(c, r + gap)
-                if j:
-                    d = np.linalg.norm(balls[rows, :j] - c[:, None, :], axis=-1)
-                    ok &= (d >= 2 * r + gap).all(axis=1)
-                return ok
+            def accept(c: np.ndarray, rows: np.ndarray, placed: np.ndarray = placed) -> np.ndarray:
+                return _all_far(placed[rows], c, 2 * r + gap)
 
-            balls[:, j] = self._sample_points(keys, 100 + j, accept, self._uniform_in_arena)
-        return balls
+            pts, ok = self._sample_points(
+                keys[idx], 100 + j, r + gap, accept if j else None, self._uniform_in_arena, batch=BALL_BATCH
+            )
+            balls[idx, j] = pts
+            found[idx[~ok]] = False
+        return balls, found
 
-    def _sample_start(self, keys: np.ndarray, balls: np.ndarray) -> np.ndarray:
+    def _sample_start(self, keys: np.ndarray, balls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r = self.config.ball_radius
 
         def accept(q: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            ok = self.clearance.clear(q, model.START_CLEARANCE)
-            if balls.shape[1]:
-                d = np.linalg.norm(balls[rows] - q[:, None, :], axis=-1)
-                ok &= (d >= r + model.START_BALL_GAP).all(axis=1)
-            return ok
+            return _all_far(balls[rows], q, r + model.START_BALL_GAP)
 
-        return self._sample_points(keys, 200, accept, self._uniform_in_arena)
+        return self._sample_points(
+            keys, 200, model.START_CLEARANCE, accept if balls.shape[1] else None, self._uniform_in_arena
+        )
 
-    def _sample_goal(self, keys: np.ndarray, start: np.ndarray, balls: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    def _sample_goal(
+        self, keys: np.ndarray, start: np.ndarray, balls: np.ndarray, lam: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         r = self.config.ball_radius
         diag = float(np.hypot(*self.size))
 
@@ -262,15 +344,14 @@ class BatchWorld:
             return np.where((lam[rows] >= diag)[:, None], u * self.size, disc)
 
         def accept(g: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            dist = np.linalg.norm(g - start[rows], axis=1)
+            dx, dy = g[:, 0] - start[rows, 0], g[:, 1] - start[rows, 1]
+            dist = np.sqrt(dx * dx + dy * dy)
             ok = (dist > model.MIN_START_GOAL) & (dist < lam[rows])
-            ok &= self.clearance.clear(g, model.GOAL_CLEARANCE)
             if balls.shape[1]:
-                d = np.linalg.norm(balls[rows] - g[:, None, :], axis=-1)
-                ok &= (d >= r + model.GOAL_BALL_GAP).all(axis=1)
+                ok &= _all_far(balls[rows], g, r + model.GOAL_BALL_GAP)
             return ok
 
-        return self._sample_points(keys, 300, accept, propose)
+        return self._sample_points(keys, 300, model.GOAL_CLEARANCE, accept, propose)
 
     # ------------------------------------------------------------------ stepping
     def _observe(self, pos: np.ndarray, balls: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -283,7 +364,6 @@ class BatchWorld:
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Advance every env by one action (ints 0..7, shape (N,))."""
-        cfg = self.config
         a = np.asarray(actions)
         if a.shape != (self.n,) or not np.issubdtype(a.dtype, np.integer):
             raise ValueError(f"actions must be an int array of shape ({self.n},)")
@@ -342,7 +422,12 @@ class BatchWorld:
         self.balls = c1
         self.obs = self._observe(new_pos, c1, self.goal)
         result = StepResult(
-            obs=self.obs, reward=reward, terminated=terminated, truncated=truncated, outcome=outcome, moved=moved
+            obs=self.obs,
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            outcome=outcome,
+            moved=moved,
         )
         done = np.flatnonzero(terminated | truncated)
         if self.autoreset and done.size:

@@ -1,0 +1,146 @@
+"""The ``qnav`` command: help, version, maps, and one-line errors without tracebacks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from qnav.runtime import cli
+from qnav.sim.maps import load_map
+
+
+def run_qnav(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "qnav.runtime.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+    )
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *words: str) -> None:
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def test_help_lists_subcommands() -> None:
+    proc = run_qnav("--help")
+    assert proc.returncode == 0
+    assert "version" in proc.stdout and "maps" in proc.stdout
+
+
+def test_version() -> None:
+    proc = run_qnav("version")
+    assert proc.returncode == 0
+    assert proc.stdout.startswith("qnav ")
+    assert proc.stdout.strip() == f"qnav {cli.qnav_version()}"
+
+
+def test_console_script_is_installed() -> None:
+    script = Path(sys.executable).with_name("qnav")
+    if not script.exists():
+        pytest.skip("qnav is not installed as a console script in this environment")
+    proc = subprocess.run([str(script), "version"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.startswith("qnav ")
+
+
+def test_maps_lists_builtin_maps_with_hashes() -> None:
+    proc = run_qnav("maps")
+    assert proc.returncode == 0
+    for name in ("default", "corridor", "empty"):
+        assert name in proc.stdout
+        assert load_map(name).short_hash in proc.stdout
+
+
+def test_maps_checks_a_file(tmp_path: Path) -> None:
+    path = tmp_path / "ok.json"
+    path.write_text(
+        json.dumps(
+            {
+                "arena": {"width": 100, "height": 100},
+                "polygons": [{"vertices": [[10, 10], [50, 10], [30, 40]]}],
+            }
+        )
+    )
+    proc = run_qnav("maps", str(path))
+    assert proc.returncode == 0
+    assert "1 polygons" in proc.stdout and "100x100" in proc.stdout
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [
+        ('{"arena": {"width": 600, "height": 600}, "polygons": [', ("malformed JSON",)),
+        (
+            json.dumps(
+                {
+                    "arena": {"width": 600, "height": 600},
+                    "polygons": [{"vertices": [[100, 100], [200, 100], [150, 120], [200, 200], [100, 200]]}],
+                }
+            ),
+            ("not convex",),
+        ),
+        (
+            json.dumps(
+                {
+                    "arena": {"width": 600, "height": 600},
+                    "polygons": [{"vertices": [[300, 100], [390, 380], [150, 200], [450, 200], [210, 380]]}],
+                }
+            ),
+            ("self-intersecting",),
+        ),
+        (
+            json.dumps(
+                {
+                    "arena": {"width": 600, "height": 600},
+                    "polygons": [{"vertices": [[500, 500], [700, 500], [600, 550]]}],
+                }
+            ),
+            ("inside",),
+        ),
+        (
+            json.dumps(
+                {
+                    "arena": {"width": 600, "height": 600},
+                    "polygons": [{"vertices": [[10, 10], [20, 10], [30, 10]]}],
+                }
+            ),
+            ("degenerate",),
+        ),
+    ],
+    ids=["malformed", "non-convex", "self-intersecting", "out-of-arena", "degenerate"],
+)
+def test_bad_map_file_is_one_line_error(tmp_path: Path, content: str, words: tuple[str, ...]) -> None:
+    path = tmp_path / "bad.json"
+    path.write_text(content)
+    proc = run_qnav("maps", str(path))
+    assert_one_line_error(proc, "qnav maps: error:", "bad.json", *words)
+
+
+def test_unknown_map_name_is_one_line_error() -> None:
+    assert_one_line_error(run_qnav("maps", "atlantis"), "unknown map 'atlantis'")
+
+
+def test_missing_map_file_is_one_line_error(tmp_path: Path) -> None:
+    assert_one_line_error(run_qnav("maps", str(tmp_path / "gone.json")), "not found")
+
+
+def test_unknown_subcommand_and_no_subcommand() -> None:
+    assert_one_line_error(run_qnav("fly"), "qnav: error:")
+    proc = run_qnav()
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+
+
+def test_main_returns_exit_codes_in_process(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["version"]) == 0
+    assert cli.main(["maps", "atlantis"]) != 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unknown map" in err

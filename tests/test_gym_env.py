@@ -1,0 +1,184 @@
+"""The Gymnasium env ``qnav/PathPlanning-v0`` and its vector path backed by the batch world."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import qnav.sim.gym_env as gym_env
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from qnav.runtime import state as state_layout
+from qnav.runtime.errors import QnavError
+from qnav.sim.world import BatchWorld
+
+OPTIONS = {"map": "default", "noise": True, "kappa": 5.0, "obstacles": 4}
+
+
+def make(**options: object) -> gym.Env:
+    return gym.make(gym_env.ENV_ID, **options)
+
+
+def test_registered() -> None:
+    assert gym_env.ENV_ID == "qnav/PathPlanning-v0"
+    assert gym_env.ENV_ID in gym.registry
+    env = make()
+    assert isinstance(env.unwrapped, gym_env.PathPlanningEnv)
+    assert env.action_space == gym.spaces.Discrete(8)
+    assert env.observation_space.shape == (24,) and env.observation_space.dtype == np.float32
+
+
+@pytest.mark.parametrize(
+    "options", [{}, OPTIONS, {"map": "corridor", "obstacles": 0}, {"obstacles": 6, "lam": 90.0}]
+)
+def test_gymnasium_check_env(options: dict) -> None:
+    env = gym_env.PathPlanningEnv(**options)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the checker reports problems as warnings
+        gym_check_env(env, skip_render_check=True)
+
+
+def test_stable_baselines3_check_env() -> None:
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym_env.PathPlanningEnv(**OPTIONS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3_check_env(env, warn=True)
+
+
+def test_options_reach_the_world() -> None:
+    env = make(
+        map="corridor", noise=True, kappa=7.5, obstacles=2, lam=120.0, max_steps=33, polygon_terminal=False
+    )
+    cfg = env.unwrapped.world.config
+    assert (cfg.map, cfg.noise, cfg.kappa, cfg.n_balls, cfg.lam, cfg.max_steps, cfg.polygon_terminal) == (
+        "corridor",
+        True,
+        7.5,
+        2,
+        120.0,
+        33,
+        False,
+    )
+    obs, _ = env.reset(seed=1)
+    assert np.linalg.norm(obs[state_layout.ROBOT] - obs[state_layout.GOAL]) < 120.0
+    # 2 balls: slots 2..5 are padding.
+    assert (obs[state_layout.OBSTACLES].reshape(6, 2)[2:] == state_layout.PAD_POINT).all()
+
+
+def test_observations_stay_in_the_space() -> None:
+    env = make(**dict(OPTIONS, obstacles=6))
+    obs, info = env.reset(seed=3)
+    assert info["outcome"] == "RUNNING"
+    rng = np.random.default_rng(0)
+    outcomes = set()
+    for _ in range(400):
+        assert env.observation_space.contains(obs), obs
+        obs, reward, terminated, truncated, info = env.step(int(rng.integers(0, 8)))
+        outcomes.add(info["outcome"])
+        assert reward in (10.0, -10.0, -0.01)
+        if terminated or truncated:
+            assert env.observation_space.contains(obs), obs
+            obs, _ = env.reset()
+    assert {"RUNNING", "WALL"} <= outcomes
+
+
+def test_lambda_option_on_reset() -> None:
+    env = make()
+    obs, _ = env.reset(seed=0, options={"lam": 50.0})
+    assert np.linalg.norm(obs[state_layout.ROBOT] - obs[state_layout.GOAL]) < 50.0
+
+
+def test_reset_seed_replays() -> None:
+    env = make(**OPTIONS)
+    first = [env.reset(seed=5)[0]] + [env.step(a)[0] for a in (0, 3, 3, 2)]
+    again = [env.reset(seed=5)[0]] + [env.step(a)[0] for a in (0, 3, 3, 2)]
+    np.testing.assert_array_equal(np.array(first), np.array(again))
+    assert not np.array_equal(env.reset(seed=6)[0], first[0])
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"kappa": -1.0},
+        {"obstacles": 7},
+        {"lam": 0.0},
+        {"lam": -3.0},
+        {"map": "no-such-map"},
+    ],
+)
+def test_bad_options_raise_qnav_errors(options: dict) -> None:
+    with pytest.raises(QnavError) as exc:
+        make(**options)
+    assert "\n" not in str(exc.value)
+
+
+# ----------------------------------------------------------------------------------- vector path
+def test_make_vec_uses_one_batch_world() -> None:
+    venv = gym.make_vec(gym_env.ENV_ID, num_envs=16, vectorization_mode="vector_entry_point", **OPTIONS)
+    inner = venv.unwrapped
+    assert isinstance(inner, gym_env.PathPlanningVectorEnv)
+    assert isinstance(inner.world, BatchWorld) and inner.world.n == 16
+    obs, _ = venv.reset(seed=0)
+    assert obs.shape == (16, 24) and obs.dtype == np.float32
+    obs, reward, terminated, truncated, infos = venv.step(venv.action_space.sample())
+    assert obs.shape == (16, 24) and reward.shape == (16,) and terminated.shape == truncated.shape == (16,)
+    assert infos["outcome"].shape == (16,)
+    assert venv.single_observation_space == gym_env.observation_space(inner.config)
+    venv.close()
+
+
+def test_vector_env_matches_single_envs_with_autoreset() -> None:
+    """Sub-env i of ``reset(seed=s)`` is the single env ``reset(seed=s + i)``, including the episodes
+    that follow (same-step autoreset: ``final_obs`` holds the terminal state)."""
+    n, seed = 6, 50
+    opts = dict(OPTIONS, max_steps=30)
+    venv = gym.make_vec(gym_env.ENV_ID, num_envs=n, vectorization_mode="vector_entry_point", **opts)
+    singles = [make(**opts) for _ in range(n)]
+    vobs, _ = venv.reset(seed=seed)
+    sobs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
+    np.testing.assert_array_equal(vobs, np.array(sobs))
+    rng = np.random.default_rng(9)
+    resets = 0
+    for _ in range(100):
+        actions = rng.integers(0, 8, n)
+        vobs, vrew, vterm, vtrunc, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            obs, rew, term, trunc, info = env.step(int(actions[i]))
+            assert (rew, term, trunc) == (vrew[i], vterm[i], vtrunc[i])
+            assert info["outcome"] == gym_env.model.Outcome(int(infos["outcome"][i])).name
+            if term or trunc:
+                resets += 1
+                assert infos["_final_obs"][i]
+                np.testing.assert_array_equal(infos["final_obs"][i], obs)
+                obs, _ = env.reset()
+            else:
+                assert not infos.get("_final_obs", np.zeros(n, bool))[i]
+            np.testing.assert_array_equal(vobs[i], obs)
+    assert resets >= n
+    venv.close()
+
+
+def test_vector_options_and_errors() -> None:
+    venv = gym.make_vec(
+        gym_env.ENV_ID, num_envs=4, vectorization_mode="vector_entry_point", map="corridor", lam=70.0
+    )
+    obs, _ = venv.reset(seed=2, options={"lam": 45.0})
+    d = np.linalg.norm(obs[:, state_layout.ROBOT] - obs[:, state_layout.GOAL], axis=1)
+    assert (d < 45.0).all()
+    with pytest.raises(QnavError):
+        gym.make_vec(gym_env.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", obstacles=9)
+
+
+def test_observation_space_bounds() -> None:
+    space = gym_env.observation_space(gym_env.make_config(map="default"))
+    assert space.low[state_layout.ROBOT].tolist() == [0, 0] and space.high[state_layout.ROBOT].tolist() == [
+        600,
+        600,
+    ]
+    assert space.high[state_layout.RANGES].tolist() == [150] * 8
+    assert (space.low[state_layout.OBSTACLES] <= min(state_layout.PAD_POINT)).all()
+    assert math.isclose(float(space.high[state_layout.GOAL][0]), 600)
