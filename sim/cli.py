@@ -1,0 +1,200 @@
+"""``qnav sim``: run the SITL vehicle (or the perception component) until interrupted.
+
+This module is imported when the CLI is built, so it imports nothing heavy at module level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+DEFAULT_ENDPOINT = "udpout:127.0.0.1:14550"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``qnav sim`` flags."""
+    w = p.add_argument_group("world (override the scenario file)")
+    w.add_argument(
+        "--scenario", metavar="FILE", help="scenario TOML (default: the built-in default scenario)"
+    )
+    w.add_argument("--map", metavar="NAME|FILE", help="built-in map name or map JSON file")
+    w.add_argument("--seed", type=int, help="world seed")
+    w.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="process noise w ~ N(0, 5 I) on every driven step",
+    )
+    w.add_argument("--kappa", type=float, metavar="K", help="ball step length in px per step (0: static)")
+    w.add_argument("--obstacles", type=int, metavar="N", help="number of dynamic balls (0..6)")
+    w.add_argument("--max-steps", type=int, metavar="N", help="episode step limit (0: none)")
+    link = p.add_argument_group("MAVLink")
+    link.add_argument(
+        "--mavlink",
+        metavar="URL",
+        default=DEFAULT_ENDPOINT,
+        help=f"endpoint: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or tcpin:HOST:PORT "
+        f"(default {DEFAULT_ENDPOINT}; port 0 with udpin/tcpin picks a free one)",
+    )
+    link.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing key (32 raw bytes or 64 hex digits): accept only signed messages",
+    )
+    link.add_argument("--signing-link-id", type=int, default=0, metavar="N", help="link id of signed output")
+    clock = p.add_argument_group("clock")
+    mode = clock.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance one step per setpoint (or after --lockstep-timeout): deterministic",
+    )
+    mode.add_argument("--speedup", type=float, default=1.0, metavar="X", help="real-time speed-up factor")
+    clock.add_argument(
+        "--step-period",
+        type=float,
+        default=0.1,
+        metavar="SECONDS",
+        help="sim seconds per world step (default 0.1)",
+    )
+    clock.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=1.0,
+        metavar="SECONDS",
+        help="lockstep: wall seconds without a setpoint before stepping anyway (0: never)",
+    )
+    clock.add_argument(
+        "--failsafe-timeout",
+        type=float,
+        default=1.0,
+        metavar="SECONDS",
+        help="offboard-loss failsafe: sim seconds without a setpoint in GUIDED before HOLD (0: off)",
+    )
+    clock.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many wall seconds")
+    out = p.add_argument_group("output")
+    out.add_argument(
+        "--log", metavar="DIR", help="write a .tlog and an episode summary JSON into DIR at exit"
+    )
+    out.add_argument(
+        "--no-world",
+        action="store_true",
+        help="vehicle telemetry only (no sensors, obstacles, goal): a bare autopilot stand-in",
+    )
+    per = p.add_argument_group("perception mode")
+    per.add_argument(
+        "--perception",
+        action="store_true",
+        help="run the world beside another vehicle as a MAVLink component of its own",
+    )
+    per.add_argument(
+        "--vehicle", metavar="URL", help="perception: the vehicle's endpoint (e.g. tcp:127.0.0.1:5760)"
+    )
+    per.add_argument(
+        "--vehicle-sysid", type=int, default=1, metavar="N", help="perception: the vehicle's system id"
+    )
+    per.add_argument(
+        "--map-origin-ned",
+        type=float,
+        nargs=2,
+        metavar=("NORTH", "EAST"),
+        default=(0.0, 0.0),
+        help="perception: LOCAL_NED position (m) of the map's bottom-left corner",
+    )
+
+
+def _scenario(args: argparse.Namespace):
+    from qnav.sim.scenario import load_scenario
+
+    sc = load_scenario(args.scenario).with_overrides(
+        map=args.map,
+        seed=args.seed,
+        noise=args.noise,
+        kappa=args.kappa,
+        obstacles=args.obstacles,
+        max_steps=args.max_steps,
+    )
+    return sc.validate()
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    """Handler of ``qnav sim``."""
+    from qnav.runtime.errors import QnavError
+    from qnav.sim.signing import load_signing_key
+
+    if args.perception and not args.vehicle:
+        raise QnavError("--perception needs --vehicle URL (the vehicle's MAVLink endpoint)")
+    if args.vehicle and not args.perception:
+        raise QnavError("--vehicle is only used with --perception")
+    if args.duration is not None and not args.duration > 0:
+        raise QnavError(f"--duration must be > 0 seconds, got {args.duration!r}")
+    scenario = _scenario(args)
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    if not 0 <= args.signing_link_id <= 255:
+        raise QnavError(f"--signing-link-id must be 0..255, got {args.signing_link_id}")
+    if args.perception:
+        from qnav.sim.perception import PerceptionConfig, PerceptionSim
+
+        service = PerceptionSim(
+            PerceptionConfig(
+                scenario=scenario,
+                vehicle=args.vehicle,
+                mavlink=args.mavlink,
+                vehicle_sysid=args.vehicle_sysid,
+                map_origin_ned=tuple(args.map_origin_ned),
+                step_period_s=args.step_period,
+                signing_key=key,
+                signing_link_id=args.signing_link_id,
+                log_dir=args.log,
+            )
+        )
+    else:
+        from qnav.sim.sitl import SimConfig, VehicleSim
+
+        service = VehicleSim(
+            SimConfig(
+                scenario=scenario,
+                mavlink=args.mavlink,
+                lockstep=args.lockstep,
+                speedup=args.speedup,
+                step_period_s=args.step_period,
+                lockstep_timeout_s=args.lockstep_timeout,
+                failsafe_timeout_s=args.failsafe_timeout,
+                signing_key=key,
+                signing_link_id=args.signing_link_id,
+                log_dir=args.log,
+                publish_world=not args.no_world,
+            )
+        )
+    print(service.announce(), flush=True)
+
+    def stop(*_: object) -> None:
+        service.request_stop()
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    timer = threading.Timer(args.duration, stop) if args.duration else None
+    if timer is not None:
+        timer.daemon = True
+        timer.start()
+    try:
+        service.run()
+    finally:
+        if timer is not None:
+            timer.cancel()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    print(service.farewell(), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m qnav.sim.cli`` = ``qnav sim``."""
+    from qnav.runtime.cli import main as qnav_main
+
+    return qnav_main(["sim", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,338 @@
+"""Perception mode: the paper's world beside another vehicle, as a MAVLink component of its own.
+
+``qnav sim --perception --vehicle URL`` connects to a vehicle (a real ArduPilot Rover SITL, a robot, or
+``qnav sim --no-world``), follows its LOCAL_POSITION_NED and publishes, as component
+:data:`~qnav.sim.protocol.PERCEPTION_COMPONENT_ID` (158, MAV_COMP_ID_PERIPHERAL) of the vehicle's system,
+the world set computed around the vehicle's position: 8 DISTANCE_SENSOR, the balls as
+OBSTACLE_DISTANCE_3D and the goal as DEBUG_VECT "GOAL" (same units and order as in vehicle mode).
+
+It is also a small MAVLink router between the vehicle link and the ``--mavlink`` link (where the runtime
+or a GCS listens): frames are forwarded unchanged both ways (signatures intact), except those addressed
+to the perception component itself. For every vehicle LOCAL_POSITION_NED with time T the world advances
+one step (balls move per eq. 4, the vehicle's displacement since the last report is swept for
+collisions), the world set stamped T is sent, and then the LOCAL_POSITION_NED itself is forwarded — so
+the runtime's rule "LOCAL_POSITION_NED T closes the sensor set of step T" holds in both modes. The world
+steps at the vehicle's reporting rate; at start the component asks the vehicle for LOCAL_POSITION_NED
+every ``step_period_s`` (MAV_CMD_SET_MESSAGE_INTERVAL) until reports arrive.
+
+Collisions here are virtual: they are reported (STATUSTEXT from component 158) and recorded, but the
+real vehicle is not stopped — that is the runtime's (or a human's) decision.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from qnav.runtime.cli import qnav_version
+from qnav.sim import model, protocol
+from qnav.sim.clock import check_step_period
+from qnav.sim.environment import SimEnvironment
+from qnav.sim.mavlink_frontend import Incoming, MavlinkLink
+from qnav.sim.model import Outcome
+from qnav.sim.protocol import EventKind, mavlink
+from qnav.sim.scenario import Scenario, load_scenario
+from qnav.sim.service import Param, ParamTable, SimService
+
+#: Re-ask the vehicle for LOCAL_POSITION_NED this often (wall s) until it reports.
+STREAM_REQUEST_PERIOD_S = 1.0
+
+
+@dataclass
+class PerceptionConfig:
+    scenario: Scenario = field(default_factory=load_scenario)
+    vehicle: str = "udpout:127.0.0.1:14551"
+    mavlink: str = "udpout:127.0.0.1:14550"
+    vehicle_sysid: int = protocol.SYSTEM_ID
+    #: LOCAL_NED (north, east) in metres of the map's bottom-left corner in the vehicle's frame.
+    map_origin_ned: tuple[float, float] = (0.0, 0.0)
+    #: The LOCAL_POSITION_NED interval asked of the vehicle: one world step per report.
+    step_period_s: float = 0.1
+    signing_key: bytes | None = None
+    signing_link_id: int = 0
+    log_dir: str | Path | None = None
+
+
+class PerceptionSim(SimService):
+    """Virtual range sensors, obstacle tracks and goal around an external vehicle."""
+
+    kind = "perception"
+
+    def __init__(self, config: PerceptionConfig | None = None):
+        self.config = config = config or PerceptionConfig()
+        check_step_period(config.step_period_s)
+        self.env = SimEnvironment(config.scenario, frame_offset_ne=tuple(config.map_origin_ned))
+        super().__init__(config.log_dir, protocol.PERCEPTION_COMPONENT_ID, system_id=config.vehicle_sysid)
+        key, lid = config.signing_key, config.signing_link_id
+        try:
+            self.vehicle_link = MavlinkLink(
+                config.vehicle, self.system_id, self.component_id, key, lid, self.tlog
+            )
+            try:
+                self.runtime_link = MavlinkLink(
+                    config.mavlink, self.system_id, self.component_id, key, lid, self.tlog
+                )
+            except BaseException:
+                self.vehicle_link.close()
+                raise
+        except BaseException:
+            if self.tlog is not None:
+                self.tlog.close()
+            raise
+        self.links = [self.vehicle_link, self.runtime_link]
+        self.params = ParamTable(self._param_list())
+        self._last_pos: np.ndarray | None = None
+        self._last_time_ms: int | None = None
+        self._first_time_ms: int | None = None
+        self._in_contact = False
+        self._goal_reached = False
+        self._last_hb_wall = -1e9
+        self._last_request_wall = -1e9
+        self.reports = 0
+        self.forwarded = {"to_runtime": 0, "to_vehicle": 0}
+        self.vehicle_seen = False
+
+    # ------------------------------------------------------------------------------------ info
+    @property
+    def endpoint(self) -> str:
+        return self.runtime_link.url
+
+    def announce(self) -> str:
+        m, sc = self.env.map, self.env.scenario
+        return (
+            f"qnav sim: perception component (sysid {self.system_id} compid {self.component_id}) following "
+            f"{self.vehicle_link.url}, publishing on {self.runtime_link.url} [map {m.name} {m.short_hash}, "
+            f"seed {sc.seed}, {sc.obstacles} balls kappa {self.env.kappa:g}, map origin at NED "
+            f"{self.config.map_origin_ned[0]:g}, {self.config.map_origin_ned[1]:g}]"
+        )
+
+    def snapshot(self) -> dict:
+        with self.lock:
+            return {
+                "reports": self.reports,
+                "step": self.env.step_index,
+                "pos_px": self.env.pos,
+                "goal_px": self.env.goal,
+                "balls_px": self.env.balls,
+                "ranges_px": self.env.ranges,
+                "forwarded": dict(self.forwarded),
+                "vehicle_seen": self.vehicle_seen,
+                "outcome": self.env.current.outcome,
+            }
+
+    def _param_list(self) -> list[Param]:
+        env, sc = self.env, self.env.scenario
+
+        def set_kappa(v: float) -> str | None:
+            if v < 0:
+                return "must be ≥ 0"
+            env.set_kappa(v)
+            return None
+
+        return [
+            Param("SIM_SEED", lambda: float(sc.seed)),
+            Param("SIM_OBSTACLES", lambda: float(sc.obstacles)),
+            Param("SIM_KAPPA", lambda: env.kappa, set_kappa),
+            Param("SIM_BALL_RADIUS", lambda: env.world.config.ball_radius),
+            Param("SIM_GOAL_RADIUS", lambda: env.goal_radius),
+            Param("SIM_D_MAX", lambda: env.world.config.d_max),
+            Param("SIM_SCALE", lambda: env.frame.scale),
+        ]
+
+    # -------------------------------------------------------------------------------- timers
+    def _next_wakeup(self, now: float) -> float:
+        t = self._last_hb_wall + protocol.HEARTBEAT_PERIOD_S
+        if self.reports == 0:
+            t = min(t, self._last_request_wall + STREAM_REQUEST_PERIOD_S)
+        return t
+
+    def _timers(self, now: float) -> None:
+        if now - self._last_hb_wall >= protocol.HEARTBEAT_PERIOD_S:
+            self._last_hb_wall = now
+            for link in self.links:
+                link.send(
+                    [
+                        link.encoder.heartbeat_encode(
+                            mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                            mavlink.MAV_AUTOPILOT_INVALID,
+                            0,
+                            0,
+                            mavlink.MAV_STATE_ACTIVE,
+                            3,
+                        )
+                    ]
+                )
+        if self.reports == 0 and now - self._last_request_wall >= STREAM_REQUEST_PERIOD_S:
+            self._last_request_wall = now
+            mav = self.vehicle_link.encoder
+            self.vehicle_link.send(
+                [
+                    mav.command_long_encode(
+                        self.system_id,
+                        protocol.VEHICLE_COMPONENT_ID,
+                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                        0,
+                        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                        round(self.config.step_period_s * 1e6),
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    )
+                ]
+            )
+
+    # ----------------------------------------------------------------------------- receiving
+    def _handle(self, incoming: Incoming) -> None:
+        msg = incoming.msg
+        from_vehicle = incoming.link is self.vehicle_link
+        if self._for_me(msg):
+            self._serve(incoming)
+            return
+        if from_vehicle:
+            if (
+                msg.get_type() == "LOCAL_POSITION_NED"
+                and msg.get_srcSystem() == self.system_id
+                and msg.get_srcComponent() == protocol.VEHICLE_COMPONENT_ID
+            ):
+                self._on_vehicle_position(msg)
+            elif msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == self.system_id:
+                self.vehicle_seen = True
+            self.runtime_link.send_frames([incoming.frame])
+            self.forwarded["to_runtime"] += 1
+        else:
+            self.vehicle_link.send_frames([incoming.frame])
+            self.forwarded["to_vehicle"] += 1
+
+    def _for_me(self, msg) -> bool:
+        return (
+            getattr(msg, "target_system", None) == self.system_id
+            and getattr(msg, "target_component", None) == self.component_id
+        )
+
+    def _serve(self, incoming: Incoming) -> None:
+        link = incoming.link
+        msg = incoming.msg
+        kind = msg.get_type()
+        if kind.startswith("PARAM_"):
+            link.send(self.param_reply(link, incoming))
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            command = int(msg.command)
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+            after = None
+            if command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and msg.param1 == 1.0:
+                result, after = mavlink.MAV_RESULT_ACCEPTED, self.reset_episode
+            link.send([self.command_ack(link.encoder, incoming, command, result)])
+            if after is not None:
+                after()
+
+    def reset_episode(self) -> None:
+        """Restart the world (new balls/goal per the scenario) around the vehicle's current position."""
+        with self.lock:
+            self.env.reset()
+            if self._last_pos is not None:
+                self.env.place_robot(self._last_pos)
+            self._in_contact = False
+            self._goal_reached = False
+            self._publish([(EventKind.RESET, f"episode {self.env.current.index}")], self._last_time_ms or 0)
+
+    def _on_vehicle_position(self, msg) -> None:
+        self.reports += 1
+        t_ms = int(msg.time_boot_ms)
+        q = self.env.frame.to_px(np.array([msg.x, msg.y], dtype=np.float64))
+        if not np.all(np.isfinite(q)):
+            return
+        events: list[tuple[EventKind, str]] = []
+        if self._last_pos is None or self._last_time_ms is None or t_ms < self._last_time_ms:
+            self.env.place_robot(q)
+            self._first_time_ms = t_ms
+        elif t_ms > self._last_time_ms:
+            events = self._step_to(q, t_ms)
+        self._last_pos, self._last_time_ms = q, t_ms
+        self._publish(events, t_ms)
+
+    def _step_to(self, q: np.ndarray, t_ms: int) -> list[tuple[EventKind, str]]:
+        env = self.env
+        prev = self._last_pos
+        if not np.allclose(env.pos, prev, rtol=0.0, atol=1e-9):
+            env.place_robot(prev)
+        delta = q - prev
+        reach = np.clip(delta, -model.B_GAIN, model.B_GAIN)
+        if not np.array_equal(reach, delta):  # faster than one action per report: sweep the last reach only
+            env.place_robot(q - reach)
+        balls_before = env.balls
+        result = env.step(reach, noise=False, time_boot_ms=t_ms)
+        outcome = int(result.outcome[0])
+        events: list[tuple[EventKind, str]] = []
+        if Outcome(outcome).is_collision:
+            if not self._in_contact:
+                detail = env.collision_label(outcome, balls_before)
+                events.append((EventKind.COLLISION, detail))
+                if env.current.outcome == "running":
+                    env.set_outcome("collision", detail)
+            self._in_contact = True
+        else:
+            self._in_contact = False
+            if outcome == Outcome.GOAL and not self._goal_reached:
+                self._goal_reached = True
+                events.append((EventKind.GOAL_REACHED, ""))
+                if env.current.outcome == "running":
+                    env.set_outcome("goal")
+        if not np.allclose(env.pos, q, rtol=0.0, atol=1e-9):
+            env.place_robot(q)
+        elapsed_s = (t_ms - (self._first_time_ms or 0)) / 1000.0
+        for goal in env.apply_goal_changes(elapsed_s):
+            self._goal_reached = False
+            if env.current.outcome == "goal":
+                env.set_outcome("running")
+            ne = env.frame.to_ned(goal)
+            events.append((EventKind.GOAL_CHANGED, f"N {ne[0]:.2f} E {ne[1]:.2f}"))
+        return events
+
+    def _publish(self, events: list[tuple[EventKind, str]], t_ms: int) -> None:
+        for link in self.links:
+            mav = link.encoder
+            msgs = [self.statustext(mav, k, d) for k, d in events]
+            msgs += protocol.encode_world_set(
+                mav,
+                self.env.sample(t_ms),
+                self.env.frame,
+                self.env.world.config.d_max,
+                self.env.arena_diagonal_px,
+            )
+            link.send(msgs)
+        for k, d in events:
+            self.env.record_event(t_ms, k.name, d)
+
+    # ------------------------------------------------------------------------------- summary
+    def summary(self) -> dict:
+        env, sc = self.env, self.env.scenario
+        return {
+            "format": "qnav-sim-summary/1",
+            "qnav_version": qnav_version(),
+            "mode": "perception",
+            "endpoint": self.runtime_link.url,
+            "vehicle": self.vehicle_link.url,
+            "map": {
+                "name": env.map.name,
+                "hash": env.map.hash,
+                "width": env.map.width,
+                "height": env.map.height,
+            },
+            "scenario": {"source": sc.source, "seed": sc.seed, "obstacles": sc.obstacles, "kappa": env.kappa},
+            "frame": {"scale_m_per_px": env.frame.scale, "origin_px": list(env.frame.origin_px)},
+            "outcome": env.current.outcome,
+            "episodes": env.summary(),
+            "stats": {
+                "reports": self.reports,
+                "forwarded": dict(self.forwarded),
+                "vehicle_link": self.vehicle_link.stats.as_dict(),
+                "runtime_link": self.runtime_link.stats.as_dict(),
+                "commands_acked": self.commands_acked,
+                "wall_time": time.time(),
+            },
+            "tlog": None if self.tlog_path is None else self.tlog_path.name,
+        }

@@ -1,0 +1,332 @@
+"""The MAVLink wire contract of the SITL vehicle and the perception component (docs/sim.md).
+
+Everything a client (the ``qnav run`` runtime, a GCS, a test) needs to talk to ``qnav sim`` is defined
+here once: ids, modes, the accepted setpoint masks, the per-step telemetry set and how its fields map to
+map pixels, and the STATUSTEXT event vocabulary. Encoders and decoders of the world telemetry sit side
+by side so that the sim and the runtime cannot disagree on units or axes.
+
+Per-step telemetry (one world step, all with the same ``time_boot_ms`` T from the sim clock), in order:
+
+1. 8 × DISTANCE_SENSOR: ``id`` i = 0..7, ``orientation`` MAV_SENSOR_ROTATION_YAW_{45·i} (sensor i at
+   compass bearing 45·i°, :data:`qnav.sim.model.SENSOR_DIRECTIONS`), distances in cm;
+   ``max_distance`` = d_max, ``current_distance`` = d_max when nothing is in range;
+2. one OBSTACLE_DISTANCE_3D per dynamic ball (``obstacle_id`` = ball index, MAV_FRAME_LOCAL_NED,
+   x = north, y = east, z = down in metres);
+3. DEBUG_VECT named ``"GOAL"``: x = north, y = east of the goal, z = goal radius, all in metres,
+   ``time_usec`` = T·1000 (this closes the *world set* of step T);
+4. (vehicle mode only) LOCAL_POSITION_NED, sent last: once a client holds LOCAL_POSITION_NED with time
+   T it holds the complete sensor set of step T. In perception mode the perception component forwards
+   the vehicle's own LOCAL_POSITION_NED right after the world set computed from it, so the rule holds
+   there too.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from qnav.runtime.frames import MapFrame
+from qnav.sim import model
+
+# ------------------------------------------------------------------------------------------- identities
+#: The simulated vehicle: system 1, autopilot component 1 (ArduPilot Rover look).
+SYSTEM_ID = 1
+VEHICLE_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+#: The perception component (virtual range sensors + obstacle tracks beside another vehicle): a sensor
+#: peripheral of the vehicle's system, so it shares the vehicle's system id.
+PERCEPTION_COMPONENT_ID = mavlink.MAV_COMP_ID_PERIPHERAL
+#: The runtime is a companion computer (DESIGN.md §5).
+RUNTIME_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+
+VEHICLE_TYPE = mavlink.MAV_TYPE_GROUND_ROVER
+AUTOPILOT_TYPE = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+
+
+class RoverMode(enum.IntEnum):
+    """ArduPilot Rover custom modes the sim knows (HEARTBEAT ``custom_mode``, DO_SET_MODE param2)."""
+
+    MANUAL = 0
+    HOLD = 4
+    GUIDED = 15
+
+
+#: Modes the sim can be switched to. MANUAL needs an RC transmitter, which a SITL without RC lacks.
+SUPPORTED_MODES = frozenset({RoverMode.HOLD, RoverMode.GUIDED})
+#: ArduPilot's "force" magic number for arming/disarming (MAV_CMD_COMPONENT_ARM_DISARM param2).
+FORCE_ARM_MAGIC = 21196.0
+
+# ------------------------------------------------------------------------------------------- setpoints
+#: The position-only type_mask the runtime sends (DESIGN.md §5): velocity, acceleration, yaw and yaw
+#: rate ignored. MAVSDK's ``set_position_ned`` sends 0x09F8 (yaw used); both are accepted.
+SETPOINT_TYPE_MASK = 0x0DF8
+_POS_BITS = mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+_VEL_BITS = (
+    mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+)
+_ACC_BITS = (
+    mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+)
+
+
+def setpoint_problem(coordinate_frame: int, type_mask: int, north: float, east: float) -> str | None:
+    """Why a SET_POSITION_TARGET_LOCAL_NED cannot be used as a position setpoint (None: it can).
+
+    Rules: frame MAV_FRAME_LOCAL_NED; x and y used; every velocity and acceleration bit set to ignore;
+    no force setpoint. z, yaw and yaw rate may be either (the vehicle is a point at constant depth).
+    """
+    if coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+        return f"frame {coordinate_frame} unsupported, use MAV_FRAME_LOCAL_NED"
+    if type_mask & _POS_BITS:
+        return f"type_mask 0x{type_mask:04X} ignores x/y: position targets only"
+    if (type_mask & _VEL_BITS) != _VEL_BITS or (type_mask & _ACC_BITS) != _ACC_BITS:
+        return f"type_mask 0x{type_mask:04X} uses velocity/acceleration: position targets only"
+    if type_mask & mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET:
+        return f"type_mask 0x{type_mask:04X} is a force setpoint: position targets only"
+    if not (math.isfinite(north) and math.isfinite(east)):
+        return "position is not finite"
+    return None
+
+
+# -------------------------------------------------------------------------------- sensors and goal
+#: DISTANCE_SENSOR orientation of sensor i: MAV_SENSOR_ROTATION_YAW_{45·i} (value i in MAVLink's enum).
+SENSOR_ORIENTATIONS = tuple(
+    mavlink.MAV_SENSOR_ROTATION_NONE if b == 0 else getattr(mavlink, f"MAV_SENSOR_ROTATION_YAW_{int(b)}")
+    for b in model.SENSOR_BEARINGS_DEG
+)
+DISTANCE_SENSOR_TYPE = mavlink.MAV_DISTANCE_SENSOR_LASER
+#: DISTANCE_SENSOR.covariance: unknown.
+DISTANCE_COVARIANCE_UNKNOWN = 255
+OBSTACLE_SENSOR_TYPE = mavlink.MAV_DISTANCE_SENSOR_UNKNOWN
+#: DEBUG_VECT name of the published goal.
+GOAL_DEBUG_VECT_NAME = "GOAL"
+#: Default WGS-84 position of the LOCAL_NED origin (GPS_GLOBAL_ORIGIN): ArduPilot SITL's default home.
+DEFAULT_ORIGIN_LAT_LON_ALT = (-35.363262, 149.165237, 584.0)
+_EARTH_RADIUS_M = 6_378_137.0
+
+
+def px_to_cm(px: np.ndarray | float, frame: MapFrame) -> np.ndarray:
+    """Map distances in px → whole centimetres (DISTANCE_SENSOR units), rounded to nearest."""
+    return np.rint(np.asarray(px, dtype=np.float64) * frame.scale * 100.0).astype(np.int64)
+
+
+def cm_to_px(cm: np.ndarray | float, frame: MapFrame) -> np.ndarray:
+    """DISTANCE_SENSOR centimetres → map px."""
+    return np.asarray(cm, dtype=np.float64) / 100.0 / frame.scale
+
+
+def ned_to_lat_lon(origin: tuple[float, float, float], north: float, east: float) -> tuple[float, float]:
+    """Local (north, east) metres → WGS-84 degrees, flat-earth around ``origin`` (fine over a few km)."""
+    lat0 = math.radians(origin[0])
+    lat = origin[0] + math.degrees(north / _EARTH_RADIUS_M)
+    lon = origin[1] + math.degrees(east / (_EARTH_RADIUS_M * math.cos(lat0)))
+    return lat, lon
+
+
+@dataclass
+class WorldSample:
+    """One world step as the MAVLink world set carries it, in map px."""
+
+    time_boot_ms: int
+    ranges_px: np.ndarray
+    balls_px: np.ndarray
+    goal_px: np.ndarray
+    goal_radius_px: float
+
+
+def encode_world_set(
+    mav: mavlink.MAVLink,
+    sample: WorldSample,
+    frame: MapFrame,
+    d_max_px: float,
+    arena_diagonal_px: float,
+    streams: frozenset[int] | None = None,
+) -> list:
+    """The world set of one step: 8 DISTANCE_SENSOR, OBSTACLE_DISTANCE_3D per ball, DEBUG_VECT GOAL.
+
+    ``streams`` limits the set to those message ids (None: all three).
+    """
+    out: list = []
+    t = int(sample.time_boot_ms)
+    if streams is None or mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR in streams:
+        max_cm = int(px_to_cm(d_max_px, frame))
+        readings = np.minimum(px_to_cm(sample.ranges_px, frame), max_cm)
+        for i, cm in enumerate(readings):
+            out.append(
+                mav.distance_sensor_encode(
+                    t,
+                    0,
+                    max_cm,
+                    int(cm),
+                    DISTANCE_SENSOR_TYPE,
+                    i,
+                    SENSOR_ORIENTATIONS[i],
+                    DISTANCE_COVARIANCE_UNKNOWN,
+                )
+            )
+    if streams is None or mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D in streams:
+        ne = frame.to_ned(sample.balls_px)
+        max_m = float(arena_diagonal_px * frame.scale)
+        for j, (north, east) in enumerate(ne):
+            out.append(
+                mav.obstacle_distance_3d_encode(
+                    t,
+                    OBSTACLE_SENSOR_TYPE,
+                    mavlink.MAV_FRAME_LOCAL_NED,
+                    j,
+                    float(north),
+                    float(east),
+                    float(frame.down_m),
+                    0.0,
+                    max_m,
+                )
+            )
+    if streams is None or mavlink.MAVLINK_MSG_ID_DEBUG_VECT in streams:
+        g = frame.to_ned(sample.goal_px)
+        out.append(
+            mav.debug_vect_encode(
+                GOAL_DEBUG_VECT_NAME.encode(),
+                t * 1000,
+                float(g[0]),
+                float(g[1]),
+                float(sample.goal_radius_px * frame.scale),
+            )
+        )
+    return out
+
+
+def decode_distance_sensor(msg, frame: MapFrame) -> tuple[int, float]:
+    """DISTANCE_SENSOR → (sensor index 0..7, reading in px)."""
+    return int(msg.id), float(cm_to_px(msg.current_distance, frame))
+
+
+def decode_obstacle(msg, frame: MapFrame) -> tuple[int, np.ndarray]:
+    """OBSTACLE_DISTANCE_3D → (obstacle id, centre (x, y) px)."""
+    return int(msg.obstacle_id), frame.to_px(np.array([msg.x, msg.y]))
+
+
+def decode_goal(msg, frame: MapFrame) -> tuple[np.ndarray, float] | None:
+    """DEBUG_VECT "GOAL" → (goal (x, y) px, radius px); None for any other DEBUG_VECT."""
+    name = msg.name.decode(errors="replace") if isinstance(msg.name, bytes) else str(msg.name)
+    if name.rstrip("\x00") != GOAL_DEBUG_VECT_NAME:
+        return None
+    return frame.to_px(np.array([msg.x, msg.y])), float(msg.z) / frame.scale
+
+
+# ------------------------------------------------------------------------------------------ STATUSTEXT
+class EventKind(enum.Enum):
+    """Events the sim reports as STATUSTEXT (text formats below; ≤ 50 characters each)."""
+
+    ARMED = "Armed"
+    DISARMED = "Disarmed"
+    MODE = "Mode"
+    GOAL_REACHED = "Goal reached"
+    GOAL_CHANGED = "Goal changed"
+    COLLISION = "Collision"
+    FAILSAFE = "Failsafe"
+    RESET = "Episode reset"
+    REJECTED = "Rejected"
+    TIMEOUT = "Episode timeout"
+
+
+#: STATUSTEXT severity per event kind.
+EVENT_SEVERITY = {
+    EventKind.ARMED: mavlink.MAV_SEVERITY_INFO,
+    EventKind.DISARMED: mavlink.MAV_SEVERITY_INFO,
+    EventKind.MODE: mavlink.MAV_SEVERITY_INFO,
+    EventKind.GOAL_REACHED: mavlink.MAV_SEVERITY_NOTICE,
+    EventKind.GOAL_CHANGED: mavlink.MAV_SEVERITY_NOTICE,
+    EventKind.COLLISION: mavlink.MAV_SEVERITY_CRITICAL,
+    EventKind.FAILSAFE: mavlink.MAV_SEVERITY_WARNING,
+    EventKind.RESET: mavlink.MAV_SEVERITY_NOTICE,
+    EventKind.REJECTED: mavlink.MAV_SEVERITY_WARNING,
+    EventKind.TIMEOUT: mavlink.MAV_SEVERITY_NOTICE,
+}
+STATUSTEXT_MAX = 50
+
+
+def event_text(kind: EventKind, detail: str = "") -> str:
+    """``"<kind>: <detail>"`` (or just the kind), cut to STATUSTEXT's 50 characters."""
+    text = f"{kind.value}: {detail}" if detail else kind.value
+    return text[:STATUSTEXT_MAX]
+
+
+def parse_event(text: str | bytes) -> tuple[EventKind, str] | None:
+    """Inverse of :func:`event_text`: (kind, detail) of a sim STATUSTEXT, None for other texts."""
+    if isinstance(text, bytes | bytearray):
+        text = bytes(text).decode(errors="replace")
+    text = text.rstrip("\x00")
+    for kind in EventKind:
+        if text == kind.value:
+            return kind, ""
+        if text.startswith(kind.value + ": "):
+            return kind, text[len(kind.value) + 2 :]
+    return None
+
+
+def collision_detail(what: str, index: int | None = None, name: str | None = None) -> str:
+    """Detail of a collision event: ``"ball 2"``, ``"polygon B"`` or ``"wall"``."""
+    if what == "wall":
+        return "wall"
+    label = name if name is not None else str(index)
+    return f"{what} {label}"
+
+
+# ----------------------------------------------------------------------------------------- streams
+#: Messages a client can retime with MAV_CMD_SET_MESSAGE_INTERVAL, with their default interval in µs
+#: of sim time (0: every step; -1: off until requested). Streams are sampled at world steps: an
+#: interval shorter than the step period means every step.
+DEFAULT_STREAM_INTERVALS_US = {
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0,
+    mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: 0,
+    mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D: 0,
+    mavlink.MAVLINK_MSG_ID_DEBUG_VECT: 0,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: -1,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: -1,
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: -1,
+}
+#: The world-set messages (also published by the perception component).
+WORLD_SET_IDS = frozenset(
+    {
+        mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+        mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D,
+        mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
+    }
+)
+#: HEARTBEAT period in seconds (sent when this much wall time *or* sim time has passed).
+HEARTBEAT_PERIOD_S = 1.0
+
+#: AUTOPILOT_VERSION.capabilities of the sim.
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+)
+
+
+def targets_us(msg, system_id: int, component_id: int) -> bool:
+    """True when a message is addressed to (system_id, component_id) or broadcast (0)."""
+    ts = getattr(msg, "target_system", 0)
+    tc = getattr(msg, "target_component", 0)
+    return ts in (0, system_id) and tc in (0, component_id)
+
+
+def message_ids(names: Sequence[str]) -> frozenset[int]:
+    """MAVLink message ids of message names (e.g. ``"LOCAL_POSITION_NED"``)."""
+    return frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{n}") for n in names)

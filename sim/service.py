@@ -1,0 +1,242 @@
+"""What the SITL vehicle and the perception component share: a MAVLink service loop in a thread.
+
+A service owns its links, a tlog, a parameter table and the event loop (``run`` blocks; ``start``
+runs it in a thread; ``stop`` ends it and writes the logs). Subclasses implement message handling and
+the timed work.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from qnav.runtime.errors import QnavError
+from qnav.sim import protocol
+from qnav.sim.mavlink_frontend import Incoming, MavlinkLink, Waker, wait_readable
+from qnav.sim.protocol import EventKind, mavlink
+from qnav.sim.tlog import TlogWriter, atomic_write_json, prepare_log_dir
+
+#: Repeated rejection notices (same text) are sent at most this often (wall seconds).
+NOTICE_INTERVAL_S = 1.0
+
+
+@dataclass
+class Param:
+    """One PARAM protocol entry. ``setter`` returns an error text, or None when the value was taken."""
+
+    name: str
+    getter: Callable[[], float]
+    setter: Callable[[float], str | None] | None = None
+    doc: str = ""
+
+
+class ParamTable:
+    """The PARAM protocol over a fixed list of :class:`Param` (all MAV_PARAM_TYPE_REAL32, C-cast)."""
+
+    def __init__(self, params: Sequence[Param]):
+        self.params = list(params)
+        self._by_name = {p.name: i for i, p in enumerate(self.params)}
+
+    def value_msg(self, mav, index: int):
+        p = self.params[index]
+        return mav.param_value_encode(
+            p.name.encode(), float(p.getter()), mavlink.MAV_PARAM_TYPE_REAL32, len(self.params), index
+        )
+
+    def index_of(self, name: str | bytes) -> int | None:
+        if isinstance(name, bytes):
+            name = name.decode(errors="replace")
+        return self._by_name.get(name.rstrip("\x00"))
+
+    def set(self, index: int, value: float) -> str | None:
+        p = self.params[index]
+        if p.setter is None:
+            return "read-only"
+        if not math.isfinite(value):
+            return "value is not finite"
+        return p.setter(float(value))
+
+    def as_dict(self) -> dict[str, float]:
+        return {p.name: float(p.getter()) for p in self.params}
+
+
+class SimService:
+    """Base of the MAVLink services: threading, logs, params, STATUSTEXT, command acknowledgement."""
+
+    kind = "service"
+
+    def __init__(self, log_dir: str | Path | None, component_id: int, system_id: int = protocol.SYSTEM_ID):
+        self.system_id = system_id
+        self.component_id = component_id
+        self.log_dir = prepare_log_dir(log_dir) if log_dir is not None else None
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        self.log_base = f"qnav-{self.kind}-{stamp}"
+        self.tlog_path = self.log_dir / f"{self.log_base}.tlog" if self.log_dir else None
+        self.summary_path = self.log_dir / f"{self.log_base}.json" if self.log_dir else None
+        self.tlog = TlogWriter(self.tlog_path) if self.tlog_path else None
+        self.links: list[MavlinkLink] = []
+        self.waker = Waker()
+        self.lock = threading.RLock()
+        self.params = ParamTable([])
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self.error: BaseException | None = None
+        self._notices: dict[str, float] = {}
+        self.commands_acked = 0
+        self.started = threading.Event()
+
+    # --------------------------------------------------------------------------------- lifetime
+    def start(self) -> SimService:
+        """Run the service loop in a background thread; returns self."""
+        if self._thread is not None:
+            raise RuntimeError("already started")
+        self._thread = threading.Thread(target=self._thread_main, name=f"qnav-{self.kind}", daemon=True)
+        self._thread.start()
+        self.started.wait(10.0)
+        return self
+
+    def _thread_main(self) -> None:
+        try:
+            self.run()
+        except BaseException as exc:  # reported by stop()
+            self.error = exc
+
+    def run(self) -> None:
+        """Serve until :meth:`request_stop`; closes links and writes the logs on the way out."""
+        try:
+            self._on_start()
+            self.started.set()
+            while not self._stop.is_set():
+                now = time.monotonic()
+                timeout = max(0.0, min(self._next_wakeup(now) - now, 0.5))
+                ready = wait_readable(self.links, timeout, self.waker)
+                for link, sock in ready:
+                    for incoming in link.receive(sock):
+                        with self.lock:
+                            self._handle(incoming)
+                with self.lock:
+                    self._timers(time.monotonic())
+        finally:
+            self.started.set()
+            self.close()
+
+    def request_stop(self) -> None:
+        self._stop.set()
+        self.waker.wake()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop the thread (if any), close, write logs; re-raises an error of the loop."""
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self.close()
+        if self.error is not None:
+            err, self.error = self.error, None
+            raise err
+
+    def __enter__(self) -> SimService:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def close(self) -> None:
+        with self.lock:
+            if self._closed:
+                return
+            self._closed = True
+            for link in self.links:
+                link.close()
+            if self.tlog is not None:
+                self.tlog.close()
+            if self.summary_path is not None:
+                atomic_write_json(self.summary_path, self.summary())
+            self.waker.close()
+
+    # ------------------------------------------------------------------------------- subclass API
+    def _on_start(self) -> None:
+        """First work in the loop thread."""
+
+    def _next_wakeup(self, now: float) -> float:
+        return now + 0.5
+
+    def _timers(self, now: float) -> None:
+        """Timed work after each poll."""
+
+    def _handle(self, incoming: Incoming) -> None:
+        raise NotImplementedError
+
+    def summary(self) -> dict:
+        return {}
+
+    def farewell(self) -> str:
+        """Last line printed by ``qnav sim``."""
+        logs = f"; logs: {self.tlog_path}, {self.summary_path}" if self.log_dir else ""
+        return f"qnav {self.kind}: stopped{logs}"
+
+    # ----------------------------------------------------------------------------------- helpers
+    def statustext(self, mav, kind: EventKind, detail: str = ""):
+        return mav.statustext_encode(
+            protocol.EVENT_SEVERITY[kind], protocol.event_text(kind, detail).encode()
+        )
+
+    def notice_due(self, key: str) -> bool:
+        """Rate limit for repeated rejection notices."""
+        now = time.monotonic()
+        last = self._notices.get(key)
+        if last is not None and now - last < NOTICE_INTERVAL_S:
+            return False
+        self._notices[key] = now
+        return True
+
+    def command_ack(self, mav, incoming: Incoming, command: int, result: int):
+        self.commands_acked += 1
+        return mav.command_ack_encode(
+            command, result, 0, 0, incoming.msg.get_srcSystem(), incoming.msg.get_srcComponent()
+        )
+
+    def param_reply(self, link: MavlinkLink, incoming: Incoming) -> list:
+        """Answer PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET addressed to this component."""
+        msg = incoming.msg
+        mav = link.encoder
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_LIST":
+            return [self.params.value_msg(mav, i) for i in range(len(self.params.params))]
+        if kind == "PARAM_REQUEST_READ":
+            idx = msg.param_index if 0 <= msg.param_index < len(self.params.params) else None
+            if msg.param_index < 0:
+                idx = self.params.index_of(msg.param_id)
+            return [] if idx is None else [self.params.value_msg(mav, idx)]
+        if kind == "PARAM_SET":
+            idx = self.params.index_of(msg.param_id)
+            name = (
+                msg.param_id.decode(errors="replace")
+                if isinstance(msg.param_id, bytes)
+                else str(msg.param_id)
+            )
+            if idx is None:
+                return [self.statustext(mav, EventKind.REJECTED, f"param {name.rstrip(chr(0))} unknown")]
+            problem = self.params.set(idx, float(msg.param_value))
+            out = []
+            if problem is not None:
+                out.append(
+                    self.statustext(
+                        mav, EventKind.REJECTED, f"param {self.params.params[idx].name}: {problem}"
+                    )
+                )
+            out.append(self.params.value_msg(mav, idx))
+            return out
+        return []
+
+
+def finite_number(value: float) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
+
+
+class ServiceStartError(QnavError):
+    """The service could not start."""

@@ -1,0 +1,679 @@
+"""The SITL vehicle: the paper's world behind a MAVLink 2 endpoint that looks like an ArduPilot Rover.
+
+Usage in-process (tests, ``qnav demo``)::
+
+    sim = VehicleSim(SimConfig(mavlink="udpin:127.0.0.1:0", lockstep=True)).start()
+    print(sim.endpoint)        # udpin:127.0.0.1:<port>
+    ...
+    sim.stop()                 # closes the socket, writes --log files
+
+Stepping. Real time: one world step every ``step_period_s / speedup`` wall seconds. Lockstep: one step
+per well-formed SET_POSITION_TARGET_LOCAL_NED addressed to the vehicle (accepted or ignored because of
+mode/arming alike), or after ``lockstep_timeout_s`` wall seconds without one (0: never), so a run is a
+pure function of the seed and the setpoint sequence. Every step publishes its telemetry (STATUSTEXT
+events, the world set, status streams, LOCAL_POSITION_NED last), all stamped with the step's
+``time_boot_ms``. A new peer is greeted with a HEARTBEAT and the current step's telemetry at once.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from qnav.runtime.cli import qnav_version
+from qnav.runtime.errors import QnavError
+from qnav.sim import protocol
+from qnav.sim.clock import RealTimePacer, SimClock, check_step_period
+from qnav.sim.environment import SimEnvironment
+from qnav.sim.mavlink_frontend import Incoming, MavlinkLink
+from qnav.sim.protocol import EventKind, RoverMode, mavlink
+from qnav.sim.scenario import Scenario, load_scenario
+from qnav.sim.service import Param, ParamTable, SimService, finite_number
+from qnav.sim.vehicle import Event, PointVehicle
+
+_ID = mavlink  # message-id constants: mavlink.MAVLINK_MSG_ID_*
+
+
+@dataclass
+class SimConfig:
+    """Options of :class:`VehicleSim` (the ``qnav sim`` flags)."""
+
+    scenario: Scenario = field(default_factory=load_scenario)
+    mavlink: str = "udpout:127.0.0.1:14550"
+    lockstep: bool = False
+    speedup: float = 1.0
+    step_period_s: float = 0.1
+    #: Lockstep: wall seconds without a setpoint after which the sim steps anyway (0: wait forever).
+    lockstep_timeout_s: float = 1.0
+    #: Offboard-loss failsafe: sim seconds without a setpoint in GUIDED before HOLD (0: off).
+    failsafe_timeout_s: float = 1.0
+    signing_key: bytes | None = None
+    signing_link_id: int = 0
+    log_dir: str | Path | None = None
+    #: False: vehicle telemetry only (no DISTANCE_SENSOR/OBSTACLE_DISTANCE_3D/goal), to stand in for a
+    #: real autopilot beside a ``--perception`` component.
+    publish_world: bool = True
+
+    def validate(self) -> SimConfig:
+        """Check the numeric options (one-line :class:`QnavError` on a bad value); returns self."""
+        check_step_period(self.step_period_s)
+        if not (finite_number(self.speedup) and self.speedup > 0):
+            raise QnavError(f"speed-up factor must be a positive number, got {self.speedup!r}")
+        for name in ("lockstep_timeout_s", "failsafe_timeout_s"):
+            v = getattr(self, name)
+            if not (finite_number(v) and v >= 0):
+                raise QnavError(
+                    f"{name.removesuffix('_s').replace('_', ' ')} must be a number of seconds ≥ 0, got {v!r}"
+                )
+        return self
+
+
+class VehicleSim(SimService):
+    """The simulated ArduPilot Rover (sysid 1, compid 1) on one MAVLink endpoint."""
+
+    kind = "sim"
+
+    def __init__(self, config: SimConfig | None = None):
+        self.config = config = (config or SimConfig()).validate()
+        self.env = SimEnvironment(config.scenario)
+        self.vehicle = PointVehicle(self.env, config.failsafe_timeout_s)
+        self.clock = SimClock(config.step_period_s)
+        super().__init__(config.log_dir, protocol.VEHICLE_COMPONENT_ID)
+        try:
+            self.link = MavlinkLink(
+                config.mavlink,
+                self.system_id,
+                self.component_id,
+                config.signing_key,
+                config.signing_link_id,
+                self.tlog,
+            )
+        except BaseException:
+            if self.tlog is not None:
+                self.tlog.close()
+            raise
+        self.links = [self.link]
+        self.mav = self.link.encoder
+        self.lockstep = config.lockstep
+        self.speedup = float(config.speedup)
+        self.lockstep_timeout_s = float(config.lockstep_timeout_s)
+        self.pacer = RealTimePacer(self.clock.step_period_s, self.speedup)
+        self.streams = dict(protocol.DEFAULT_STREAM_INTERVALS_US)
+        self._last_sent_us: dict[int, int] = {}
+        self._last_step_wall = time.monotonic()
+        self._last_hb_wall = -math.inf
+        self._last_hb_sim_us = -(10**12)
+        self._known_peers = 0
+        self.max_steps = config.scenario.max_steps
+        self.params = ParamTable(self._param_list())
+        self.home_ne = self.env.frame.to_ned(self.env.pos)
+        self.origin_lla = protocol.DEFAULT_ORIGIN_LAT_LON_ALT
+        self.setpoints_received = 0
+
+    # ------------------------------------------------------------------------------------ info
+    @property
+    def endpoint(self) -> str:
+        """The actual endpoint (with the bound port when ``:0`` was asked for)."""
+        return self.link.url
+
+    def announce(self) -> str:
+        m = self.env.map
+        sc = self.env.scenario
+        mode = "lockstep" if self.lockstep else f"real time x{self.speedup:g}"
+        signing = ", signed" if self.config.signing_key is not None else ""
+        return (
+            f"qnav sim: ArduPilot Rover SITL (sysid {self.system_id} compid {self.component_id}) "
+            f"on {self.endpoint}"
+            f" [{mode}, step {self.clock.step_period_s:g} s, map {m.name} {m.short_hash}, seed {sc.seed},"
+            f" {sc.obstacles} balls kappa {self.env.kappa:g}, noise {'on' if sc.noise else 'off'}{signing}]"
+        )
+
+    def snapshot(self) -> dict:
+        """Thread-safe copy of the vehicle state (for tests and demos)."""
+        with self.lock:
+            v = self.vehicle
+            return {
+                "step": self.clock.step,
+                "time_boot_ms": self.clock.time_boot_ms,
+                "pos_px": self.env.pos,
+                "goal_px": self.env.goal,
+                "balls_px": self.env.balls,
+                "armed": v.armed,
+                "mode": v.mode,
+                "crashed": v.crashed,
+                "target_px": None if v.target_px is None else v.target_px.copy(),
+                "setpoints_accepted": v.setpoints_accepted,
+                "setpoints_rejected": dict(v.setpoints_rejected),
+                "params": self.params.as_dict(),
+                "link": self.link.stats.as_dict(),
+                "signing": None if self.link.verifier is None else dict(self.link.verifier.stats.counts),
+                "episode": self.env.current.index,
+                "outcome": self.env.current.outcome,
+            }
+
+    # ---------------------------------------------------------------------------------- params
+    def _param_list(self) -> list[Param]:
+        env, sc = self.env, self.env.scenario
+
+        def set_kappa(v: float) -> str | None:
+            if v < 0:
+                return "must be ≥ 0"
+            env.set_kappa(v)
+            return None
+
+        def set_noise(v: float) -> str | None:
+            if v not in (0.0, 1.0):
+                return "must be 0 or 1"
+            env.noise_enabled = bool(v)
+            return None
+
+        def set_period(v: float) -> str | None:
+            try:
+                self.clock.set_step_period(v)
+                self.pacer.configure(v, self.speedup)
+            except Exception as exc:
+                return str(exc)
+            return None
+
+        def set_speedup(v: float) -> str | None:
+            if not v > 0:
+                return "must be > 0"
+            self.speedup = v
+            self.pacer.configure(self.clock.step_period_s, v)
+            return None
+
+        def set_nonneg(attr_owner: object, attr: str) -> Callable[[float], str | None]:
+            def setter(v: float) -> str | None:
+                if v < 0:
+                    return "must be ≥ 0"
+                setattr(attr_owner, attr, v)
+                return None
+
+            return setter
+
+        return [
+            Param("SIM_SEED", lambda: float(sc.seed), doc="world seed (read-only)"),
+            Param("SIM_OBSTACLES", lambda: float(sc.obstacles), doc="dynamic balls (read-only)"),
+            Param("SIM_KAPPA", lambda: env.kappa, set_kappa, "ball step length, px per step"),
+            Param(
+                "SIM_NOISE",
+                lambda: float(env.noise_enabled),
+                set_noise,
+                "process noise w on driven steps, 0/1",
+            ),
+            Param(
+                "SIM_STEP_PERIOD", lambda: self.clock.step_period_s, set_period, "sim seconds per world step"
+            ),
+            Param("SIM_SPEEDUP", lambda: self.speedup, set_speedup, "real-time speed-up factor"),
+            Param("SIM_LOCKSTEP", lambda: float(self.lockstep), doc="1 in lockstep mode (read-only)"),
+            Param(
+                "SIM_LS_TIMEOUT",
+                lambda: self.lockstep_timeout_s,
+                set_nonneg(self, "lockstep_timeout_s"),
+                "lockstep: wall s without setpoint before stepping anyway (0 never)",
+            ),
+            Param(
+                "GUID_TIMEOUT",
+                lambda: self.vehicle.failsafe_timeout_s,
+                set_nonneg(self.vehicle, "failsafe_timeout_s"),
+                "offboard-loss failsafe, sim s (0 off)",
+            ),
+            Param("SIM_BALL_RADIUS", lambda: env.world.config.ball_radius, doc="ball radius px (read-only)"),
+            Param("SIM_GOAL_RADIUS", lambda: env.goal_radius, doc="goal radius px (read-only)"),
+            Param("SIM_D_MAX", lambda: env.world.config.d_max, doc="range sensor maximum px (read-only)"),
+            Param("SIM_SCALE", lambda: env.frame.scale, doc="metres per px (read-only)"),
+            Param(
+                "SIM_MAX_STEPS", lambda: float(self.max_steps), doc="episode step limit, 0 none (read-only)"
+            ),
+        ]
+
+    # -------------------------------------------------------------------------------- the loop
+    def _on_start(self) -> None:
+        self._last_step_wall = time.monotonic()
+        self.pacer.next_deadline = self._last_step_wall + self.pacer.wall_period_s
+        self._publish_step([])
+
+    def _next_wakeup(self, now: float) -> float:
+        t = self._last_hb_wall + protocol.HEARTBEAT_PERIOD_S
+        if self.lockstep:
+            if self.lockstep_timeout_s > 0:
+                t = min(t, self._last_step_wall + self.lockstep_timeout_s)
+        else:
+            t = min(t, self.pacer.next_deadline)
+        return t
+
+    def _timers(self, now: float) -> None:
+        if self.lockstep:
+            if self.lockstep_timeout_s > 0 and now - self._last_step_wall >= self.lockstep_timeout_s:
+                self.step()
+        elif self.pacer.due(now):
+            self.pacer.advance(now)
+            self.step()
+        if now - self._last_hb_wall >= protocol.HEARTBEAT_PERIOD_S:
+            self.link.send([self._heartbeat()])
+
+    def step(self) -> None:
+        """One world step and its telemetry (called by the loop; lockstep: per setpoint)."""
+        self._last_step_wall = time.monotonic()
+        t0 = self.clock.seconds
+        self.clock.advance()
+        report = self.vehicle.step(t0, self.clock.step_period_s, self.clock.time_boot_ms)
+        events = list(report.events)
+        for goal in self.env.apply_goal_changes(self.clock.seconds):
+            self.vehicle.goal_changed()
+            ne = self.env.frame.to_ned(goal)
+            events.append((EventKind.GOAL_CHANGED, f"N {ne[0]:.2f} E {ne[1]:.2f}"))
+        if self.max_steps and self.env.step_index == self.max_steps and self.env.current.outcome == "running":
+            events.append((EventKind.TIMEOUT, f"{self.max_steps} steps"))
+            self.env.set_outcome("timeout")
+            if self.vehicle.mode != RoverMode.HOLD:
+                self.vehicle.set_mode(RoverMode.HOLD, self.clock.seconds)
+                events.append((EventKind.MODE, RoverMode.HOLD.name))
+        self._velocity_ne = report.velocity_ne
+        self._publish_step(events)
+
+    # ---------------------------------------------------------------------------- telemetry
+    def _due(self, msg_id: int, now_us: int, force: bool) -> bool:
+        interval = self.streams.get(msg_id, -1)
+        if force:
+            return interval >= 0
+        if interval < 0:
+            return False
+        last = self._last_sent_us.get(msg_id)
+        if interval > 0 and last is not None and now_us - last < interval - self.clock.step_period_us // 2:
+            return False
+        self._last_sent_us[msg_id] = now_us
+        return True
+
+    def _publish_step(self, events: list[Event], force: bool = False) -> None:
+        """Send this step's messages; ``force`` re-sends every enabled stream (greeting a new peer)."""
+        mav = self.mav
+        now_us = self.clock.elapsed_us
+        t_ms = self.clock.time_boot_ms
+        msgs = []
+        for kind, detail in events:
+            msgs.append(self.statustext(mav, kind, detail))
+            self.env.record_event(t_ms, kind.name, detail)
+        if self.config.publish_world:
+            wanted = frozenset(i for i in protocol.WORLD_SET_IDS if self._due(i, now_us, force))
+            if wanted:
+                msgs += protocol.encode_world_set(
+                    mav,
+                    self.env.sample(t_ms),
+                    self.env.frame,
+                    self.env.world.config.d_max,
+                    self.env.arena_diagonal_px,
+                    wanted,
+                )
+        v = self.vehicle
+        if (
+            v.mode == RoverMode.GUIDED
+            and v.target_px is not None
+            and self._due(_ID.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, now_us, force)
+        ):
+            msgs.append(self._position_target())
+        for msg_id in (
+            _ID.MAVLINK_MSG_ID_SYS_STATUS,
+            _ID.MAVLINK_MSG_ID_SYSTEM_TIME,
+            _ID.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+            _ID.MAVLINK_MSG_ID_HOME_POSITION,
+            _ID.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+        ):
+            if self._due(msg_id, now_us, force):
+                msgs.append(self._build(msg_id))
+        if force or now_us - self._last_hb_sim_us >= protocol.HEARTBEAT_PERIOD_S * 1e6:
+            msgs.append(self._heartbeat())
+        if self._due(_ID.MAVLINK_MSG_ID_LOCAL_POSITION_NED, now_us, force):
+            msgs.append(self._local_position())
+        self.link.send(msgs)
+
+    def _heartbeat(self):
+        v = self.vehicle
+        self._last_hb_wall = time.monotonic()
+        self._last_hb_sim_us = self.clock.elapsed_us
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+            mavlink.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0
+        )
+        if v.crashed:
+            state = mavlink.MAV_STATE_EMERGENCY
+        else:
+            state = mavlink.MAV_STATE_ACTIVE if v.armed else mavlink.MAV_STATE_STANDBY
+        return self.mav.heartbeat_encode(
+            protocol.VEHICLE_TYPE, protocol.AUTOPILOT_TYPE, base, int(v.mode), state, 3
+        )
+
+    def _local_position(self):
+        ne = self.env.frame.to_ned(self.env.pos)
+        vel = getattr(self, "_velocity_ne", np.zeros(2))
+        return self.mav.local_position_ned_encode(
+            self.clock.time_boot_ms,
+            float(ne[0]),
+            float(ne[1]),
+            float(self.env.frame.down_m),
+            float(vel[0]),
+            float(vel[1]),
+            0.0,
+        )
+
+    def _position_target(self):
+        ne = self.env.frame.to_ned(self.vehicle.target_px)
+        return self.mav.position_target_local_ned_encode(
+            self.clock.time_boot_ms,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            protocol.SETPOINT_TYPE_MASK,
+            float(ne[0]),
+            float(ne[1]),
+            float(self.env.frame.down_m),
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+
+    def _build(self, msg_id: int):
+        """A status message by id (streams and REQUEST_MESSAGE); None if the sim cannot send it."""
+        mav = self.mav
+        if msg_id == _ID.MAVLINK_MSG_ID_SYS_STATUS:
+            prox = mavlink.MAV_SYS_STATUS_SENSOR_PROXIMITY
+            return mav.sys_status_encode(prox, prox, prox, 0, 12000, -1, -1, 0, 0, 0, 0, 0, 0)
+        if msg_id == _ID.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return mav.system_time_encode(self.clock.time_unix_usec, self.clock.time_boot_ms)
+        if msg_id == _ID.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return mav.extended_sys_state_encode(
+                mavlink.MAV_VTOL_STATE_UNDEFINED, mavlink.MAV_LANDED_STATE_ON_GROUND
+            )
+        if msg_id == _ID.MAVLINK_MSG_ID_HOME_POSITION:
+            lat, lon = protocol.ned_to_lat_lon(
+                self.origin_lla, float(self.home_ne[0]), float(self.home_ne[1])
+            )
+            return mav.home_position_encode(
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int(self.origin_lla[2] * 1000),
+                float(self.home_ne[0]),
+                float(self.home_ne[1]),
+                float(self.env.frame.down_m),
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                self.clock.time_usec,
+            )
+        if msg_id == _ID.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            lat, lon, alt = self.origin_lla
+            return mav.gps_global_origin_encode(
+                int(lat * 1e7), int(lon * 1e7), int(alt * 1000), self.clock.time_usec
+            )
+        if msg_id == _ID.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self._autopilot_version()
+        if msg_id == _ID.MAVLINK_MSG_ID_HEARTBEAT:
+            return self._heartbeat()
+        if msg_id == _ID.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return self._local_position()
+        if msg_id == _ID.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED and self.vehicle.target_px is not None:
+            return self._position_target()
+        return None
+
+    def _autopilot_version(self):
+        parts = [int(p) if p.isdigit() else 0 for p in qnav_version().split("+")[0].split(".")[:3]]
+        parts += [0] * (3 - len(parts))
+        sw = (parts[0] << 24) | (parts[1] << 16) | (parts[2] << 8) | 0xFF  # FIRMWARE_VERSION_TYPE_OFFICIAL
+        return self.mav.autopilot_version_encode(
+            protocol.CAPABILITIES,
+            sw,
+            0,
+            0,
+            0,
+            [0] * 8,
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            0x514E4156,  # "QNAV"
+        )
+
+    # ----------------------------------------------------------------------------- receiving
+    def _handle(self, incoming: Incoming) -> None:
+        peers = len(self.link.transport.peers)
+        if peers > self._known_peers:
+            self._known_peers = peers
+            self._publish_step([], force=True)
+        self._known_peers = peers
+        msg = incoming.msg
+        kind = msg.get_type()
+        handler = _HANDLERS.get(kind)
+        if handler is not None:
+            handler(self, incoming)
+
+    def _on_setpoint(self, incoming: Incoming) -> None:
+        msg = incoming.msg
+        if not protocol.targets_us(msg, self.system_id, self.component_id):
+            return
+        self.setpoints_received += 1
+        problem = protocol.setpoint_problem(msg.coordinate_frame, msg.type_mask, msg.x, msg.y)
+        out = []
+        if problem is not None:
+            self.vehicle.reject(problem)
+            if self.notice_due(problem):
+                out.append(self.statustext(self.mav, EventKind.REJECTED, f"setpoint: {problem}"))
+            self.link.send(out)
+            return
+        reason = self.vehicle.offer_setpoint(float(msg.x), float(msg.y), self.clock.seconds)
+        if reason is not None and self.notice_due(reason):
+            self.link.send([self.statustext(self.mav, EventKind.REJECTED, f"setpoint ignored: {reason}")])
+        if self.lockstep:
+            self.step()
+
+    def _on_command(self, incoming: Incoming) -> None:
+        msg = incoming.msg
+        if not protocol.targets_us(msg, self.system_id, self.component_id):
+            return
+        params = [msg.param1, msg.param2, msg.param3, msg.param4]
+        result, extra, events, after = self._command(int(msg.command), params)
+        out = [self.command_ack(self.mav, incoming, int(msg.command), result)]
+        for kind, detail in events:
+            out.append(self.statustext(self.mav, kind, detail))
+            self.env.record_event(self.clock.time_boot_ms, kind.name, detail)
+        out += [m for m in extra if m is not None]
+        self.link.send(out)
+        if after is not None:
+            after()
+
+    def _command(self, command: int, p: list[float]) -> tuple[int, list, list[Event], object]:
+        """(result, messages to send after the ack, events, action after sending)."""
+        v = self.vehicle
+        now = self.clock.seconds
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                r, ev = v.arm(force=p[1] == protocol.FORCE_ARM_MAGIC)
+                return r, [], ev, None
+            if p[0] == 0.0:
+                r, ev = v.disarm(force=p[1] == protocol.FORCE_ARM_MAGIC)
+                return r, [], ev, None
+            return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
+        if command == mavlink.MAV_CMD_DO_SET_MODE:
+            if not (finite_number(p[0]) and finite_number(p[1])) or p[1] != int(p[1]) or p[1] < 0:
+                return mavlink.MAV_RESULT_DENIED, [], [], None
+            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
+            r, ev = v.set_mode(int(p[1]), now)
+            return r, [], ev, None
+        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if not (finite_number(p[0]) and finite_number(p[1])) or p[0] != int(p[0]):
+                return mavlink.MAV_RESULT_DENIED, [], [], None
+            msg_id = int(p[0])
+            if msg_id not in self.streams:
+                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
+            interval = int(p[1])
+            if interval == 0:
+                interval = protocol.DEFAULT_STREAM_INTERVALS_US[msg_id]
+            elif interval < 0:
+                interval = -1
+            self.streams[msg_id] = interval
+            self._last_sent_us.pop(msg_id, None)
+            return mavlink.MAV_RESULT_ACCEPTED, [], [], None
+        if command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            if not finite_number(p[0]) or int(p[0]) not in self.streams:
+                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
+            interval = self.streams[int(p[0])]
+            reported = self.clock.step_period_us if interval == 0 else interval
+            return (
+                mavlink.MAV_RESULT_ACCEPTED,
+                [self.mav.message_interval_encode(int(p[0]), reported)],
+                [],
+                None,
+            )
+        if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            if not finite_number(p[0]) or p[0] != int(p[0]):
+                return mavlink.MAV_RESULT_DENIED, [], [], None
+            reply = self._build(int(p[0]))
+            if reply is None:
+                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
+            return mavlink.MAV_RESULT_ACCEPTED, [reply], [], None
+        if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            if p[0] != 1.0:
+                return mavlink.MAV_RESULT_DENIED, [], [], None
+            return mavlink.MAV_RESULT_ACCEPTED, [self._autopilot_version()], [], None
+        if command == mavlink.MAV_CMD_GET_HOME_POSITION:
+            return mavlink.MAV_RESULT_ACCEPTED, [self._build(_ID.MAVLINK_MSG_ID_HOME_POSITION)], [], None
+        if command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            if p[0] != 1.0:
+                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
+            if v.armed:
+                return mavlink.MAV_RESULT_DENIED, [], [(EventKind.REJECTED, "reboot: disarm first")], None
+            return mavlink.MAV_RESULT_ACCEPTED, [], [], self.reset_episode
+        return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
+
+    def reset_episode(self) -> None:
+        """Start the next episode (reboot command or in-process call) and publish it."""
+        with self.lock:
+            events = self.vehicle.reset(self.clock.seconds)
+            self.home_ne = self.env.frame.to_ned(self.env.pos)
+            self._velocity_ne = np.zeros(2)
+            self._publish_step(events, force=True)
+
+    def _on_set_mode(self, incoming: Incoming) -> None:
+        msg = incoming.msg
+        if msg.target_system not in (0, self.system_id):
+            return
+        if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result, events = mavlink.MAV_RESULT_UNSUPPORTED, []
+        else:
+            result, events = self.vehicle.set_mode(int(msg.custom_mode), self.clock.seconds)
+        out = [self.command_ack(self.mav, incoming, mavlink.MAVLINK_MSG_ID_SET_MODE, result)]
+        out += [self.statustext(self.mav, k, d) for k, d in events]
+        for k, d in events:
+            self.env.record_event(self.clock.time_boot_ms, k.name, d)
+        self.link.send(out)
+
+    def _on_param(self, incoming: Incoming) -> None:
+        if protocol.targets_us(incoming.msg, self.system_id, self.component_id):
+            self.link.send(self.param_reply(self.link, incoming))
+
+    def _on_mission(self, incoming: Incoming) -> None:
+        msg = incoming.msg
+        if not protocol.targets_us(msg, self.system_id, self.component_id):
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        mission_type = getattr(msg, "mission_type", 0)
+        kind = msg.get_type()
+        if kind == "MISSION_REQUEST_LIST":
+            reply = self.mav.mission_count_encode(*src, 0, mission_type)
+        elif kind == "MISSION_COUNT":
+            result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
+            reply = self.mav.mission_ack_encode(*src, result, mission_type)
+        elif kind == "MISSION_CLEAR_ALL":
+            reply = self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED, mission_type)
+        else:  # MISSION_REQUEST(_INT) of an item that does not exist
+            reply = self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)
+        self.link.send([reply])
+
+    def _on_timesync(self, incoming: Incoming) -> None:
+        msg = incoming.msg
+        if msg.tc1 == 0:
+            self.link.send([self.mav.timesync_encode(self.clock.elapsed_us * 1000, msg.ts1)])
+
+    def _on_ping(self, incoming: Incoming) -> None:
+        msg = incoming.msg
+        if msg.target_system == 0 and msg.target_component == 0:
+            self.link.send(
+                [self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())]
+            )
+
+    # ------------------------------------------------------------------------------- summary
+    def summary(self) -> dict:
+        env, sc = self.env, self.env.scenario
+        return {
+            "format": "qnav-sim-summary/1",
+            "qnav_version": qnav_version(),
+            "mode": "vehicle",
+            "endpoint": self.endpoint,
+            "map": {
+                "name": env.map.name,
+                "hash": env.map.hash,
+                "width": env.map.width,
+                "height": env.map.height,
+            },
+            "scenario": {
+                "source": sc.source,
+                "seed": sc.seed,
+                "obstacles": sc.obstacles,
+                "kappa": env.kappa,
+                "noise": env.noise_enabled,
+                "max_steps": sc.max_steps,
+                "start": None if sc.start is None else list(sc.start),
+                "goal": None if sc.goal is None else list(sc.goal),
+                "goal_changes": [
+                    {"goal": list(c.goal), "step": c.step, "time": c.time_s} for c in sc.goal_changes
+                ],
+            },
+            "frame": {
+                "scale_m_per_px": env.frame.scale,
+                "origin_px": list(env.frame.origin_px),
+                "down_m": env.frame.down_m,
+            },
+            "clock": {
+                "step_period_s": self.clock.step_period_s,
+                "lockstep": self.lockstep,
+                "speedup": self.speedup,
+                "steps": self.clock.step,
+                "time_boot_ms": self.clock.time_boot_ms,
+            },
+            "outcome": env.current.outcome,
+            "episodes": env.summary(),
+            "stats": {
+                "link": self.link.stats.as_dict(),
+                "signing": None if self.link.verifier is None else dict(self.link.verifier.stats.counts),
+                "setpoints_received": self.setpoints_received,
+                "setpoints_accepted": self.vehicle.setpoints_accepted,
+                "setpoints_rejected": dict(self.vehicle.setpoints_rejected),
+                "commands_acked": self.commands_acked,
+            },
+            "tlog": None if self.tlog_path is None else self.tlog_path.name,
+        }
+
+
+_HANDLERS = {
+    "SET_POSITION_TARGET_LOCAL_NED": VehicleSim._on_setpoint,
+    "COMMAND_LONG": VehicleSim._on_command,
+    "COMMAND_INT": VehicleSim._on_command,
+    "SET_MODE": VehicleSim._on_set_mode,
+    "PARAM_REQUEST_LIST": VehicleSim._on_param,
+    "PARAM_REQUEST_READ": VehicleSim._on_param,
+    "PARAM_SET": VehicleSim._on_param,
+    "MISSION_REQUEST_LIST": VehicleSim._on_mission,
+    "MISSION_COUNT": VehicleSim._on_mission,
+    "MISSION_CLEAR_ALL": VehicleSim._on_mission,
+    "MISSION_REQUEST_INT": VehicleSim._on_mission,
+    "MISSION_REQUEST": VehicleSim._on_mission,
+    "TIMESYNC": VehicleSim._on_timesync,
+    "PING": VehicleSim._on_ping,
+}
