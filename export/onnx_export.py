@@ -184,7 +184,8 @@ def export_checkpoint(
         actions=M.ACTIONS.tolist(), b_px=M.B_GAIN, px_to_m=DEFAULT_SCALE_M_PER_PX,
         map_name=world_map.name, map_hash=world_map.hash, obstacle_slots=S.N_OBSTACLE_SLOTS,
         pad_point=list(S.PAD_POINT), d_max=float(net.arch["d_max"]), goal_radius=M.GOAL_RADIUS,
-        architecture={"type": "dueling-double-dqn", **net.arch, "layers": "24-512-512-8 (folded)"},
+        architecture={"type": "dueling-double-dqn", **net.arch, "layers": f"24-{net.arch['hidden']}-{net.arch['hidden']}-8 (folded)",
+                      "n_balls": int(cfg.get("n_balls", 4))},
         train_config_hash=str(ckpt.get("config_hash", "")), seed=int(cfg.get("seed", 0)),
         qnav_version=qnav_version(), eval=card_eval or {},
     )

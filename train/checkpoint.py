@@ -41,6 +41,8 @@ def _to_numpy(obj: Any) -> Any:
         return {k: _to_numpy(v) for k, v in obj.items()}
     if isinstance(obj, list):
         return [_to_numpy(v) for v in obj]
+    if isinstance(obj, torch.Tensor):
+        return obj.numpy()
     return obj
 
 

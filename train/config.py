@@ -82,6 +82,10 @@ class TrainConfig:
     """Huber (smooth L1) TD loss; false: squared error."""
     shaping: float = 0.0
     """Potential-based shaping weight: Φ(s) = −shaping·‖q − goal‖/B (policy-invariant, Ng et al. 1999)."""
+    length_cost: float = 0.0
+    """Extra training cost per step of −length_cost·(‖Δq‖/B − 1): a diagonal step costs more than an axis
+    step, so that among paths with equal step counts the Euclidean-shorter one is preferred (the paper's
+    −0.01 per step is indifferent between them, while its tables score Euclidean path length)."""
 
     # --- replay ----------------------------------------------------------------------------------
     buffer_size: int = 500_000
@@ -108,8 +112,9 @@ class TrainConfig:
     """Stop after this many env steps (summed over envs)."""
     time_limit_s: float = 0.0
     """Also stop after this many seconds of wall time (0: no limit)."""
-    eval_every_s: float = 120.0
-    """Greedy evaluation period in seconds of wall time (0: only at the end)."""
+    eval_every_steps: int = 250_000
+    """Greedy evaluation period in env steps (0: only at the end); in steps, not seconds, so that which
+    checkpoint becomes best.pt does not depend on the machine's speed."""
     eval_episodes: int = 500
     """Episodes per periodic evaluation (fixed held-out seeds, full map, no noise)."""
     checkpoint_every_s: float = 300.0
@@ -132,6 +137,7 @@ class TrainConfig:
             (self.lambda_step >= 0, "lambda_step must be ≥ 0"),
             (self.hidden >= 1, "hidden must be ≥ 1"),
             (self.lr > 0, "lr must be > 0"),
+            (self.length_cost >= 0 and self.shaping >= 0, "shaping and length_cost must be ≥ 0"),
             (0 < self.gamma <= 1, "gamma must be in (0, 1]"),
             (self.n_step >= 1, "n_step must be ≥ 1"),
             (self.batch_size >= 1, "batch_size must be ≥ 1"),

@@ -142,9 +142,11 @@ class Trainer:
         wc = world_config(cfg)
         seeds = [cfg.seed * TRAIN_SEED_STRIDE + i for i in range(cfg.n_envs)]
         self.world = BatchWorld(cfg.n_envs, wc, seeds=seeds, autoreset=True)
-        # Mixed training: the first noise_fraction of the envs get noise, the last moving_fraction get κ.
-        n_noisy = cfg.n_envs if cfg.noise else int(round(cfg.noise_fraction * cfg.n_envs))
-        self.world.noise[:n_noisy] = True
+        # Mixed training: a noise_fraction of the envs get noise, the last moving_fraction get κ.
+        # Noisy envs are spread evenly over the batch (so the moving block gets its share of noise).
+        i = np.arange(cfg.n_envs)
+        frac = 1.0 if cfg.noise else cfg.noise_fraction
+        self.world.noise[:] = np.floor((i + 1) * frac) > np.floor(i * frac)
         n_moving = int(round(cfg.moving_fraction * cfg.n_envs))
         if n_moving:
             self.world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
@@ -174,6 +176,9 @@ class Trainer:
         done = r.terminated | r.truncated
         next_obs = r.obs if r.final_obs is None else np.where(done[:, None], r.final_obs, r.obs)
         reward = r.reward.astype(np.float64)
+        if cfg.length_cost:
+            nominal = np.linalg.norm(model.ACTIONS[actions], axis=1)  # 1 (axis) or √2 (diagonal)
+            reward = reward - cfg.length_cost * (nominal - 1.0)
         if cfg.shaping:
             phi_next = np.where(r.terminated, 0.0, potential(next_obs, cfg.shaping))
             reward = reward + cfg.gamma * phi_next - potential(self.obs, cfg.shaping)
@@ -227,10 +232,11 @@ class Trainer:
 
     # ---------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int | None = None) -> dict:
-        policy = TorchPolicy(self.net)
+        n = episodes or self.cfg.eval_episodes
+        policy = ev.guarded(TorchPolicy(self.net), n)
         wc = world_config(self.cfg, noise=False, kappa=0.0).replace(lam=math.inf, polygon_terminal=True,
                                                                    max_steps=model.MAX_STEPS)
-        summary, _ = ev.evaluate(policy.act, wc, episodes or self.cfg.eval_episodes, seed=ev.PERIODIC_EVAL_SEED)
+        summary, _ = ev.evaluate(policy.act, wc, n, seed=ev.PERIODIC_EVAL_SEED)
         self.net.train()
         return summary
 
@@ -252,7 +258,7 @@ class Trainer:
             "obs": self.obs,
             "nstep": self.nstep.state_dict(),
             "last_eval": self.evals[-1] if self.evals else None,
-            "qnav_train": {"python": platform.python_version(), "torch": torch.__version__},
+            "qnav_train": {"python": platform.python_version(), "torch": str(torch.__version__)},
         }
         if with_replay:
             payload["replay"] = self.replay.state_dict()
@@ -266,7 +272,7 @@ class Trainer:
         self.optimizer.load_state_dict(ck["optimizer"])
         self.c = Counters(**ck["counters"])
         self.rng.bit_generator.state = ck["rng"]["numpy"]
-        torch.set_rng_state(ck["rng"]["torch"])
+        torch.set_rng_state(torch.as_tensor(ck["rng"]["torch"]))
         w, ws = self.world, ck["world"]
         w.pos, w.goal, w.balls = ws["pos"].copy(), ws["goal"].copy(), ws["balls"].copy()
         w.steps, w.episode, w.keys = ws["steps"].copy(), ws["episode"].copy(), ws["keys"].copy()
@@ -329,7 +335,8 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
     tb = _tensorboard(out)
     bar = _progress(cfg, progress, trainer.c.env_steps)
     t0 = time.perf_counter() - trainer.c.wall_time
-    last_eval = last_ckpt = last_log = time.perf_counter()
+    last_ckpt = last_log = time.perf_counter()
+    next_eval = (trainer.c.env_steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps if cfg.eval_every_steps else None
 
     def elapsed() -> float:
         return time.perf_counter() - t0
@@ -381,8 +388,8 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
                     )
             if bar is not None:
                 bar.update(cfg.n_envs)
-            if cfg.eval_every_s and now - last_eval >= cfg.eval_every_s and trainer.c.updates > 0:
-                last_eval = now
+            if next_eval is not None and trainer.c.env_steps >= next_eval:
+                next_eval += cfg.eval_every_steps
                 summary = do_eval()
                 if summary["success"] > trainer.c.best_success:
                     trainer.c.best_success = summary["success"]

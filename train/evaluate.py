@@ -26,6 +26,14 @@ PERIODIC_EVAL_SEED = 2**40
 ActFn = Callable[[np.ndarray], np.ndarray]
 
 
+def guarded(policy, n: int):
+    """The deployed planner for n parallel episodes: ``policy``'s Q-values with the loop guard."""
+    from qnav.runtime.loop_guard import GuardedPolicy
+    from qnav.sim import model
+
+    return GuardedPolicy(policy, n, model.ACTIONS, model.B_GAIN)
+
+
 @dataclass
 class EpisodeRecord:
     seed: int

@@ -1,0 +1,38 @@
+# qnav: two commands on a fresh clone — `make demo` (set up + run the main job) and `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+QNAV   := $(VENV)/bin/qnav
+
+.PHONY: setup demo test bench lint model tables clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt -e '.[all]'
+	touch $@
+
+demo: setup           ## the main job: SITL + runtime with the shipped model -> runs/demo/
+	$(QNAV) demo
+
+test: setup           ## the test suite (what CI runs)
+	$(PY) -m pytest -q
+
+bench: setup          ## pytest-benchmark suites (speed; never part of the tests)
+	$(PY) -m pytest bench --benchmark-enable -q -p no:randomly
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+model: setup          ## regenerate the shipped model from the committed config and seed (~30-40 min on 2 cores)
+	rm -rf runs/default
+	$(QNAV) train --config train/configs/fast.toml --out runs/default
+	$(QNAV) card runs/default --out models --name qnav-default
+
+tables: setup         ## the paper's comparison tables, full run
+	$(QNAV) bench tables
+
+clean:
+	rm -rf runs/demo .pytest_cache .benchmarks

@@ -1,0 +1,40 @@
+"""``qnav bench {latency, tables}``: the measuring commands (pytest-benchmark suites live in bench/test_*.py).
+
+Each sub-benchmark lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``
+(or ``add_<name>_arguments`` / ``run_<name>``);
+modules are imported only when their subcommand runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+#: subcommand → (module, help)
+SUBCOMMANDS = {
+    "latency": ("qnav.bench.latency", "per-step latency of the runtime: state build, inference, full step (p50/p99, ratios)"),
+    "tables": ("qnav.bench.tables", "reproduce the paper's comparison tables (DQN vs sampling-based planners)"),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="bench", metavar="BENCH", parser_class=type(p))
+    sub.required = True
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        sp = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:
+            sp.set_defaults(bench_module=None, bench_missing=module)
+            continue
+        (getattr(mod, "add_arguments", None) or getattr(mod, f"add_{name}_arguments"))(sp)
+        sp.set_defaults(bench_module=module)
+
+
+def run(args: argparse.Namespace) -> int:
+    from qnav.runtime.errors import QnavError
+
+    if args.bench_module is None:
+        raise QnavError(f"`qnav bench {args.bench}` is not available ({args.bench_missing} missing)")
+    mod = importlib.import_module(args.bench_module)
+    return int((getattr(mod, "run", None) or getattr(mod, f"run_{args.bench}"))(args) or 0)

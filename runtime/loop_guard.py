@@ -1,0 +1,68 @@
+"""Loop guard: the greedy action, unless it leads back to where the robot just was.
+
+A deterministic greedy Q-policy in a deterministic world can fall into a cycle (the paper reports the
+same, §6.5): the failures of a well-trained model are cycles that run into the step limit, not
+collisions. The guard keeps the last ``horizon`` positions of each episode and picks the best-Q action
+whose nominal next position ``q + B·a`` is more than ``radius`` px from all of them; when every action is
+tabu it falls back to the plain argmax. It is part of the deployed planner: `qnav eval`, the SITL
+experiments and `qnav run` all use it (no train/serve skew), and `--no-loop-guard` turns it off.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qnav.runtime import state as S
+
+DEFAULT_HORIZON = 8
+DEFAULT_RADIUS = 10.0
+
+
+class LoopGuard:
+    """Tabu memory for N parallel episodes."""
+
+    def __init__(self, n: int, actions: np.ndarray, b_px: float, horizon: int = DEFAULT_HORIZON,
+                 radius: float = DEFAULT_RADIUS):
+        self.n, self.horizon, self.radius2 = n, horizon, radius * radius
+        self.moves = b_px * np.asarray(actions, dtype=np.float64)  # (8, 2)
+        self.history = np.full((n, horizon, 2), np.nan)
+        self.head = 0
+
+    def reset(self, envs: np.ndarray | None = None) -> None:
+        """Forget the history of the given envs (all by default): a new episode starts there."""
+        if envs is None:
+            self.history[:] = np.nan
+        else:
+            self.history[envs] = np.nan
+
+    def choose(self, q: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Actions (N,) from Q-values (N, 8) and current positions (N, 2); records the positions."""
+        pos = np.asarray(positions, dtype=np.float64)
+        cand = pos[:, None, :] + self.moves[None]  # (N, 8, 2)
+        diff = cand[:, :, None, :] - self.history[:, None, :, :]  # (N, 8, K, 2)
+        with np.errstate(invalid="ignore"):
+            tabu = (np.sum(diff * diff, axis=-1) < self.radius2).any(axis=-1)  # NaN history → False
+        masked = np.where(tabu, -np.inf, q)
+        choice = np.argmax(masked, axis=1)
+        all_tabu = tabu.all(axis=1)
+        choice[all_tabu] = np.argmax(q[all_tabu], axis=1)
+        self.history[:, self.head % self.horizon] = pos
+        self.head += 1
+        return choice
+
+
+class GuardedPolicy:
+    """``act(states)`` of a Q-policy with a :class:`LoopGuard`; call :meth:`reset` at episode starts."""
+
+    def __init__(self, policy, n: int, actions: np.ndarray, b_px: float, **guard_options):
+        self.policy = policy
+        self.guard = LoopGuard(n, actions, b_px, **guard_options)
+
+    def reset(self, envs: np.ndarray | None = None) -> None:
+        self.guard.reset(envs)
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        q = self.policy.q_values(states)
+        return self.guard.choose(q, np.asarray(states)[:, S.ROBOT])
+
+    __call__ = act

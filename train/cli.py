@@ -1,0 +1,167 @@
+"""Handlers of ``qnav train``, ``qnav eval`` and ``qnav plot`` (torch is imported only where needed)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from qnav.runtime.errors import QnavError
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="TOML config (e.g. train/configs/fast.toml)")
+    p.add_argument("--out", required=True, help="run folder, e.g. runs/NAME")
+    p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--time-limit", type=float, help="override time_limit_s (seconds of wall time)")
+    p.add_argument("--steps", type=int, help="override total_env_steps")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from qnav.train.config import TrainConfig
+    from qnav.train.dqn import train
+
+    cfg = TrainConfig.load(args.config)
+    overrides = {}
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.time_limit is not None:
+        overrides["time_limit_s"] = args.time_limit
+    if args.steps is not None:
+        overrides["total_env_steps"] = args.steps
+    cfg = dataclasses.replace(cfg, **overrides)
+    cfg.validate()
+    result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    ev = result["final_eval"]
+    print(f"done: {result['counters']['env_steps']} env steps, {result['counters']['updates']} updates, "
+          f"{result['wall_time']:.0f} s; greedy success {ev['success']:.3f} on {ev['episodes']} held-out episodes")
+    print(f"checkpoints: {Path(args.out) / 'checkpoint.pt'}, {Path(args.out) / 'best.pt'}")
+    return 0
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="a .pt checkpoint or an exported .onnx model")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--noise", action="store_true", help="process noise P_w = 5 I")
+    p.add_argument("--kappa", type=float, default=0.0, help="ball step length κ in px (0: static)")
+    p.add_argument("--obstacles", type=int, default=None, help="number of balls (default: the model's)")
+    p.add_argument("--seed", type=int, default=None, help="seed of episode 0 (episode i uses seed + i)")
+    p.add_argument("--map", default=None, help="map (default: the model's)")
+    p.add_argument("--no-lattice", action="store_true", help="skip the lattice-optimum comparison")
+    p.add_argument("--no-loop-guard", action="store_true",
+                   help="plain argmax (the deployed planner avoids revisiting its last positions: runtime/loop_guard.py)")
+    p.add_argument("--json", help="also write the results as JSON to this file")
+    p.add_argument("--episodes-json", help="write per-episode records as JSON to this file")
+
+
+def model_world_defaults(path: str) -> dict:
+    """Map and obstacle count a model was trained with (from ONNX metadata or the checkpoint)."""
+    p = Path(path)
+    if p.suffix == ".onnx":
+        from qnav.runtime.policy import OnnxPolicy
+
+        meta = OnnxPolicy(p).metadata
+        from qnav.sim.maps import builtin_map_names, load_map
+
+        name = meta.map_name if meta.map_name in builtin_map_names() else "default"
+        if load_map(name).hash != meta.map_hash:
+            raise QnavError(f"{p}: trained on map {meta.map_name!r} which is not available here")
+        return {"map": name, "n_balls": int(meta.architecture.get("n_balls", 4))}
+    from qnav.train.checkpoint import load_checkpoint
+
+    cfg = load_checkpoint(p).get("config", {})
+    return {"map": cfg.get("map", "default"), "n_balls": int(cfg.get("n_balls", 4))}
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from qnav.runtime.policy import load_policy
+    from qnav.sim.world import WorldConfig
+    from qnav.train import evaluate as ev
+
+    if args.episodes < 1:
+        raise QnavError("--episodes must be ≥ 1")
+    policy = load_policy(args.model)
+    defaults = model_world_defaults(args.model)
+    wc = WorldConfig(
+        map=args.map or defaults["map"],
+        n_balls=defaults["n_balls"] if args.obstacles is None else args.obstacles,
+        kappa=args.kappa, noise=args.noise, lam=math.inf,
+    )
+    wc.validate()
+    seed = ev.EVAL_SEED if args.seed is None else args.seed
+    lattice = not args.no_lattice and not args.noise and args.kappa == 0
+    act = policy.act if args.no_loop_guard else ev.guarded(policy, args.episodes).act
+    summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice)
+    summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
+                   map=wc.map, loop_guard=not args.no_loop_guard)
+    print(format_summary(summary))
+    if args.json:
+        _write_json(args.json, summary)
+    if args.episodes_json:
+        _write_json(args.episodes_json, [vars(r) for r in records])
+    return 0
+
+
+def format_summary(s: dict) -> str:
+    def pct(x: float) -> str:
+        return f"{100 * x:6.2f} %"
+
+    rows = [
+        ("episodes", str(s["episodes"])),
+        ("success", pct(s["success"])),
+        ("collision", pct(s["collision"])),
+        ("  ball", pct(s["collision_ball"])),
+        ("  polygon", pct(s["collision_polygon"])),
+        ("  wall", pct(s["collision_wall"])),
+        ("timeout", pct(s["timeout"])),
+        ("mean steps", f"{s['mean_steps']:.2f}"),
+        ("mean path cost (success)", "-" if s["mean_path_cost_success"] is None else f"{s['mean_path_cost_success']:.1f} px"),
+        ("cost / lattice optimum", "-" if s["mean_cost_over_lattice"] is None
+         else f"{s['mean_cost_over_lattice']:.4f} (over {s['lattice_compared']} episodes)"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    head = (f"qnav eval  model={s.get('model')}  map={s.get('map')}  noise={s.get('noise')}  kappa={s.get('kappa')}"
+            f"  loop_guard={s.get('loop_guard')}")
+    return "\n".join([head] + [f"  {k:<{width}}  {v}" for k, v in rows])
+
+
+def _write_json(path: str, data) -> None:
+    import os
+    import tempfile
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    with os.fdopen(fd, "w") as fh:
+        json.dump(data, fh, indent=1)
+    os.replace(tmp, p)
+
+
+def add_export_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", help="a .pt checkpoint written by `qnav train`")
+    p.add_argument("--out", required=True, help="output .onnx file")
+    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 model")
+    p.add_argument("--verify-states", type=int, default=100_000, help="states to verify ORT against torch on")
+    p.add_argument("--card", help="model card JSON whose eval results go into the metadata")
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from qnav.export.onnx_export import export_checkpoint
+
+    if args.verify_states < 1000:
+        raise QnavError("--verify-states must be ≥ 1000")
+    card_eval = None
+    if args.card:
+        try:
+            card_eval = json.loads(Path(args.card).read_text()).get("eval", {})
+        except (OSError, json.JSONDecodeError) as exc:
+            raise QnavError(f"cannot read model card {args.card}: {exc}") from None
+    rep = export_checkpoint(args.checkpoint, args.out, args.opset, args.int8, args.verify_states, card_eval)
+    print(f"wrote {rep.out} (map {rep.metadata.map_name} {rep.metadata.map_hash[:16]}, opset {args.opset})")
+    return 0
