@@ -81,7 +81,7 @@ class TrainConfig:
     huber: bool = True
     """Huber (smooth L1) TD loss; false: squared error."""
     shaping: float = 0.0
-    """Potential-based shaping weight: Φ(s) = −shaping·‖q − goal‖/B (policy-invariant, Ng et al. 1999)."""
+    """Potential-based shaping weight: Φ(s) = −shaping·octile(q − goal)/B (policy-invariant, Ng et al. 1999)."""
     length_cost: float = 0.0
     """Extra training cost per step of −length_cost·(‖Δq‖/B − 1): a diagonal step costs more than an axis
     step, so that among paths with equal step counts the Euclidean-shorter one is preferred (the paper's

@@ -69,8 +69,13 @@ def double_dqn_targets(
 
 
 def potential(obs: np.ndarray, weight: float) -> np.ndarray:
-    """Shaping potential Φ(s) = −weight·‖q − goal‖/B (in steps)."""
-    return -weight * np.linalg.norm(obs[:, S.GOAL] - obs[:, S.ROBOT], axis=1) / model.B_GAIN
+    """Shaping potential Φ(s) = −weight·octile(q − goal)/B: the length of the best 8-action path to the goal
+    in open space, in steps of B. Policy-invariant like any potential (Ng et al. 1999); octile rather than
+    Euclidean because it is the cost-to-go of the action lattice: a needless diagonal (a zig-zag) makes less
+    progress than the straight axis step, so the shaping does not pull the learner towards zig-zags."""
+    d = np.abs(obs[:, S.GOAL] - obs[:, S.ROBOT])
+    octile = d.max(axis=1) + (np.sqrt(2.0) - 1.0) * d.min(axis=1)
+    return -weight * octile / model.B_GAIN
 
 
 def world_config(cfg: TrainConfig, noise: bool | None = None, kappa: float | None = None) -> WorldConfig:
