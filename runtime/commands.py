@@ -51,6 +51,10 @@ def register(commands: dict) -> None:
                         _lazy("qnav.train.cli", "cmd_eval"))
     commands["export"] = ("export a checkpoint to a verified, self-describing ONNX model",
                           train_cli.add_export_arguments, _lazy("qnav.train.cli", "cmd_export"))
+    from qnav.train import plot
+
+    commands["plot"] = ("pictures: `policy` (greedy action quiver and max-Q) and `episodes` (evaluated paths)",
+                        plot.add_arguments, _lazy("qnav.train.plot", "run"))
     from qnav.bench import cli as bench_cli
 
     commands["bench"] = ("benchmarks: `latency` (runtime step) and `tables` (the paper's comparison tables)",

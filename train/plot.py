@@ -1,0 +1,117 @@
+"""``qnav plot policy`` (the paper's Fig. 2f/g: greedy action quiver and max-Q) and ``qnav plot episodes``."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from qnav.runtime.errors import QnavError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="plot", metavar="PLOT", parser_class=type(p))
+    sub.required = True
+    pol = sub.add_parser("policy", help="greedy action quiver and max-Q over the map for one goal (Fig. 2f/g)")
+    pol.add_argument("--model", required=True, help=".pt checkpoint or .onnx model")
+    pol.add_argument("--out", default="runs/plots/policy.png")
+    pol.add_argument("--goal", default="520,520", help="goal X,Y in px")
+    pol.add_argument("--seed", type=int, default=0, help="seed of the ball layout")
+    pol.add_argument("--spacing", type=float, default=15.0, help="grid spacing in px")
+    eps = sub.add_parser("episodes", help="draw evaluated episodes on the map")
+    eps.add_argument("--model", required=True)
+    eps.add_argument("--out", default="runs/plots/episodes.png")
+    eps.add_argument("--episodes", type=int, default=12)
+    eps.add_argument("--seed", type=int, default=None)
+    eps.add_argument("--noise", action="store_true")
+    eps.add_argument("--kappa", type=float, default=0.0)
+
+
+def parse_point(text: str) -> np.ndarray:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise QnavError(f"expected X,Y in px, got {text!r}") from None
+    return np.array([x, y])
+
+
+def draw_map(ax, world_map, balls=None, ball_radius: float = 30.0) -> None:
+    from matplotlib.patches import Circle, Polygon
+
+    ax.set_xlim(0, world_map.width)
+    ax.set_ylim(world_map.height, 0)  # y down, like the map
+    ax.set_aspect("equal")
+    for poly in world_map.polygons:
+        ax.add_patch(Polygon(poly, closed=True, color="0.35", zorder=2))
+    if balls is not None:
+        for c in balls:
+            ax.add_patch(Circle(c, ball_radius, color="tab:orange", alpha=0.8, zorder=3))
+
+
+def run(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from qnav.runtime.policy import load_policy
+    from qnav.runtime.state import build_states
+    from qnav.sim import geometry, model
+    from qnav.sim.world import BatchWorld, WorldConfig
+    from qnav.train import evaluate as ev
+    from qnav.train.cli import model_world_defaults
+
+    policy = load_policy(args.model)
+    defaults = model_world_defaults(args.model)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if args.plot == "policy":
+        world = BatchWorld(1, WorldConfig(map=defaults["map"], n_balls=defaults["n_balls"]), seed=args.seed)
+        goal = parse_point(args.goal)
+        balls = world.balls[0]
+        xs = np.arange(args.spacing / 2, world.map.width, args.spacing)
+        ys = np.arange(args.spacing / 2, world.map.height, args.spacing)
+        gx, gy = np.meshgrid(xs, ys)
+        pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        free = geometry.static_clearance(pts, world.polys, world.map.width, world.map.height) > 0
+        if len(balls):
+            free &= (np.linalg.norm(pts[:, None] - balls[None], axis=-1) > world.config.ball_radius).all(axis=1)
+        pts = pts[free]
+        ranges = world.caster.cast(pts, np.repeat(balls[None], len(pts), axis=0), world.config.ball_radius)
+        states = build_states(pts, ranges, np.repeat(balls[None], len(pts), axis=0),
+                              np.repeat(goal[None], len(pts), axis=0))
+        q = policy.q_values(states)
+        act = model.ACTIONS[q.argmax(axis=1)]
+        fig, axes = plt.subplots(1, 2, figsize=(13, 6.2))
+        for ax, title in zip(axes, ("greedy action", "max Q"), strict=True):
+            draw_map(ax, world.map, balls, world.config.ball_radius)
+            ax.plot(*goal, "*", color="tab:green", markersize=18, zorder=5)
+            ax.set_title(title)
+        axes[0].quiver(pts[:, 0], pts[:, 1], act[:, 0], -act[:, 1], angles="xy", scale=60, width=0.002, zorder=4)
+        sc = axes[1].scatter(pts[:, 0], pts[:, 1], c=q.max(axis=1), s=args.spacing * 0.9, marker="s", cmap="viridis",
+                             zorder=1)
+        fig.colorbar(sc, ax=axes[1], shrink=0.8)
+        fig.suptitle(f"{Path(args.model).name}: policy for goal ({goal[0]:g}, {goal[1]:g})")
+    else:
+        wc = WorldConfig(map=defaults["map"], n_balls=defaults["n_balls"], noise=args.noise, kappa=args.kappa,
+                         lam=math.inf)
+        seed = ev.EVAL_SEED if args.seed is None else args.seed
+        records, paths, world = ev.run_episodes(ev.guarded(policy, args.episodes).act, wc, args.episodes, seed,
+                                                record_paths=True)
+        fig, ax = plt.subplots(figsize=(7.5, 7.5))
+        draw_map(ax, world.map)
+        colors = {"GOAL": "tab:green", "TIMEOUT": "tab:purple"}
+        for rec, path in zip(records, paths, strict=True):
+            c = colors.get(rec.outcome, "tab:red")
+            ax.plot(path[:, 0], path[:, 1], "-", color=c, lw=1.4, zorder=4)
+            ax.plot(*rec.start, "o", color=c, ms=4, zorder=5)
+            ax.plot(*rec.goal, "*", color=c, ms=10, zorder=5)
+        ok = sum(r.outcome == "GOAL" for r in records)
+        ax.set_title(f"{Path(args.model).name}: {ok}/{len(records)} reached (noise={args.noise}, κ={args.kappa:g})")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    print(f"wrote {out}")
+    return 0
