@@ -1,0 +1,148 @@
+"""Lower bounds on hand-computed maps, and the circle primitives they are built from (sim/geometry)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from qnav.planners import Problem, lattice_bound, visibility_graph_shortest_path
+from qnav.sim import geometry
+from qnav.sim.maps import parse_map
+from qnav.sim.world import BatchWorld, WorldConfig
+
+
+def make_map(*polygons: list[list[float]], name: str = "hand") -> object:
+    return parse_map({"name": name, "arena": {"width": 600, "height": 600},
+                      "polygons": [{"vertices": v} for v in polygons]})
+
+
+EMPTY = make_map(name="empty")
+SQUARE = make_map([[250, 250], [350, 250], [350, 350], [250, 350]], name="square")
+
+
+# ---------------------------------------------------------------------- circle primitives
+def test_point_circle_tangents_touch_the_circle_at_right_angles():
+    c = np.array([300.0, 300.0])
+    pts = np.array([[100.0, 300.0], [300.0, 500.0], [420.0, 170.0]])
+    tan = geometry.point_circle_tangents(pts, c, 50.0)
+    for p, pair in zip(pts, tan, strict=True):
+        for t in pair:
+            assert np.hypot(*(t - c)) == pytest.approx(50.0)
+            assert np.dot(t - c, p - t) == pytest.approx(0.0, abs=1e-7)  # radius ⟂ tangent
+        assert not np.allclose(pair[0], pair[1])
+    inside = geometry.point_circle_tangents(np.array([[310.0, 300.0]]), c, 50.0)
+    assert np.isnan(inside).all()
+
+
+def test_circle_bitangents_outer_and_inner():
+    c0, c1 = np.array([100.0, 300.0]), np.array([400.0, 300.0])
+    bt = geometry.circle_bitangents(c0, 30.0, c1, 30.0)
+    outer = bt[:2]
+    # Equal radii: the outer tangents are parallel to the centre line, at ±r.
+    assert sorted(outer[:, 0, 1].tolist()) == pytest.approx([270.0, 330.0])
+    assert np.allclose(outer[:, 0, 1], outer[:, 1, 1])
+    for pair, (s0, s1) in zip(bt, [(1, 1), (1, 1), (1, -1), (1, -1)], strict=True):
+        t0, t1 = pair
+        u = (t1 - t0) / np.hypot(*(t1 - t0))
+        assert np.dot(t0 - c0, u) == pytest.approx(0.0, abs=1e-7)
+        assert np.dot(t1 - c1, u) == pytest.approx(0.0, abs=1e-7)
+        assert np.hypot(*(t0 - c0)) == pytest.approx(30.0)
+        assert np.hypot(*(t1 - c1)) == pytest.approx(30.0)
+    overlapping = geometry.circle_bitangents(c0, 30.0, c0 + [40.0, 0.0], 30.0)
+    assert np.isfinite(overlapping[:2]).all() and np.isnan(overlapping[2:]).all()
+
+
+def test_segment_and_circle_crossings():
+    t = geometry.segment_circle_crossings(np.array([[0.0, 0.0]]), np.array([[10.0, 0.0]]), np.array([5.0, 0.0]), 2.0)
+    assert t[0] == pytest.approx([0.3, 0.7])
+    miss = geometry.segment_circle_crossings(np.array([[0.0, 5.0]]), np.array([[10.0, 5.0]]), np.array([5.0, 0.0]), 2.0)
+    assert np.isnan(miss).all()
+    cc = geometry.circle_circle_crossings(np.array([0.0, 0.0]), 5.0, np.array([[8.0, 0.0], [20.0, 0.0]]), 5.0)
+    assert sorted(cc[0, :, 1].tolist()) == pytest.approx([-3.0, 3.0])
+    assert np.allclose(cc[0, :, 0], 4.0)
+    assert np.isnan(cc[1]).all()
+
+
+# ---------------------------------------------------------------------- visibility graph
+def test_visibility_graph_open_space_is_the_straight_line_to_the_ball():
+    res = visibility_graph_shortest_path(Problem(EMPTY, (100, 300), (500, 300), goal_radius=30))
+    assert res.solved
+    assert res.cost == pytest.approx(370.0)
+
+
+def test_visibility_graph_around_a_square():
+    res = visibility_graph_shortest_path(Problem(SQUARE, (100, 300), (500, 300)))
+    expected = math.hypot(150, 50) + 100 + (math.hypot(150, 50) - 30)
+    assert res.cost == pytest.approx(expected, rel=1e-9)
+    # It bends at two vertices of the square.
+    assert any(np.allclose(p, [250, 250]) or np.allclose(p, [250, 350]) for p in res.path)
+
+
+def test_visibility_graph_around_a_disc_uses_tangents_and_an_arc():
+    d, r = 200.0, 50.0
+    res = visibility_graph_shortest_path(Problem(EMPTY, (100, 300), (500, 300), balls=[(300, 300)], ball_radius=r))
+    expected = 2 * math.sqrt(d * d - r * r) + r * (math.pi - 2 * math.acos(r / d)) - 30
+    assert res.cost == pytest.approx(expected, rel=1e-7)
+
+
+def test_visibility_graph_between_two_discs_and_a_polygon_is_a_lower_bound_of_the_lattice():
+    prob = Problem(SQUARE, (60, 300), (540, 300), balls=[(300, 200), (300, 420)], ball_radius=30)
+    vg = visibility_graph_shortest_path(prob)
+    lat = lattice_bound(prob)
+    assert vg.solved and lat.solved
+    assert vg.cost <= lat.info["cost_to_goal_ball"] + 1e-9
+    assert vg.cost >= 540 - 60 - 30  # never below the straight line
+
+
+def test_visibility_graph_goal_ball_overlapping_a_polygon():
+    # Goal centre 20 px right of the square: the goal ball reaches into it; the path ends on the circle.
+    prob = Problem(SQUARE, (100, 300), (370, 300))
+    res = visibility_graph_shortest_path(prob)
+    assert res.solved
+    assert np.hypot(*(res.path[-1] - prob.goal)) == pytest.approx(30.0)
+    # Any path must get round the square; the optimum touches the goal circle next to it.
+    assert res.cost > math.hypot(150, 50)
+
+
+def test_visibility_graph_walls_and_wall_touching_polygons():
+    corridor = parse_map({"name": "c", "arena": {"width": 600, "height": 600},
+                          "polygons": [{"vertices": [[0, 280], [500, 280], [500, 320], [0, 320]]}]})
+    res = visibility_graph_shortest_path(Problem(corridor, (100, 200), (100, 400)))
+    expected = math.hypot(400, 80) + 40 + math.hypot(400, 80) - 30
+    assert res.cost == pytest.approx(expected, rel=1e-9)
+
+
+def test_visibility_graph_unreachable_and_degenerate_cases():
+    wall = make_map([[0, 280], [600, 280], [600, 320], [0, 320]])
+    assert not visibility_graph_shortest_path(Problem(wall, (100, 200), (100, 400))).solved
+    assert not visibility_graph_shortest_path(Problem(SQUARE, (300, 300), (500, 500))).solved  # start inside
+    inside = Problem(make_map([[200, 200], [400, 200], [400, 400], [200, 400]]), (100, 100), (300, 300))
+    assert not visibility_graph_shortest_path(inside).solved  # the whole goal ball is inside the polygon
+    at_goal = visibility_graph_shortest_path(Problem(EMPTY, (100, 100), (110, 100)))
+    assert at_goal.solved and at_goal.cost == 0.0
+
+
+# ---------------------------------------------------------------------- lattice bound
+def test_lattice_bound_hand_computed():
+    res = lattice_bound(Problem(EMPTY, (100, 100), (400, 100)))
+    assert res.cost == pytest.approx(270.0)  # 9 steps right: (370, 100) is on the goal circle
+    assert res.info["actions"] == [2] * 9
+    diag = lattice_bound(Problem(EMPTY, (100, 100), (400, 400)))
+    # Lattice points within 30 px of (400, 400) are (400, 400) and its 4 axis neighbours; the cheapest
+    # is (370, 400) or (400, 370): 9 diagonals and 1 straight step.
+    assert diag.cost == pytest.approx(30 * math.sqrt(2) * 9 + 30)
+
+
+def test_lower_bounds_order_on_sampled_environments():
+    world = BatchWorld(6, WorldConfig(), seed=11)
+    for e in range(6):
+        prob = Problem.from_world(world, e)
+        vg = visibility_graph_shortest_path(prob)
+        lat = lattice_bound(prob)
+        straight = max(np.hypot(*(prob.goal - prob.start)) - prob.goal_radius, 0.0)
+        assert vg.solved
+        assert straight - 1e-9 <= vg.cost
+        if lat.solved:
+            assert vg.cost <= lat.info["cost_to_goal_ball"] + 1e-9
