@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
 import select
 import socket
 import time
@@ -40,6 +41,7 @@ MAX_DATAGRAM = 1400
 #: Datagrams read per socket and poll, so one flooding peer cannot starve the loop.
 MAX_READS_PER_POLL = 256
 _V2, _V1 = 0xFD, 0xFE
+_STX = re.compile(b"[\xfd\xfe]")
 _KINDS = ("udpin", "udpout", "tcp", "tcpin")
 _ALIASES = {"udp": "udpin"}
 
@@ -425,8 +427,10 @@ class MavlinkLink:
                     break
                 total = 8 + buf[i + 1]
             else:
-                self.stats.junk_bytes += 1
-                i += 1
+                found = _STX.search(buf, i + 1)
+                nxt = n if found is None else found.start()
+                self.stats.junk_bytes += nxt - i
+                i = nxt
                 continue
             if n - i < total:
                 break

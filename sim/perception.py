@@ -93,6 +93,8 @@ class PerceptionSim(SimService):
         self.reports = 0
         self.forwarded = {"to_runtime": 0, "to_vehicle": 0}
         self.vehicle_seen = False
+        self._last_lpn_frame: bytes | None = None
+        self._runtime_peers = 0
 
     # ------------------------------------------------------------------------------------ info
     @property
@@ -189,6 +191,11 @@ class PerceptionSim(SimService):
     def _handle(self, incoming: Incoming) -> None:
         msg = incoming.msg
         from_vehicle = incoming.link is self.vehicle_link
+        if not from_vehicle:
+            peers = len(self.runtime_link.transport.peers)
+            if peers > self._runtime_peers and self._last_lpn_frame is not None:
+                self._greet()
+            self._runtime_peers = peers
         if self._for_me(msg):
             self._serve(incoming)
             return
@@ -199,6 +206,7 @@ class PerceptionSim(SimService):
                 and msg.get_srcComponent() == protocol.VEHICLE_COMPONENT_ID
             ):
                 self._on_vehicle_position(msg)
+                self._last_lpn_frame = incoming.frame
             elif msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == self.system_id:
                 self.vehicle_seen = True
             self.runtime_link.send_frames([incoming.frame])
@@ -206,6 +214,21 @@ class PerceptionSim(SimService):
         else:
             self.vehicle_link.send_frames([incoming.frame])
             self.forwarded["to_vehicle"] += 1
+
+    def _greet(self) -> None:
+        """A new runtime-side peer gets the current world set and the vehicle position it belongs to."""
+        mav = self.runtime_link.encoder
+        t_ms = self._last_time_ms or 0
+        self.runtime_link.send(
+            protocol.encode_world_set(
+                mav,
+                self.env.sample(t_ms),
+                self.env.frame,
+                self.env.world.config.d_max,
+                self.env.arena_diagonal_px,
+            )
+        )
+        self.runtime_link.send_frames([self._last_lpn_frame])
 
     def _for_me(self, msg) -> bool:
         return (

@@ -622,3 +622,67 @@ def test_tlog_parses_and_holds_every_setpoint_and_the_summary_is_complete(make_s
     assert [e[2] for e in ep["events"]][:2] == ["ARMED", "MODE"]
     assert summary["stats"]["setpoints_accepted"] + sum(summary["stats"]["setpoints_rejected"].values()) == 25
     np.testing.assert_allclose(ep["trajectory"][-1][2:], sim.env.pos, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------- other transports
+def test_tcp_server_endpoint_with_a_pymavlink_tcp_client():
+    sim = VehicleSim(
+        SimConfig(scenario=OPEN, mavlink="tcpin:127.0.0.1:0", lockstep=True, lockstep_timeout_s=0.0)
+    )
+    sim.start()
+    conn = mavutil.mavlink_connection(
+        f"tcp:{sim.endpoint.split(':', 1)[1]}", source_system=255, source_component=190
+    )
+    try:
+        conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+        first = conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10)
+        assert first is not None and first.time_boot_ms == 0
+        for cmd, p1, p2 in ((400, 1, 0), (176, 1, 15)):
+            conn.mav.command_long_send(1, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0)
+            assert conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10).result == ACCEPTED
+        conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, 1, 0x0DF8, first.x + 2.0, first.y, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        step = conn.recv_match(
+            type="LOCAL_POSITION_NED",
+            blocking=True,
+            timeout=10,
+            condition="LOCAL_POSITION_NED.time_boot_ms == 100",
+        )
+        assert step.x == pytest.approx(first.x + 2.0, abs=1e-4)
+    finally:
+        conn.close()
+        sim.stop()
+
+
+def test_udpout_endpoint_talks_to_a_listening_client():
+    import socket as _socket
+
+    listener = _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+    sim = VehicleSim(
+        SimConfig(scenario=OPEN, mavlink=f"udpout:127.0.0.1:{port}", lockstep=True, lockstep_timeout_s=0.0)
+    )
+    sim.start()
+    try:
+        listener.settimeout(5)
+        data, sim_addr = listener.recvfrom(65536)  # the sim publishes without being asked
+        msgs = mavlink.MAVLink(None).parse_buffer(data)
+        assert "LOCAL_POSITION_NED" in [m.get_type() for m in msgs]
+        mav = mavlink.MAVLink(None, 255, 190)
+        listener.sendto(mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav), sim_addr)
+        deadline = 50
+        while deadline:
+            data, _ = listener.recvfrom(65536)
+            acks = [
+                m for m in mavlink.MAVLink(None).parse_buffer(data) or [] if m.get_type() == "COMMAND_ACK"
+            ]
+            if acks:
+                assert acks[0].result == ACCEPTED
+                break
+            deadline -= 1
+        assert sim.snapshot()["armed"]
+    finally:
+        listener.close()
+        sim.stop()
