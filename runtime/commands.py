@@ -43,6 +43,12 @@ def register(commands: dict) -> None:
     commands["sim"] = ("run the SITL vehicle simulator: the paper's world as an ArduPilot-Rover-like MAVLink 2 "
                        "vehicle (or, with --perception, as virtual sensors beside another vehicle)",
                        sim_cli.add_arguments, _run_sim)
+    from qnav.runtime import demo, run_cli  # import-light: they only declare arguments
+
+    commands["run"] = ("the companion-computer runtime: drive a MAVLink vehicle with an exported .onnx model "
+                       "(torch-free)", run_cli.add_arguments, run_cli.run)
+    commands["demo"] = ("the whole system in one command: `qnav sim` + `qnav run` with the shipped model; "
+                        "writes runs/demo/", demo.add_arguments, demo.run)
     from qnav.train import cli as train_cli  # torch-free: it only declares arguments
 
     commands["train"] = ("train a Dueling Double DQN planner", train_cli.add_train_arguments,

@@ -25,6 +25,7 @@ class LoopGuard:
                  radius: float = DEFAULT_RADIUS):
         self.n, self.horizon, self.radius2 = n, horizon, radius * radius
         self.moves = b_px * np.asarray(actions, dtype=np.float64)  # (8, 2)
+        self._move_list = self.moves.tolist()  # for choose_one
         self.history = np.full((n, horizon, 2), np.nan)
         self.head = 0
 
@@ -49,6 +50,35 @@ class LoopGuard:
         self.history[:, self.head % self.horizon] = pos
         self.head += 1
         return choice
+
+    def choose_one(self, q: list[float], x: float, y: float) -> int:
+        """:meth:`choose` for a guard of one episode (n = 1) without numpy temporaries: the runtime's step.
+
+        ``q`` holds the 8 finite Q-values, (x, y) is the position. Same action and the same history
+        update as ``choose(q[None], [[x, y]])`` (a test proves it); scalar float64 arithmetic in the
+        same order as the vectorised version.
+        """
+        if self.n != 1:
+            raise ValueError("choose_one needs a guard of one episode (n = 1)")
+        history = self.history[0].tolist()
+        best, best_q = -1, -np.inf
+        plain, plain_q = 0, q[0]
+        for a, (mx, my) in enumerate(self._move_list):
+            qa = q[a]
+            if qa > plain_q:
+                plain, plain_q = a, qa
+            cx, cy = x + mx, y + my
+            tabu = False
+            for hx, hy in history:
+                dx, dy = cx - hx, cy - hy
+                if dx * dx + dy * dy < self.radius2:  # NaN history → False
+                    tabu = True
+                    break
+            if not tabu and (best < 0 or qa > best_q):
+                best, best_q = a, qa
+        self.history[0, self.head % self.horizon] = (x, y)
+        self.head += 1
+        return plain if best < 0 else best
 
 
 class GuardedPolicy:

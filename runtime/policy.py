@@ -84,6 +84,46 @@ class OnnxPolicy:
 
     __call__ = act
 
+    def single_state_runner(self) -> SingleStateRunner:
+        """A preallocated one-state fast path for the runtime's step (see :class:`SingleStateRunner`)."""
+        return SingleStateRunner(self)
+
+
+class SingleStateRunner:
+    """One state in, its Q-values out, through buffers bound once (onnxruntime IOBinding).
+
+    Write the state into :attr:`state` (24,) float32, call :meth:`run`, read :attr:`q` (8,) float32. No
+    array is allocated per call; only the ``q`` output is computed (the graph's ``action`` output is
+    not requested). Same Q-values as :meth:`OnnxPolicy.q_values` of the same state (a test proves it).
+    """
+
+    def __init__(self, policy: OnnxPolicy):
+        self.policy = policy
+        self._input = np.zeros((1, S.STATE_DIM), dtype=np.float32)
+        self._output = np.zeros((1, 8), dtype=np.float32)
+        self.state = self._input[0]
+        self.q = self._output[0]
+        session = policy.session
+        self._binding = session.io_binding()
+        self._binding.bind_cpu_input(INPUT_NAME, self._input)
+        self._binding.bind_output(Q_OUTPUT, "cpu", 0, np.float32, list(self._output.shape),
+                                  self._output.ctypes.data)
+        self._run = session.run_with_iobinding
+
+    def run(self) -> np.ndarray:
+        """Q-values (8,) of :attr:`state`, written into :attr:`q` (returned)."""
+        self._run(self._binding)
+        return self.q
+
+    def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:
+        """Run the session on representative states so that the first real step is not the slow one."""
+        rows = np.asarray(states, dtype=np.float32).reshape(-1, S.STATE_DIM) if states is not None else None
+        for i in range(rounds):
+            if rows is not None:
+                self.state[:] = rows[i % len(rows)]
+            self.run()
+        self.state[:] = 0.0
+
 
 def load_policy(path: str | Path):
     """Load an ``.onnx`` model (torch-free) or a ``.pt`` checkpoint (needs the train extra)."""

@@ -1,0 +1,296 @@
+"""``qnav run``: the companion-computer runtime (torch-free: numpy, onnxruntime, pymavlink).
+
+This module only declares arguments at import time; the handler imports the loop when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+import time
+from pathlib import Path
+
+from qnav.runtime.errors import QnavError
+
+DEFAULT_BUDGET_MS = 10.0
+
+
+def parse_goal(text: str) -> tuple[float, float]:
+    """``"X,Y"`` in map px → (x, y)."""
+    parts = str(text).replace(" ", "").split(",")
+    try:
+        x, y = (float(p) for p in parts)
+    except ValueError:
+        raise QnavError(f"--goal must be X,Y in map px (e.g. 500,80), got {text!r}") from None
+    if not all(v - v == 0.0 for v in (x, y)):
+        raise QnavError(f"--goal must be finite, got {text!r}")
+    return x, y
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``qnav run`` flags."""
+    p.add_argument(
+        "--model", required=True, metavar="FILE", help="exported model (.onnx, from `qnav export`)"
+    )
+    p.add_argument(
+        "--connect",
+        required=True,
+        metavar="URL",
+        help="vehicle connection: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, "
+        "or a serial device /dev/ttyUSB0[,BAUD]",
+    )
+    p.add_argument(
+        "--goal",
+        metavar="X,Y",
+        type=parse_goal,
+        help="goal in map px (default: the goal the vehicle publishes, qnav sim's DEBUG_VECT GOAL)",
+    )
+    p.add_argument(
+        "--budget-ms",
+        type=float,
+        default=DEFAULT_BUDGET_MS,
+        metavar="B",
+        help=f"latency budget per step, telemetry in to setpoint out (default {DEFAULT_BUDGET_MS:g} ms): "
+        "a step over it sends a hold setpoint",
+    )
+    p.add_argument(
+        "--signing-key", metavar="FILE", help="MAVLink 2 signing key (32 raw bytes or 64 hex digits)"
+    )
+    p.add_argument(
+        "--signing-link-id", type=int, default=0, metavar="N", help="link id of signed output (0..255)"
+    )
+    p.add_argument("--log", metavar="DIR", help="write a .tlog of the link and the run summary JSON into DIR")
+    p.add_argument("--max-steps", type=int, metavar="N", help="stop (HOLD) after N steps")
+    p.add_argument(
+        "--map", metavar="NAME|FILE", help="the vehicle's map: refuse a model trained on another one"
+    )
+    p.add_argument(
+        "--map-origin-ned",
+        type=float,
+        nargs=2,
+        metavar=("NORTH", "EAST"),
+        default=(0.0, 0.0),
+        help="LOCAL_NED position (m) of the map's bottom-left corner (default 0 0)",
+    )
+    p.add_argument(
+        "--telemetry-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="hold when the newest position is older than S wall seconds (default 0.5)",
+    )
+    p.add_argument(
+        "--heartbeat-timeout",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="stop when the vehicle's heartbeat is gone for S seconds (default 3)",
+    )
+    p.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="wait at most S seconds for the vehicle and its telemetry (default 10)",
+    )
+    p.add_argument(
+        "--arm-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="keep trying to arm for S seconds while the autopilot is not ready (default 30)",
+    )
+    p.add_argument(
+        "--resend-hz",
+        type=float,
+        default=20.0,
+        metavar="HZ",
+        help="re-send the current setpoint at HZ between steps (default 20; 0 off; never in lockstep)",
+    )
+    p.add_argument(
+        "--lockstep",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="one setpoint per step, no re-sends (default: ask the vehicle, qnav sim's SIM_LOCKSTEP)",
+    )
+    p.add_argument(
+        "--no-loop-guard",
+        action="store_true",
+        help="plain argmax instead of the deployed loop-guarded planner (runtime/loop_guard.py)",
+    )
+    p.add_argument(
+        "--sysid", type=int, default=1, metavar="N", help="own MAVLink system id (default 1, the vehicle's)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _stamp() -> str:
+    return time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+
+
+def load_onnx_policy(path: str):
+    """The model for the runtime: an exported .onnx file (a .pt checkpoint would need torch)."""
+    from qnav.runtime.policy import OnnxPolicy
+
+    p = Path(path)
+    if p.suffix == ".pt":
+        raise QnavError(f"{p}: `qnav run` takes an exported .onnx model (make one with `qnav export {p}`)")
+    return OnnxPolicy(p)
+
+
+def options_from_args(args: argparse.Namespace, progress=None):
+    from qnav.runtime.loop import RunOptions
+
+    return RunOptions(
+        goal_px=args.goal,
+        budget_ms=args.budget_ms,
+        max_steps=args.max_steps,
+        telemetry_timeout_s=args.telemetry_timeout,
+        heartbeat_timeout_s=args.heartbeat_timeout,
+        connect_timeout_s=args.connect_timeout,
+        arm_timeout_s=args.arm_timeout,
+        resend_hz=args.resend_hz,
+        lockstep=args.lockstep,
+        loop_guard=not args.no_loop_guard,
+        map_origin_ned=tuple(args.map_origin_ned),
+        progress=progress,
+    ).validate()
+
+
+def check_map(policy, map_spec: str | None, options) -> None:
+    """``--map``: the model must have been trained on this map; its arena size sets the frame."""
+    if map_spec is None:
+        return
+    from qnav.sim.maps import load_map
+
+    world_map = load_map(map_spec)
+    policy.metadata.check_fits(map_hash=world_map.hash, source=str(policy.path))
+    options.map_hash = world_map.hash
+    options.arena_px = (float(world_map.width), float(world_map.height))
+
+
+class _Terminate(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM ends the run like Ctrl-C (HOLD, summary), in the main thread."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def drive(
+    policy,
+    url: str,
+    options,
+    signing_key: bytes | None = None,
+    signing_link_id: int = 0,
+    sysid: int = 1,
+    tlog_path: str | Path | None = None,
+    summary_path: str | Path | None = None,
+) -> dict:
+    """Open the link, run one :class:`~qnav.runtime.loop.Companion`, close, write the summary JSON."""
+    from qnav.runtime.link import VehicleLink
+    from qnav.runtime.loop import WANTED, Companion
+    from qnav.sim.tlog import atomic_write_json
+
+    if not 0 <= signing_link_id <= 255:
+        raise QnavError(f"--signing-link-id must be 0..255, got {signing_link_id}")
+    if not 1 <= sysid <= 255:
+        raise QnavError(f"--sysid must be 1..255, got {sysid}")
+    link = VehicleLink(
+        url,
+        system_id=sysid,
+        signing_key=signing_key,
+        signing_link_id=signing_link_id,
+        tlog_path=tlog_path,
+        wanted=WANTED,
+    )
+    try:
+        companion = Companion(policy, link, options)
+        with sigterm_as_interrupt():
+            summary = companion.run()
+    finally:
+        link.close()
+    if summary_path is not None:
+        summary["summary"] = Path(summary_path).name
+        atomic_write_json(summary_path, summary)
+    return summary
+
+
+def format_result(summary: dict) -> str:
+    """The closing lines of ``qnav run``."""
+    lat = summary["latency_us"]
+
+    def ms(d: dict, key: str) -> str:
+        v = d.get(key)
+        return "-" if v is None else f"{v / 1000:.3f}"
+
+    step, inf = lat["telemetry_in_to_setpoint_out"], lat["inference"]
+    misses = summary["misses"]
+    detail = f" ({summary['outcome_detail']})" if summary.get("outcome_detail") else ""
+    return (
+        f"qnav run: {summary['outcome']}{detail} after {summary['steps']} steps"
+        f"{' [lockstep]' if summary.get('lockstep') else ''}\n"
+        f"  step latency ms  p50 {ms(step, 'p50')}  p99 {ms(step, 'p99')}  p99.9 {ms(step, 'p99.9')}  "
+        f"max {ms(step, 'max')}   inference p50 {ms(inf, 'p50')}  max {ms(inf, 'max')}\n"
+        f"  budget {summary['budget_ms']:g} ms: {misses['hold_over_budget']} over-budget holds, "
+        f"{misses['hold_inference_failed']} failed inferences, "
+        f"{misses['setpoint_after_budget']} late setpoints; "
+        f"{summary['failsafes']['stale_holds']} stale-telemetry holds; "
+        f"{sum(summary['sanitised'].values())} sanitised values"
+    )
+
+
+def progress_printer(stream=None, every: int = 10):
+    """A progress callback printing one line every ``every`` steps."""
+    out = stream or sys.stdout
+
+    def show(p) -> None:
+        if p.step == 1 or p.step % every == 0:
+            print(
+                f"  step {p.step:4d}  at ({p.position_px[0]:6.1f}, {p.position_px[1]:6.1f}) px  "
+                f"{p.distance_px:6.1f} px to goal  {p.latency_us / 1000:.2f} ms",
+                file=out,
+                flush=True,
+            )
+
+    return show
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``qnav run``: 0 when the goal was reached, 1 for any other end, 2 for a usage error."""
+    from qnav.sim.signing import load_signing_key
+    from qnav.sim.tlog import prepare_log_dir
+
+    policy = load_onnx_policy(args.model)
+    options = options_from_args(args, None if args.quiet else progress_printer())
+    check_map(policy, args.map, options)
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    tlog_path = summary_path = None
+    if args.log:
+        folder = prepare_log_dir(args.log)
+        base = f"qnav-run-{_stamp()}"
+        tlog_path, summary_path = folder / f"{base}.tlog", folder / f"{base}.json"
+    summary = drive(
+        policy, args.connect, options, key, args.signing_link_id, args.sysid, tlog_path, summary_path
+    )
+    print(format_result(summary), flush=True)
+    if summary_path is not None:
+        print(f"  logs: {tlog_path}, {summary_path}", flush=True)
+    return 0 if summary["outcome"] == "goal" else 1
