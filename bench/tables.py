@@ -67,7 +67,9 @@ class TablesConfig:
     replan_iterations: int = 1000
     risk_budget: float = 0.05
     kappa: float = 5.0
-    ball_clearance: float = 6.0
+    ball_clearance: float = 11.0
+    """Margin (px) around the balls for the re-planning planners: two ball steps (2κ) + 1 px, since they
+    see only where the balls are now."""
     model: str = DEFAULT_MODEL
     oracle: bool = False
     figures: bool = True

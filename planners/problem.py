@@ -178,6 +178,20 @@ class Problem:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         return self.segments_free(p, p)
 
+    def relaxed_for_start(self, keep: float = 0.5) -> Problem:
+        """This problem, with the ball clearance shrunk (if needed) so that the start is outside it.
+
+        A robot re-planning among moving balls can find itself inside a ball's safety margin; planning
+        with the margin shrunk to ``keep`` px less than its current gap (instead of dropping it) still
+        forbids every move that gets closer to that ball.
+        """
+        if self.ball_clearance <= 0 or not len(self.balls):
+            return self
+        gap = float(np.min(np.hypot(*(self.balls - self.start).T))) - self.ball_radius
+        if gap > self.ball_clearance:
+            return self
+        return self.with_changes(ball_clearance=max(gap - keep, 0.0))
+
     def in_goal(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         return np.hypot(*(p - self.goal).T) <= self.goal_radius

@@ -25,7 +25,6 @@ from qnav.planners.problem import NoiseModel, Problem
 from qnav.sim import geometry
 from scipy.special import ndtr
 
-
 #: Slack when turning a fractional step clock into whole steps (rounding never adds a step).
 _CLOCK_EPS = 1e-9
 

@@ -177,9 +177,7 @@ def _current_problem(world: BatchWorld, ball_clearance: float, risk_budget: floa
     problem = Problem.from_world(
         world, 0, noise=noise, ball_clearance=ball_clearance, risk_budget=risk_budget
     )
-    if ball_clearance > 0 and not problem.points_free(problem.start)[0]:
-        problem = problem.with_changes(ball_clearance=0.0)  # the robot is already inside the margin
-    return problem
+    return problem.relaxed_for_start()  # the robot may already be inside a ball's margin
 
 
 class RTRRTAgent(OnlineAgent):

@@ -149,12 +149,10 @@ class RTRRTStar(Planner):
         self._refresh_blocked()
 
     def _relax_if_trapped(self) -> None:
-        """Plan without the ball clearance while the robot itself is inside a ball's clearance zone."""
+        """Shrink the ball clearance while the robot itself is inside a ball's clearance zone."""
         problem = self.problem
         assert problem is not None
-        self.check = problem
-        if problem.ball_clearance > 0 and not problem.points_free(problem.start)[0]:
-            self.check = problem.with_changes(ball_clearance=0.0)
+        self.check = problem.relaxed_for_start()
         self.start_ok = bool(self.check.points_free(problem.start)[0])
 
     def _move_root(self, robot: np.ndarray) -> None:

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from qnav.planners import Problem, lattice_bound, visibility_graph_shortest_path
 from qnav.sim import geometry
 from qnav.sim.maps import parse_map
@@ -14,8 +13,13 @@ from qnav.sim.world import BatchWorld, WorldConfig
 
 
 def make_map(*polygons: list[list[float]], name: str = "hand") -> object:
-    return parse_map({"name": name, "arena": {"width": 600, "height": 600},
-                      "polygons": [{"vertices": v} for v in polygons]})
+    return parse_map(
+        {
+            "name": name,
+            "arena": {"width": 600, "height": 600},
+            "polygons": [{"vertices": v} for v in polygons],
+        }
+    )
 
 
 EMPTY = make_map(name="empty")
@@ -43,21 +47,25 @@ def test_circle_bitangents_outer_and_inner():
     # Equal radii: the outer tangents are parallel to the centre line, at ±r.
     assert sorted(outer[:, 0, 1].tolist()) == pytest.approx([270.0, 330.0])
     assert np.allclose(outer[:, 0, 1], outer[:, 1, 1])
-    for pair, (s0, s1) in zip(bt, [(1, 1), (1, 1), (1, -1), (1, -1)], strict=True):
+    for pair in bt:
         t0, t1 = pair
         u = (t1 - t0) / np.hypot(*(t1 - t0))
         assert np.dot(t0 - c0, u) == pytest.approx(0.0, abs=1e-7)
         assert np.dot(t1 - c1, u) == pytest.approx(0.0, abs=1e-7)
         assert np.hypot(*(t0 - c0)) == pytest.approx(30.0)
         assert np.hypot(*(t1 - c1)) == pytest.approx(30.0)
-    overlapping = geometry.circle_bitangents(c0, 30.0, c0 + [40.0, 0.0], 30.0)
+    overlapping = geometry.circle_bitangents(c0, 30.0, c0 + np.array([40.0, 0.0]), 30.0)
     assert np.isfinite(overlapping[:2]).all() and np.isnan(overlapping[2:]).all()
 
 
 def test_segment_and_circle_crossings():
-    t = geometry.segment_circle_crossings(np.array([[0.0, 0.0]]), np.array([[10.0, 0.0]]), np.array([5.0, 0.0]), 2.0)
+    t = geometry.segment_circle_crossings(
+        np.array([[0.0, 0.0]]), np.array([[10.0, 0.0]]), np.array([5.0, 0.0]), 2.0
+    )
     assert t[0] == pytest.approx([0.3, 0.7])
-    miss = geometry.segment_circle_crossings(np.array([[0.0, 5.0]]), np.array([[10.0, 5.0]]), np.array([5.0, 0.0]), 2.0)
+    miss = geometry.segment_circle_crossings(
+        np.array([[0.0, 5.0]]), np.array([[10.0, 5.0]]), np.array([5.0, 0.0]), 2.0
+    )
     assert np.isnan(miss).all()
     cc = geometry.circle_circle_crossings(np.array([0.0, 0.0]), 5.0, np.array([[8.0, 0.0], [20.0, 0.0]]), 5.0)
     assert sorted(cc[0, :, 1].tolist()) == pytest.approx([-3.0, 3.0])
@@ -82,7 +90,9 @@ def test_visibility_graph_around_a_square():
 
 def test_visibility_graph_around_a_disc_uses_tangents_and_an_arc():
     d, r = 200.0, 50.0
-    res = visibility_graph_shortest_path(Problem(EMPTY, (100, 300), (500, 300), balls=[(300, 300)], ball_radius=r))
+    res = visibility_graph_shortest_path(
+        Problem(EMPTY, (100, 300), (500, 300), balls=[(300, 300)], ball_radius=r)
+    )
     expected = 2 * math.sqrt(d * d - r * r) + r * (math.pi - 2 * math.acos(r / d)) - 30
     assert res.cost == pytest.approx(expected, rel=1e-7)
 
@@ -107,8 +117,13 @@ def test_visibility_graph_goal_ball_overlapping_a_polygon():
 
 
 def test_visibility_graph_walls_and_wall_touching_polygons():
-    corridor = parse_map({"name": "c", "arena": {"width": 600, "height": 600},
-                          "polygons": [{"vertices": [[0, 280], [500, 280], [500, 320], [0, 320]]}]})
+    corridor = parse_map(
+        {
+            "name": "c",
+            "arena": {"width": 600, "height": 600},
+            "polygons": [{"vertices": [[0, 280], [500, 280], [500, 320], [0, 320]]}],
+        }
+    )
     res = visibility_graph_shortest_path(Problem(corridor, (100, 200), (100, 400)))
     expected = math.hypot(400, 80) + 40 + math.hypot(400, 80) - 30
     assert res.cost == pytest.approx(expected, rel=1e-9)

@@ -1,4 +1,4 @@
-"""RRT*, FMT*, CC-RRT*, Robust-FMT*: valid paths, convergence to the exact optimum, bad input, infeasibility."""
+"""RRT*, FMT*, CC-RRT*, Robust-FMT*, RT-RRT*: valid paths, convergence, bad input, infeasible problems."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from qnav.planners import (
     CCRRTStar,
     FMTStar,
@@ -28,8 +27,13 @@ from qnav.sim.maps import load_map, parse_map
 
 
 def make_map(*polygons: list[list[float]], name: str = "hand") -> object:
-    return parse_map({"name": name, "arena": {"width": 600, "height": 600},
-                      "polygons": [{"vertices": v} for v in polygons]})
+    return parse_map(
+        {
+            "name": name,
+            "arena": {"width": 600, "height": 600},
+            "polygons": [{"vertices": v} for v in polygons],
+        }
+    )
 
 
 SQUARE = make_map([[250, 200], [350, 200], [350, 400], [250, 400]], name="square")
@@ -48,8 +52,9 @@ PLANNERS = {
 def shared_swept_check(problem: Problem, path: np.ndarray) -> bool:
     """The world's own exact check, independent of the planners' Problem helpers."""
     p = np.asarray(path)
-    hit = geometry.segments_hit_static(p[:-1], p[1:], problem.polys, problem.width, problem.height,
-                                       problem.balls, problem.ball_radius)
+    hit = geometry.segments_hit_static(
+        p[:-1], p[1:], problem.polys, problem.width, problem.height, problem.balls, problem.ball_radius
+    )
     return not hit.any()
 
 
@@ -59,8 +64,9 @@ def test_paths_are_collision_free_and_reach_the_goal(name: str, case: str):
     if case == "corridor":
         problem = Problem(load_map("corridor"), (60, 100), (540, 520), noise=NoiseModel())
     else:
-        problem = Problem(SQUARE, (60, 300), (540, 300), balls=[(150, 300), (450, 250), (300, 500)],
-                          noise=NoiseModel())
+        problem = Problem(
+            SQUARE, (60, 300), (540, 300), balls=[(150, 300), (450, 250), (300, 500)], noise=NoiseModel()
+        )
     factory, term = PLANNERS[name]
     res = factory(3).setup(problem).solve(term)
     assert res.solved, res.info
@@ -81,7 +87,11 @@ def test_costs_approach_the_visibility_graph_optimum():
     for factory in (lambda n, s: FMTStar(seed=s, n_samples=n), lambda n, s: RRTStar(seed=s)):
         means = []
         for n in (150, 600, 3000):
-            term = Termination(iterations=10**9) if isinstance(factory(1, 0), FMTStar) else Termination(iterations=n)
+            term = (
+                Termination(iterations=10**9)
+                if isinstance(factory(1, 0), FMTStar)
+                else Termination(iterations=n)
+            )
             costs = []
             for seed in range(3):
                 res = factory(n, seed).setup(problem).solve(term)
@@ -100,8 +110,13 @@ def test_batched_rrt_star_builds_exactly_the_sequential_tree():
     for max_batch in (1, 32):
         planner = RRTStar(seed=7, max_batch=max_batch).setup(problem)
         res = planner.solve(Termination(iterations=1500))
-        trees.append((planner.index.points[: planner.n_nodes].copy(), planner.parent[: planner.n_nodes].copy(),
-                      res.cost))
+        trees.append(
+            (
+                planner.index.points[: planner.n_nodes].copy(),
+                planner.parent[: planner.n_nodes].copy(),
+                res.cost,
+            )
+        )
     (p1, par1, c1), (p2, par2, c2) = trees
     assert np.array_equal(p1, p2)
     assert np.array_equal(par1, par2)
@@ -132,7 +147,9 @@ def test_chance_constrained_planners_go_around_a_risky_gap():
     # CC-RRT* and Robust-FMT* go around the blocks while the plain planners take the gap.
     from qnav.planners.risk import path_risk
 
-    gap = make_map([[250, 100], [350, 100], [350, 288], [250, 288]], [[250, 312], [350, 312], [350, 500], [250, 500]])
+    gap = make_map(
+        [[250, 100], [350, 100], [350, 288], [250, 288]], [[250, 312], [350, 312], [350, 500], [250, 500]]
+    )
     problem = Problem(gap, (60, 300), (540, 300), noise=NoiseModel(), risk_budget=0.01)
     plain = FMTStar(seed=2, n_samples=2000).setup(problem).solve(Termination(iterations=10**9))
     robust = RobustFMTStar(seed=2, n_samples=2000).setup(problem).solve(Termination(iterations=10**9))

@@ -1,0 +1,148 @@
+"""``qnav bench tables``: a tiny real run end to end (stand-in policy), its files, and its user errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from qnav.bench import tables
+from qnav.runtime.cli import main
+
+TINY = [
+    "--envs",
+    "1",
+    "--trials",
+    "1",
+    "--rrt-iterations",
+    "200",
+    "--fmt-samples",
+    "300",
+    "--cc-iterations",
+    "200",
+    "--ompl-trials",
+    "1",
+    "--step-budget-ms",
+    "4",
+]
+
+
+def tiny_config(**changes: object) -> tables.TablesConfig:
+    base = tables.TablesConfig(
+        envs=2,
+        trials=1,
+        rrt_iterations=250,
+        fmt_samples=300,
+        cc_iterations=250,
+        ompl_trials=1,
+        step_budget_s=0.004,
+        replan_iterations=60,
+        oracle=True,
+    )
+    return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
+
+
+def test_measure_builds_all_three_tables_with_valid_records(tmp_path):
+    cfg = tiny_config(jobs=2)  # two single-threaded worker processes, one environment each
+    report = tables.measure(cfg)
+    summ = report["summary"]
+    assert {"RRT*", "FMT*", "RT-RRT*", "DQN", "Visibility graph (exact)", "Lattice (8 actions)"} <= set(
+        summ["1"]
+    )
+    assert {"CC-RRT*", "Robust-FMT*", "DQN"} <= set(summ["2"])
+    assert {"DQN", "RT-RRT*", "CC-RRT* (re-plan)"} <= set(summ["3"])
+    records = report["records"]
+    assert all(r["valid"] for r in records)  # no planner ever returned a colliding path
+    assert {r["env"] for r in records} == {0, 1}
+    # Every solved one-shot trial's cost is at least the exact lower bound of its environment.
+    vg = {b["env"]: b["visibility_graph"] for b in report["bounds"]}
+    for r in records:
+        if r["solved"] and r["table"] in ("1", "2"):
+            assert r["cost"] >= vg[r["env"]] - 1e-6
+    for r in records:
+        if r["table"] == "2" and r["solved"] and r["planner"] != "DQN":
+            assert r["max_risk"] <= cfg.risk_budget + 1e-12
+    md = report["markdown"]
+    for heading in ("Table 1", "Table 2", "Table 3", "Ratios"):
+        assert heading in md
+    assert report["machine"]["cpu"] is not None
+
+    written = tables.write_outputs(report, tmp_path, cfg)
+    names = {p.name for p in written}
+    assert {
+        "tables.md",
+        "tables.csv",
+        "records.csv",
+        "tables.json",
+        "fig2_paths.png",
+        "fig2_quiver.png",
+    } <= names
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]  # atomic writes leave no temp files
+    data = json.loads((tmp_path / "tables.json").read_text())
+    assert data["config"]["envs"] == 2 and len(data["records"]) == len(records)
+    assert (tmp_path / "fig2_paths.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    csv_lines = (tmp_path / "tables.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("table,planner,trials")
+
+
+def test_dqn_rows_come_from_any_act_callable():
+    """The table code only needs ``act(states (N, 24)) -> (N,) ints``: a plain function works."""
+    calls = []
+
+    def always_right(states: np.ndarray) -> np.ndarray:
+        calls.append(states.shape)
+        return np.full(len(states), 2, dtype=np.int64)
+
+    cfg = tiny_config(envs=1)
+    env = tables.sample_environments(cfg)[0]
+    original = tables.make_act
+    try:
+        tables.make_act = lambda c: (always_right, None, "DQN")  # type: ignore[assignment]
+        out = tables.run_environment(cfg, env)
+    finally:
+        tables.make_act = original  # type: ignore[assignment]
+    assert calls and all(shape == (1, 24) for shape in calls)
+    dqn = [r for r in out["records"] if r["planner"] == "DQN"]
+    assert len(dqn) == 3 and all(math.isfinite(r["time"]) for r in dqn)
+
+
+def test_cli_prints_the_tables(tmp_path, capsys):
+    rc = main(["bench", "tables", *TINY, "--oracle", "--no-ompl", "--no-figures", "--out", str(tmp_path)])
+    out = capsys.readouterr()
+    assert rc == 0
+    assert "Table 1" in out.out and "Table 2" in out.out and "Table 3" in out.out
+    assert (tmp_path / "tables.md").exists()
+
+
+def test_cli_missing_model_is_a_one_line_error(tmp_path, capsys):
+    rc = main(["bench", "tables", *TINY, "--model", str(tmp_path / "nope.onnx"), "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert "model file not found" in err and "--oracle" in err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--envs", "0", "--envs"),
+        ("--trials", "-1", "--trials"),
+        ("--jobs", "0", "--jobs"),
+        ("--step-budget-ms", "0", "--step-budget-ms"),
+        ("--risk-budget", "2", "--risk-budget"),
+    ],
+)
+def test_cli_bad_numbers_are_one_line_errors(tmp_path, capsys, flag: str, value: str, message: str):
+    rc = main(["bench", "tables", "--oracle", flag, value, "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_quick_config_is_small_and_full_config_is_the_papers():
+    quick, full = tables.quick_config(), tables.TablesConfig()
+    assert (full.envs, full.trials) == (100, 50)
+    assert quick.envs * quick.trials <= 10 and quick.quick
+    assert full.fmt_samples == 5000
