@@ -154,19 +154,18 @@ def _datagrams(frames: Sequence[bytes]) -> Iterable[bytes]:
 class UdpTransport(Transport):
     def __init__(self, spec: EndpointSpec):
         super().__init__(spec)
+        address = _resolve(spec)
         self._sock = socket.socket(_family(spec.host), socket.SOCK_DGRAM)
         self._peers: OrderedDict[tuple, float] = OrderedDict()
         self._fixed: tuple | None = None
         try:
             if spec.kind == "udpin":
-                self._sock.bind(_resolve(spec))
+                self._sock.bind(address)
             else:
-                self._fixed = _resolve(spec)
+                self._fixed = address
                 self._sock.bind(("::" if self._sock.family == socket.AF_INET6 else "0.0.0.0", 0))
         except OSError as exc:
             self._sock.close()
-            if isinstance(exc, EndpointError):
-                raise
             raise _bind_error(spec, exc) from None
         self._sock.setblocking(False)
         with contextlib.suppress(OSError):

@@ -21,12 +21,14 @@ real vehicle is not stopped — that is the runtime's (or a human's) decision.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from qnav.runtime.cli import qnav_version
+from qnav.runtime.errors import QnavError
 from qnav.sim import model, protocol
 from qnav.sim.clock import check_step_period
 from qnav.sim.environment import SimEnvironment
@@ -63,6 +65,10 @@ class PerceptionSim(SimService):
     def __init__(self, config: PerceptionConfig | None = None):
         self.config = config = config or PerceptionConfig()
         check_step_period(config.step_period_s)
+        if not 1 <= int(config.vehicle_sysid) <= 255:
+            raise QnavError(f"vehicle system id must be 1..255, got {config.vehicle_sysid}")
+        if not all(math.isfinite(float(v)) for v in config.map_origin_ned):
+            raise QnavError(f"map origin must be finite NED metres, got {tuple(config.map_origin_ned)}")
         self.env = SimEnvironment(config.scenario, frame_offset_ne=tuple(config.map_origin_ned))
         super().__init__(config.log_dir, protocol.PERCEPTION_COMPONENT_ID, system_id=config.vehicle_sysid)
         key, lid = config.signing_key, config.signing_link_id
@@ -355,6 +361,8 @@ class PerceptionSim(SimService):
                 "vehicle_link": self.vehicle_link.stats.as_dict(),
                 "runtime_link": self.runtime_link.stats.as_dict(),
                 "commands_acked": self.commands_acked,
+                "handler_errors": self.handler_errors,
+                "first_handler_error": self.first_handler_error,
                 "wall_time": time.time(),
             },
             "tlog": None if self.tlog_path is None else self.tlog_path.name,

@@ -88,6 +88,8 @@ class SimService:
         self.error: BaseException | None = None
         self._notices: dict[str, float] = {}
         self.commands_acked = 0
+        self.handler_errors = 0
+        self.first_handler_error: str | None = None
         self.started = threading.Event()
 
     # --------------------------------------------------------------------------------- lifetime
@@ -118,12 +120,21 @@ class SimService:
                 for link, sock in ready:
                     for incoming in link.receive(sock):
                         with self.lock:
-                            self._handle(incoming)
+                            self._handle_safely(incoming)
                 with self.lock:
                     self._timers(time.monotonic())
         finally:
             self.started.set()
             self.close()
+
+    def _handle_safely(self, incoming: Incoming) -> None:
+        """A message that trips a handler must not take the service down: count it, keep serving."""
+        try:
+            self._handle(incoming)
+        except Exception as exc:
+            self.handler_errors += 1
+            if self.first_handler_error is None:
+                self.first_handler_error = f"{incoming.msg.get_type()}: {type(exc).__name__}: {exc}"
 
     def request_stop(self) -> None:
         self._stop.set()

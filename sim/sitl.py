@@ -151,6 +151,7 @@ class VehicleSim(SimService):
                 "params": self.params.as_dict(),
                 "link": self.link.stats.as_dict(),
                 "signing": None if self.link.verifier is None else dict(self.link.verifier.stats.counts),
+                "handler_errors": self.handler_errors,
                 "episode": self.env.current.index,
                 "outcome": self.env.current.outcome,
             }
@@ -656,6 +657,8 @@ class VehicleSim(SimService):
                 "setpoints_accepted": self.vehicle.setpoints_accepted,
                 "setpoints_rejected": dict(self.vehicle.setpoints_rejected),
                 "commands_acked": self.commands_acked,
+                "handler_errors": self.handler_errors,
+                "first_handler_error": self.first_handler_error,
             },
             "tlog": None if self.tlog_path is None else self.tlog_path.name,
         }

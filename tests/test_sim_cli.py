@@ -118,6 +118,10 @@ def test_port_in_use_is_a_one_line_error():
         (["--mavlink", "tcp:127.0.0.1:1"], ["cannot connect"]),
         (["--perception"], ["--vehicle"]),
         (["--signing-key", "/no/such/key"], ["cannot read signing key"]),
+        (["--perception", "--vehicle", "udpout:127.0.0.1:9", "--vehicle-sysid", "300"], ["system id"]),
+        (["--perception", "--vehicle", "udpout:127.0.0.1:9", "--map-origin-ned", "nan", "0"], ["map origin"]),
+        (["--mavlink", "udpin:no-such-host.invalid:0"], ["cannot resolve"]),
+        (["--lockstep-timeout", "-1"], ["lockstep timeout"]),
     ],
 )
 def test_bad_options_are_one_line_errors(args, words):

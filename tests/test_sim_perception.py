@@ -62,7 +62,9 @@ def test_perception_publishes_the_world_around_the_external_vehicle(rig, tmp_pat
     assert first.lpn.get_srcComponent() == protocol.VEHICLE_COMPONENT_ID
     # The perception component asked the vehicle for LOCAL_POSITION_NED every step period.
     deadline = time.monotonic() + 5.0
-    while vehicle.streams[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] != 100_000 and time.monotonic() < deadline:
+    while (
+        vehicle.streams[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] != 100_000 and time.monotonic() < deadline
+    ):
         time.sleep(0.01)
     assert vehicle.streams[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == 100_000
     # Commands reach the vehicle through the router, acknowledgements come back.

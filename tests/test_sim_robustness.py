@@ -129,6 +129,7 @@ def _drive(with_garbage: bool) -> tuple[np.ndarray, np.ndarray, dict, VehicleSim
             balls.append([s.obstacles[j] for j in range(4)])
         assert complete == STEPS
         snap = sim.snapshot()
+        assert snap["handler_errors"] == 0, sim.first_handler_error
         assert snap["params"] == params_before
         assert snap["mode"] == 15 or snap["crashed"]
         hb = client.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0)
