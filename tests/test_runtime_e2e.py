@@ -1,0 +1,239 @@
+"""End to end: the runtime drives `qnav sim` to the goal over real MAVLink on loopback UDP.
+
+Lockstep and real time, with and without MAVLink 2 signing, a goal moved by the scenario and one sent by
+a GCS, the `qnav run` CLI in its own process, and `qnav demo`.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+
+import pytest
+from _runtime_helpers import model_path, qnav, runtime_url, sent_setpoints, start_sim, tlog_messages
+from qnav.runtime.loop import RunOptions
+from qnav.runtime.run_cli import drive, load_onnx_policy
+from qnav.sim import protocol
+from qnav.sim.protocol import mavlink
+from qnav.sim.scenario import GoalChange, Scenario
+from qnav.train import evaluate as ev
+
+#: An eval episode of the model (seed EVAL_SEED): static balls, sampled start and goal.
+EVAL_EPISODE = Scenario(seed=ev.EVAL_SEED, obstacles=4, kappa=0.0, max_steps=150)
+#: The default scenario's world (moving balls), another seed.
+MOVING = Scenario(seed=3, obstacles=4, kappa=5.0, max_steps=200)
+KEY = bytes(range(100, 132))
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return load_onnx_policy(str(model_path()))
+
+
+def run_against(sim, policy, **options) -> dict:
+    options.setdefault("connect_timeout_s", 10.0)
+    key = options.pop("key", None)
+    tlog = options.pop("tlog", None)
+    try:
+        return drive(policy, runtime_url(sim), RunOptions(**options), signing_key=key, tlog_path=tlog)
+    finally:
+        sim.stop()
+
+
+def test_lockstep_reaches_the_goal_on_the_eval_episode_path(policy):
+    records, _, _ = ev.run_episodes(
+        ev.guarded(policy, 1).act,
+        EVAL_EPISODE.world_config().replace(max_steps=150),
+        1,
+        seed=EVAL_EPISODE.seed,
+    )
+    sim = start_sim(EVAL_EPISODE)
+    summary = run_against(sim, policy)
+    assert summary["outcome"] == "goal" and summary["lockstep"] is True
+    assert sim.env.current.outcome == "goal"
+    assert records[0].outcome == "GOAL" and summary["steps"] == records[0].steps
+    # One setpoint per step, each accepted, none re-sent (re-sends would step a lockstep sim).
+    assert sim.setpoints_received == summary["steps"] == sim.vehicle.setpoints_accepted
+    assert summary["misses"] == {
+        "hold_over_budget": 0,
+        "hold_inference_failed": 0,
+        "setpoint_after_budget": 0,
+    }
+    assert summary["latency_us"]["telemetry_in_to_setpoint_out"]["p50"] > 0
+    assert summary["path"][0][4] >= 0  # an action, not a hold
+
+
+def test_real_time_reaches_the_goal_and_resends_setpoints(policy):
+    sim = start_sim(MOVING, lockstep=False, speedup=1.0)
+    summary = run_against(sim, policy, resend_hz=20.0)
+    assert summary["outcome"] == "goal" and summary["lockstep"] is False
+    assert sim.env.current.outcome == "goal"
+    # At 10 steps/s and 20 Hz re-sends, the vehicle hears more setpoints than there were steps.
+    assert sim.setpoints_received > summary["steps"]
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_signed_link_reaches_the_goal(policy, lockstep, tmp_path):
+    sim = start_sim(EVAL_EPISODE, lockstep=lockstep, speedup=4.0, signing_key=KEY)
+    summary = run_against(sim, policy, key=KEY, tlog=tmp_path / "run.tlog")
+    assert summary["outcome"] == "goal"
+    assert summary["signing"]["accepted"] > 0
+    assert sum(n for k, n in summary["signing"].items() if k != "accepted") == 0
+    counts = sim.snapshot()["signing"]
+    assert counts["accepted"] > 0 and counts["bad_signature"] == counts["unsigned"] == counts["replayed"] == 0
+    frames = [t for t, m in tlog_messages(tmp_path / "run.tlog") if m.get_srcComponent() == 191]
+    assert frames  # the runtime's own frames are in its log
+    assert all(m.get_msgbuf()[2] & 0x01 for _, m in sent_setpoints(tmp_path / "run.tlog"))  # signed flag
+
+
+def test_signed_runtime_does_not_talk_to_an_unsigned_vehicle(policy):
+    from qnav.runtime.loop import RunError
+
+    sim = start_sim(EVAL_EPISODE)
+    with pytest.raises(RunError, match="no vehicle heartbeat"):
+        run_against(sim, policy, key=KEY, connect_timeout_s=1.0)
+    assert sim.vehicle.setpoints_accepted == 0
+
+
+def test_goal_moved_by_the_scenario_mid_run_is_reached(policy):
+    scenario = Scenario(
+        map="default",
+        seed=5,
+        obstacles=4,
+        kappa=0.0,
+        start=(60.0, 300.0),
+        goal=(540.0, 300.0),
+        goal_changes=(GoalChange((300.0, 560.0), step=4),),
+        max_steps=150,
+    )
+    sim = start_sim(scenario)
+    summary = run_against(sim, policy)
+    assert summary["outcome"] == "goal"
+    assert [g[1:] for g in summary["goals"]] == [[540.0, 300.0, "vehicle"], [300.0, 560.0, "vehicle"]]
+    assert summary["goals"][1][0] == 4  # taken for the step after the change
+    final = summary["final_px"]
+    assert ((final[0] - 300.0) ** 2 + (final[1] - 560.0) ** 2) ** 0.5 <= 30.0
+    assert sim.env.current.outcome == "goal"
+
+
+def test_goal_from_a_gcs_addressed_to_the_companion_is_reached(policy):
+    """SET_POSITION_TARGET_LOCAL_NED to (sysid 1, compid 191), sent straight to the runtime's socket."""
+    scenario = Scenario(
+        map="default", seed=5, obstacles=4, kappa=0.0, start=(60.0, 300.0), goal=(540.0, 300.0), max_steps=150
+    )
+    sim = start_sim(scenario)
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    new_goal = sim.env.frame.to_ned([300.0, 560.0])
+
+    def at_step(p) -> None:
+        if p.step == 3:
+            runtime_addr = sim.link.transport.peers[0]
+            msg = gcs.set_position_target_local_ned_encode(
+                0,
+                1,
+                191,
+                mavlink.MAV_FRAME_LOCAL_NED,
+                0x0DF8,
+                float(new_goal[0]),
+                float(new_goal[1]),
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+            sock.sendto(msg.pack(gcs), runtime_addr)
+
+    try:
+        summary = run_against(sim, policy, progress=at_step)
+    finally:
+        sock.close()
+    assert summary["outcome"] == "goal"
+    assert summary["goals"][-1][3] == "gcs"
+    assert summary["goals"][-1][1:3] == pytest.approx([300.0, 560.0], abs=1e-3)
+    final = summary["final_px"]
+    assert ((final[0] - 300.0) ** 2 + (final[1] - 560.0) ** 2) ** 0.5 <= 30.0
+
+
+def test_qnav_run_cli_in_its_own_process(tmp_path):
+    sim = start_sim(EVAL_EPISODE)
+    try:
+        r = qnav(
+            "run",
+            "--model",
+            str(model_path()),
+            "--connect",
+            runtime_url(sim),
+            "--log",
+            str(tmp_path),
+            "--budget-ms",
+            "50",
+        )
+    finally:
+        sim.stop()
+    assert r.returncode == 0, r.stderr
+    assert "qnav run: goal after" in r.stdout and "step latency ms" in r.stdout
+    summaries = list(tmp_path.glob("qnav-run-*.json"))
+    tlogs = list(tmp_path.glob("qnav-run-*.tlog"))
+    assert len(summaries) == len(tlogs) == 1
+    summary = json.loads(summaries[0].read_text())
+    assert summary["outcome"] == "goal" and summary["tlog"] == tlogs[0].name
+    for key in ("p50", "p99", "p99.9", "max"):
+        assert summary["latency_us"]["telemetry_in_to_setpoint_out"][key] > 0
+    setpoints = sent_setpoints(tlogs[0])
+    assert len(setpoints) == summary["steps"]
+    assert all(
+        m.type_mask == protocol.SETPOINT_TYPE_MASK and m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+        for _, m in setpoints
+    )
+    kinds = {m.get_type() for _, m in tlog_messages(tlogs[0]) if m.get_srcComponent() == 191}
+    assert {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"} <= kinds
+    heartbeat = next(
+        m for _, m in tlog_messages(tlogs[0]) if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
+    )
+    assert heartbeat.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+
+
+def test_qnav_demo_writes_runs_demo(tmp_path):
+    out = tmp_path / "demo"
+    r = qnav("demo", "--model", str(model_path()), "--out", str(out), "--speedup", "4", timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for name in ("path.png", "sim.tlog", "run.tlog", "summary.json", "sim.json"):
+        assert (out / name).is_file(), name
+        assert str(out / name) in r.stdout
+    assert (out / "path.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((out / "summary.json").read_text())["outcome"] == "goal"
+    sim_summary = json.loads((out / "sim.json").read_text())
+    assert sim_summary["episodes"][-1]["outcome"] == "goal"
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []  # no leftovers
+    assert "step    1" in r.stdout  # progress
+
+
+def test_path_png_is_a_valid_image(tmp_path):
+    """The demo's PNG encoder round-trips through an independent decoder (zlib + the PNG layout)."""
+    import struct
+    import zlib
+
+    import numpy as np
+    from qnav.runtime.demo import encode_png
+
+    img = np.random.default_rng(0).integers(0, 256, size=(7, 5, 3), dtype=np.uint8)
+    data = encode_png(img)
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, chunks = 8, {}
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos : pos + 4])
+        kind = data[pos + 4 : pos + 8]
+        body = data[pos + 8 : pos + 8 + length]
+        assert struct.unpack(">I", data[pos + 8 + length : pos + 12 + length])[0] == zlib.crc32(kind + body)
+        chunks[kind] = body
+        pos += 12 + length
+    w, h = struct.unpack(">II", chunks[b"IHDR"][:8])
+    raw = np.frombuffer(zlib.decompress(chunks[b"IDAT"]), dtype=np.uint8).reshape(h, 1 + 3 * w)
+    assert (w, h) == (5, 7) and (raw[:, 0] == 0).all()
+    np.testing.assert_array_equal(raw[:, 1:].reshape(h, w, 3), img)

@@ -1,0 +1,183 @@
+"""The runtime's per-step fast paths give exactly what the reference implementations give.
+
+fill_state ≡ build_state, LoopGuard.choose_one ≡ LoopGuard.choose, SingleStateRunner ≡ OnnxPolicy.q_values,
+x25_crc ≡ pymavlink's x25crc, SetpointPacker ≡ pymavlink's pack (signed and unsigned), ScalarFrame ≡ MapFrame;
+plus the connection-string parser.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+from _runtime_helpers import model_path
+from hypothesis import given
+from hypothesis import strategies as st
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from qnav.runtime import state
+from qnav.runtime.frames import MapFrame
+from qnav.runtime.link import LinkError, SetpointPacker, parse_connection, x25_crc
+from qnav.runtime.loop import ScalarFrame
+from qnav.runtime.loop_guard import LoopGuard
+from qnav.sim import model, signing
+
+coord = st.floats(min_value=-50.0, max_value=650.0, allow_nan=False, width=64)
+grid = st.integers(min_value=0, max_value=6).map(lambda i: 100.0 * i)  # ties are common on a grid
+odd = st.sampled_from([math.nan, math.inf, -math.inf, 1e300])
+point = st.tuples(st.one_of(coord, grid), st.one_of(coord, grid))
+maybe_bad_point = st.one_of(point, st.tuples(st.one_of(coord, odd), st.one_of(coord, odd)))
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # build_states squaring 1e300
+@given(
+    robot=point,
+    ranges=st.lists(st.floats(0.0, 150.0, width=64), min_size=8, max_size=8),
+    obstacles=st.lists(maybe_bad_point, max_size=12),
+    goal=point,
+)
+def test_fill_state_equals_build_state(robot, ranges, obstacles, goal):
+    expected = state.build_state(
+        np.array(robot),
+        np.array(ranges),
+        np.array(obstacles, dtype=np.float64).reshape(-1, 2),
+        np.array(goal),
+    )
+    out = np.full(state.STATE_DIM, -7.0, dtype=np.float32)
+    got = state.fill_state(out, robot[0], robot[1], ranges, obstacles, goal[0], goal[1])
+    assert got is out
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_fill_state_keeps_the_six_nearest_and_pads():
+    out = np.zeros(state.STATE_DIM, dtype=np.float32)
+    obstacles = [(float(100 + 10 * j), 100.0) for j in range(9)][::-1]
+    state.fill_state(out, 100.0, 100.0, [150.0] * 8, obstacles, 500.0, 500.0)
+    slots = out[state.OBSTACLES].reshape(-1, 2)
+    assert slots[:, 0].tolist() == [100, 110, 120, 130, 140, 150]
+    state.fill_state(out, 100.0, 100.0, [150.0] * 8, [(200.0, 100.0)], 500.0, 500.0)
+    assert out[state.OBSTACLES].reshape(-1, 2)[1:].tolist() == [list(state.PAD_POINT)] * 5
+
+
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.lists(st.floats(-5.0, 5.0, width=32), min_size=8, max_size=8),
+            st.tuples(st.integers(0, 20), st.integers(0, 20)),
+        ),
+        min_size=1,
+        max_size=30,
+    )
+)
+def test_choose_one_equals_choose(steps):
+    """Positions on a coarse lattice revisit each other, so the tabu rule is exercised."""
+    vec = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    one = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    for q, (i, j) in steps:
+        qa = np.array([q], dtype=np.float32)
+        x, y = 30.0 * i, 30.0 * j
+        a_vec = int(vec.choose(qa, np.array([[x, y]]))[0])
+        a_one = one.choose_one(qa[0].tolist(), x, y)
+        assert a_one == a_vec
+    np.testing.assert_array_equal(vec.history, one.history)
+    assert vec.head == one.head
+
+
+def test_choose_one_needs_a_single_episode():
+    with pytest.raises(ValueError):
+        LoopGuard(2, model.ACTIONS, model.B_GAIN).choose_one([0.0] * 8, 0.0, 0.0)
+
+
+def test_single_state_runner_equals_q_values():
+    from qnav.runtime.policy import OnnxPolicy
+
+    policy = OnnxPolicy(model_path())
+    runner = policy.single_state_runner()
+    rng = np.random.default_rng(1)
+    states = rng.uniform(0, 600, size=(50, state.STATE_DIM)).astype(np.float32)
+    reference = policy.q_values(states)
+    for s, q_ref in zip(states, reference, strict=True):
+        runner.state[:] = s
+        q = runner.run()
+        assert q is runner.q
+        np.testing.assert_array_equal(q, q_ref)
+
+
+@given(st.binary(min_size=0, max_size=300))
+def test_x25_crc_equals_pymavlink(data):
+    assert x25_crc(data) == mavlink.x25crc(data).crc
+
+
+@pytest.mark.parametrize("key", [None, bytes(range(32))])
+def test_setpoint_packer_is_byte_identical_to_pymavlink(key):
+    fast = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    ref = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    if key is not None:
+        signing.configure_outgoing(fast, key, 3)
+        signing.configure_outgoing(ref, key, 3)
+        ref.signing.timestamp = fast.signing.timestamp
+    packer = SetpointPacker(fast, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8)
+    rng = np.random.default_rng(0)
+    for i in range(300):  # wraps the 8-bit sequence number
+        t, n, e, d = int(rng.integers(0, 2**32)), *rng.normal(0, 50, 3).tolist()
+        got = packer.pack(t, n, e, d)
+        msg = ref.set_position_target_local_ned_encode(
+            t, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8, n, e, d, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        want = msg.pack(ref)
+        ref.seq = (ref.seq + 1) % 256
+        assert got == want, i
+    decoded = mavlink.MAVLink(None).decode(bytearray(got))
+    assert decoded.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and decoded.type_mask == 0x0DF8
+    if key is not None:
+        verifier = signing.SignatureVerifier(key)
+        assert verifier.check(got) is signing.Verdict.ACCEPTED
+
+
+@given(point, st.tuples(st.floats(-100, 100), st.floats(-100, 100)), st.sampled_from([0.1, 0.05, 0.25]))
+def test_scalar_frame_equals_map_frame(xy, offset, scale):
+    frame = MapFrame.for_map(600.0, scale=scale, offset_ne=offset)
+    fast = ScalarFrame.of(frame)
+    ne = frame.to_ned(np.array(xy))
+    assert fast.to_ned(*xy) == pytest.approx(tuple(ne), abs=1e-9)
+    assert fast.to_px(*ne) == pytest.approx(tuple(frame.to_px(ne)), abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("url", "kind", "address"),
+    [
+        ("udpin:127.0.0.1:14550", "udpin", "127.0.0.1:14550"),
+        ("udp:127.0.0.1:0", "udpin", "127.0.0.1:0"),
+        ("udpout:localhost:14550", "udpout", "localhost:14550"),
+        ("tcp:127.0.0.1:5760", "tcp", "127.0.0.1:5760"),
+        ("tcpin:127.0.0.1:5760", "tcpin", "127.0.0.1:5760"),
+        ("/dev/ttyUSB0,57600", "serial", "/dev/ttyUSB0"),
+        ("serial:/dev/ttyACM0:921600", "serial", "/dev/ttyACM0"),
+    ],
+)
+def test_connection_strings(url, kind, address):
+    c = parse_connection(url)
+    assert (c.kind, c.address) == (kind, address)
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "",
+        "14550",
+        "udpin:127.0.0.1",
+        "udpout:127.0.0.1:0",
+        "http://x:1",
+        "udpin::x",
+        "tcp:127.0.0.1:99999",
+        "some/log.tlog",
+    ],
+)
+def test_bad_connection_strings_are_one_line_errors(url):
+    with pytest.raises(LinkError) as err:
+        parse_connection(url)
+    assert "\n" not in str(err.value)
