@@ -167,6 +167,7 @@ def _inprocess_sim():
 
 @pytest.mark.parametrize("placement", ["subprocess", "in-process"])
 def test_lockstep_steps_per_second(benchmark, placement: str, capsys: pytest.CaptureFixture[str]) -> None:
+    world_before = world_steps_per_s()
     port, stop = (_subprocess_sim if placement == "subprocess" else _inprocess_sim)()
     client = LockstepClient(port)
     try:
@@ -181,7 +182,7 @@ def test_lockstep_steps_per_second(benchmark, placement: str, capsys: pytest.Cap
         client.close()
         stop()
     rate = STEPS_PER_ROUND / float(np.median(times))
-    world_rate = world_steps_per_s()
+    world_rate = float(np.mean([world_before, world_steps_per_s()]))  # the machine is shared: bracket the run
     udp_rate = udp_round_trips_per_s()
     info = {
         "machine": machine(),

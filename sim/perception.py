@@ -85,7 +85,8 @@ class PerceptionSim(SimService):
                 raise
         except BaseException:
             if self.tlog is not None:
-                self.tlog.close()
+                self.tlog.discard()
+            self.waker.close()
             raise
         self.links = [self.vehicle_link, self.runtime_link]
         self.params = ParamTable(self._param_list())

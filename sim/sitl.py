@@ -94,7 +94,8 @@ class VehicleSim(SimService):
             )
         except BaseException:
             if self.tlog is not None:
-                self.tlog.close()
+                self.tlog.discard()
+            self.waker.close()
             raise
         self.links = [self.link]
         self.mav = self.link.encoder

@@ -104,6 +104,16 @@ class TlogWriter:
                 self._file.write(frame)
             self.frames += len(frames)
 
+    def discard(self) -> None:
+        """Drop the log (the run never started): remove the temporary file, publish nothing."""
+        with self._lock:
+            if self._file is None:
+                return
+            self._file.close()
+            self._file = None
+            with contextlib.suppress(OSError):
+                os.unlink(self._tmp)
+
     def close(self) -> None:
         with self._lock:
             if self._file is None:

@@ -94,14 +94,14 @@ def _free_port(kind: int) -> socket.socket:
     return s
 
 
-def test_port_in_use_is_a_one_line_error():
+def test_port_in_use_is_a_one_line_error_and_leaves_no_log(tmp_path):
     for kind, scheme in ((socket.SOCK_DGRAM, "udpin"), (socket.SOCK_STREAM, "tcpin")):
         holder = _free_port(kind)
         try:
             port = holder.getsockname()[1]
-            assert_one_line_error(
-                qnav_sim("--mavlink", f"{scheme}:127.0.0.1:{port}"), "already in use", str(port)
-            )
+            result = qnav_sim("--mavlink", f"{scheme}:127.0.0.1:{port}", "--log", str(tmp_path / scheme))
+            assert_one_line_error(result, "already in use", str(port))
+            assert list((tmp_path / scheme).iterdir()) == []
         finally:
             holder.close()
 
