@@ -23,9 +23,9 @@ def parse_goal(text: str) -> tuple[float, float]:
     try:
         x, y = (float(p) for p in parts)
     except ValueError:
-        raise QnavError(f"--goal must be X,Y in map px (e.g. 500,80), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be X,Y in map px (e.g. 500,80), got {text!r}") from None
     if not all(v - v == 0.0 for v in (x, y)):
-        raise QnavError(f"--goal must be finite, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
     return x, y
 
 

@@ -1,0 +1,167 @@
+"""Bad input to `qnav run`: one-line error, non-zero exit, no traceback, nothing commanded.
+
+Missing or corrupt model, a model whose metadata does not fit the vehicle, an unreachable connection,
+malformed flags. The sim (a real one on loopback) proves that nothing was commanded.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+
+import pytest
+from _runtime_helpers import model_path, qnav, runtime_url, start_sim
+from qnav.runtime.cli import main
+from qnav.sim.scenario import Scenario
+
+SCENARIO = Scenario(seed=1, obstacles=4, kappa=0.0)
+
+
+def one_line_error(capsys, argv: list[str]) -> str:
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert err.startswith(f"qnav {argv[0]}: error: ") and "\n" not in err and "Traceback" not in err
+    return err
+
+
+def modified_model(tmp_path, **changes) -> str:
+    onnx = pytest.importorskip("onnx")
+    m = onnx.load(str(model_path()))
+    for prop in m.metadata_props:
+        if prop.key == "qnav":
+            meta = json.loads(prop.value)
+            meta.update(changes)
+            prop.value = json.dumps(meta)
+    path = tmp_path / "changed.onnx"
+    onnx.save(m, str(path))
+    return str(path)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_missing_model(capsys, tmp_path):
+    err = one_line_error(
+        capsys, ["run", "--model", str(tmp_path / "nope.onnx"), "--connect", "udpout:127.0.0.1:9"]
+    )
+    assert "model not found" in err
+
+
+def test_corrupt_model(capsys, tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x07 this is not a model" * 10)
+    err = one_line_error(capsys, ["run", "--model", str(bad), "--connect", "udpout:127.0.0.1:9"])
+    assert "cannot load ONNX model" in err
+
+
+def test_torch_checkpoint_is_refused(capsys, tmp_path):
+    pt = tmp_path / "model.pt"
+    pt.write_bytes(b"x")
+    err = one_line_error(capsys, ["run", "--model", str(pt), "--connect", "udpout:127.0.0.1:9"])
+    assert "exported .onnx" in err
+
+
+def test_model_without_qnav_metadata(capsys, tmp_path):
+    onnx = pytest.importorskip("onnx")
+    m = onnx.load(str(model_path()))
+    del m.metadata_props[:]
+    path = tmp_path / "plain.onnx"
+    onnx.save(m, str(path))
+    err = one_line_error(capsys, ["run", "--model", str(path), "--connect", "udpout:127.0.0.1:9"])
+    assert "no qnav metadata" in err
+
+
+def test_model_for_another_map_is_refused_before_connecting(capsys):
+    sim = start_sim(SCENARIO)
+    try:
+        err = one_line_error(
+            capsys, ["run", "--model", str(model_path()), "--connect", runtime_url(sim), "--map", "empty"]
+        )
+    finally:
+        sim.stop()
+    assert "trained on map" in err
+    assert sim.link.stats.datagrams == 0  # not a byte sent to the vehicle
+
+
+@pytest.mark.parametrize(
+    ("change", "words"), [({"px_to_m": 0.2}, "m/px"), ({"d_max": 100.0}, "range sensors")]
+)
+def test_model_that_does_not_fit_the_vehicle_commands_nothing(capsys, tmp_path, change, words):
+    path = modified_model(tmp_path, **change)
+    sim = start_sim(SCENARIO)
+    try:
+        err = one_line_error(capsys, ["run", "--model", path, "--connect", runtime_url(sim), "--quiet"])
+    finally:
+        sim.stop()
+    assert words in err
+    snap = sim.snapshot()
+    assert sim.commands_acked == 0 and sim.setpoints_received == 0
+    assert not snap["armed"] and snap["mode"] == 4
+
+
+def test_unreachable_udp_vehicle(capsys):
+    port = free_udp_port()
+    err = one_line_error(
+        capsys,
+        [
+            "run",
+            "--model",
+            str(model_path()),
+            "--connect",
+            f"udpout:127.0.0.1:{port}",
+            "--connect-timeout",
+            "0.5",
+        ],
+    )
+    assert "no vehicle heartbeat" in err
+
+
+def test_unreachable_tcp_vehicle(capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # bound, never listening: connections are refused
+        err = one_line_error(
+            capsys, ["run", "--model", str(model_path()), "--connect", f"tcp:127.0.0.1:{port}"]
+        )
+    assert f"cannot open tcp:127.0.0.1:{port}" in err
+
+
+@pytest.mark.parametrize(
+    ("flags", "words"),
+    [
+        (["--connect", "bogus"], "bad connection"),
+        (["--connect", "udpout:127.0.0.1:9", "--goal", "1,two"], "--goal"),
+        (["--connect", "udpout:127.0.0.1:9", "--budget-ms", "-1"], "--budget-ms"),
+        (["--connect", "udpout:127.0.0.1:9", "--max-steps", "0"], "--max-steps"),
+        (["--connect", "udpout:127.0.0.1:9", "--signing-link-id", "300"], "--signing-link-id"),
+    ],
+)
+def test_bad_flags(capsys, flags, words):
+    argv = ["run", "--model", str(model_path()), *flags]
+    try:
+        err = one_line_error(capsys, argv)
+    except SystemExit as exc:  # argparse rejects some flags itself (exit 2, one line)
+        assert exc.code == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert words in err
+
+
+def test_bad_signing_key_file(capsys, tmp_path):
+    key = tmp_path / "key"
+    key.write_bytes(b"short")
+    err = one_line_error(
+        capsys,
+        ["run", "--model", str(model_path()), "--connect", "udpout:127.0.0.1:9", "--signing-key", str(key)],
+    )
+    assert "signing key" in err
+
+
+def test_errors_in_a_fresh_process_have_no_traceback(tmp_path):
+    r = qnav("run", "--model", str(tmp_path / "missing.onnx"), "--connect", "udpout:127.0.0.1:9")
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr
+    assert r.stdout == ""

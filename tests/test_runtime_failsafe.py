@@ -1,0 +1,297 @@
+"""Failsafes and robustness of the runtime loop, against the real `qnav sim` over loopback UDP.
+
+Telemetry stopped mid-run → hold within the configured age; the vehicle switched out of GUIDED → no more
+setpoints; the vehicle gone → stop; over budget or failed inference → hold; malformed MAVLink and NaN
+sensors never crash the loop or produce a non-finite setpoint.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import random
+import socket
+import threading
+
+import numpy as np
+import pytest
+from _runtime_helpers import (
+    finite,
+    model_path,
+    port_of,
+    runtime_url,
+    sent_setpoints,
+    start_sim,
+    tlog_messages,
+)
+from _sim_client import SimClient
+from qnav.runtime.frames import MapFrame
+from qnav.runtime.loop import RunOptions, Telemetry
+from qnav.runtime.run_cli import drive, load_onnx_policy
+from qnav.sim.protocol import RoverMode, mavlink
+from qnav.sim.scenario import Scenario
+from qnav.train import evaluate as ev
+
+os.environ.setdefault("MAVLINK20", "1")
+
+LONG = Scenario(
+    map="default", seed=11, obstacles=4, kappa=0.0, start=(40.0, 560.0), goal=(560.0, 40.0), max_steps=300
+)
+EVAL_EPISODE = Scenario(seed=ev.EVAL_SEED, obstacles=4, kappa=0.0, max_steps=150)
+LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return load_onnx_policy(str(model_path()))
+
+
+def set_interval(client: SimClient, msg_id: int, interval_us: float) -> None:
+    client.send(
+        client.mav.command_long_encode(
+            1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval_us, 0, 0, 0, 0, 0
+        )
+    )
+
+
+def run(sim, policy, tlog, **options) -> dict:
+    options.setdefault("connect_timeout_s", 10.0)
+    try:
+        return drive(policy, runtime_url(sim), RunOptions(**options), tlog_path=tlog)
+    finally:
+        sim.stop()
+
+
+def test_telemetry_stopped_mid_run_holds_within_the_configured_age(policy, tmp_path):
+    timeout_s = 0.3
+    sim = start_sim(LONG, lockstep=False, speedup=1.0)
+    gcs = SimClient(port_of(sim))
+    timers: list[threading.Timer] = []
+
+    def at_step(p) -> None:
+        if p.step == 4 and not timers:
+            set_interval(gcs, LPN, -1)  # the vehicle stops reporting its position
+            timers.append(threading.Timer(1.5, set_interval, (gcs, LPN, 0)))  # ... and resumes
+            timers[0].start()
+
+    try:
+        summary = run(sim, policy, tmp_path / "run.tlog", progress=at_step, telemetry_timeout_s=timeout_s)
+    finally:
+        for t in timers:
+            t.cancel()
+        gcs.close()
+    assert summary["outcome"] == "goal"  # it drove on once telemetry came back
+    events = summary["failsafes"]["stale_events"]
+    assert len(events) == 1 and events[0]["age_s"] >= timeout_s and events[0]["step"] == 4
+    log = tlog_messages(tmp_path / "run.tlog")
+    positions = [(t, m) for t, m in log if m.get_type() == "LOCAL_POSITION_NED"]
+    gap_start, gap_end = None, None
+    for (t0, m0), (t1, _) in itertools.pairwise(positions):
+        if t1 - t0 > 1.0:
+            gap_start, gap_end, last = t0, t1, m0
+            break
+    assert gap_start is not None
+    hold = MapFrame.for_map(600).to_ned(np.array(events[0]["hold_px"]))
+    assert (last.x, last.y) == pytest.approx(tuple(hold), abs=1e-4)
+    late = [m for t, m in sent_setpoints(tmp_path / "run.tlog") if gap_start + timeout_s + 0.05 < t < gap_end]
+    assert late, "the hold setpoint is re-sent while telemetry is stale"
+    assert all((m.x, m.y) == pytest.approx((last.x, last.y), abs=1e-4) for m in late)
+    texts = [m.text for t, m in log if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191]
+    assert any("telemetry stale" in text for text in texts)
+
+
+def test_vehicle_switched_out_of_guided_gets_no_more_setpoints(policy, tmp_path):
+    sim = start_sim(LONG, lockstep=False, speedup=1.0)
+    gcs = SimClient(port_of(sim))
+
+    def at_step(p) -> None:
+        if p.step == 4:  # the pilot takes over: HOLD from a GCS
+            gcs.send(
+                gcs.mav.command_long_encode(
+                    1,
+                    1,
+                    mavlink.MAV_CMD_DO_SET_MODE,
+                    0,
+                    mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                    RoverMode.HOLD,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+            )
+
+    try:
+        summary = run(sim, policy, tmp_path / "run.tlog", progress=at_step)
+    finally:
+        gcs.close()
+    assert summary["outcome"] == "takeover"
+    assert sim.vehicle.mode == RoverMode.HOLD and sim.vehicle.armed  # left as the pilot set it
+    log = tlog_messages(tmp_path / "run.tlog")
+    engaged = sent_setpoints(tmp_path / "run.tlog")[0][0]
+    told = next(
+        t
+        for t, m in log
+        if t > engaged
+        and m.get_srcComponent() == 1
+        and (
+            (m.get_type() == "HEARTBEAT" and m.custom_mode == RoverMode.HOLD)
+            or (m.get_type() == "STATUSTEXT" and m.text.startswith("Mode: HOLD"))
+        )
+    )
+    after = [
+        m
+        for t, m in log
+        if t > told
+        and m.get_srcComponent() == 191
+        and m.get_type() in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG")
+    ]
+    assert after == []
+    assert summary["steps"] >= 4
+
+
+def test_vehicle_gone_stops_the_run(policy, tmp_path):
+    sim = start_sim(LONG, lockstep=False, speedup=1.0)
+
+    def at_step(p) -> None:
+        if p.step == 3:
+            sim.request_stop()
+
+    summary = run(
+        sim, policy, tmp_path / "run.tlog", progress=at_step, heartbeat_timeout_s=1.0, telemetry_timeout_s=0.3
+    )
+    assert summary["outcome"] == "link_lost"
+    assert summary["failsafes"]["stale_holds"] == 1
+
+
+def test_over_budget_steps_send_hold_setpoints(policy, tmp_path):
+    sim = start_sim(EVAL_EPISODE)
+    start = sim.env.pos
+    summary = run(sim, policy, tmp_path / "run.tlog", budget_ms=1e-6, max_steps=4)
+    assert summary["outcome"] == "max_steps" and summary["steps"] == 4
+    assert summary["misses"]["hold_over_budget"] == 4 and summary["misses"]["setpoint_after_budget"] == 4
+    assert [row[4] for row in summary["path"]] == [-1] * 4
+    np.testing.assert_allclose(sim.env.pos, start, atol=1e-3)  # held
+    assert sim.vehicle.mode == RoverMode.HOLD  # commanded at the end
+
+
+def test_failed_inference_sends_hold_setpoints(policy, tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from onnx import numpy_helper
+
+    m = onnx.load(str(model_path()))
+    for init in m.graph.initializer:
+        if init.name.endswith("bias"):
+            bias = numpy_helper.to_array(init).copy()
+            bias[0] = np.nan
+            init.CopyFrom(numpy_helper.from_array(bias, init.name))
+            break
+    bad = tmp_path / "nan.onnx"
+    onnx.save(m, str(bad))
+    sim = start_sim(EVAL_EPISODE)
+    start = sim.env.pos
+    summary = run(sim, load_onnx_policy(str(bad)), tmp_path / "run.tlog", max_steps=3)
+    assert summary["outcome"] == "max_steps"
+    assert summary["misses"]["hold_inference_failed"] == 3
+    np.testing.assert_allclose(sim.env.pos, start, atol=1e-3)
+    assert all(finite(m.x, m.y) for _, m in sent_setpoints(tmp_path / "run.tlog"))
+
+
+def _hostile_datagrams(rng: random.Random, mav) -> list[bytes]:
+    """Garbage, broken frames and well-formed frames carrying NaN/inf/nonsense values."""
+
+    def pack(msg) -> bytes:
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return frame
+
+    nan, inf = math.nan, math.inf
+    good = pack(mav.local_position_ned_encode(0, nan, 1.0, 0.0, 0.0, 0.0, 0.0))
+    out = [
+        bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))),
+        b"\xfd" * 50,
+        bytes([0xFD, 200, 0xFE]) + b"\x00" * 30,  # bad incompat flags
+        bytes([0xFD, 255, 0]) + b"\x01" * 20,  # length beyond the datagram
+        good[:-3],  # truncated
+        good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]]),  # bad CRC
+        bytes([0xFE, 9, 0, 1, 1, 0]) + b"\x00" * 9 + b"\x00\x00",  # MAVLink 1 with a wrong CRC
+        good,  # NaN position
+        pack(mav.local_position_ned_encode(0, 1.0, inf, 0.0, 0.0, 0.0, 0.0)),
+        pack(
+            mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_LOCAL_NED, 77, nan, 3.0, 0.0, 0.0, 80.0)
+        ),
+        pack(
+            mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_LOCAL_NED, 78, -inf, inf, 0.0, 0.0, 80.0)
+        ),
+        pack(mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_BODY_FRD, 79, 1.0, 1.0, 0.0, 0.0, 80.0)),
+        pack(mav.debug_vect_encode(b"GOAL", 0, nan, 10.0, 3.0)),
+        pack(mav.distance_sensor_encode(0, 0, 1500, 65535, 0, 9, 99, 255)),  # unknown orientation
+        pack(
+            mav.set_position_target_local_ned_encode(
+                0, 1, 191, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8, nan, 1.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0
+            )
+        ),
+        pack(mav.statustext_encode(6, b"\xff\xfe not utf-8 \x00")),
+    ]
+    rng.shuffle(out)
+    return [b"".join(out[:3]), *out[3:]]
+
+
+def test_malformed_mavlink_and_nan_sensors_never_crash_the_loop_or_make_a_nan_setpoint(policy, tmp_path):
+    sim = start_sim(EVAL_EPISODE)
+    forger = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)  # posing as the vehicle (no signing)
+    rng = random.Random(7)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def at_step(p) -> None:
+        target = sim.link.transport.peers[0]  # the runtime's socket, as the sim sees it
+        for datagram in _hostile_datagrams(rng, forger):
+            sock.sendto(datagram, target)
+
+    try:
+        summary = run(sim, policy, tmp_path / "run.tlog", progress=at_step)
+    finally:
+        sock.close()
+    assert summary["outcome"] == "goal"
+    link, fixed = summary["link"], summary["sanitised"]
+    assert link["junk_bytes"] > 0 and link["bad_frames"] > 0
+    for what in (
+        "position_non_finite",
+        "obstacle_non_finite",
+        "obstacle_frame",
+        "goal_non_finite",
+        "range_unknown_orientation",
+        "goal_message_invalid",
+    ):
+        assert fixed.get(what, 0) > 0, what
+    setpoints = sent_setpoints(tmp_path / "run.tlog")
+    assert setpoints and all(finite(m.x, m.y, m.z) for _, m in setpoints)
+    assert not any("finite" in reason for reason in sim.vehicle.setpoints_rejected)
+
+
+def test_telemetry_values_are_sanitised_and_counted():
+    frame = MapFrame.for_map(600)
+    tel = Telemetry(frame, 150.0, (600.0, 600.0), 500)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    north, east = frame.to_ned(np.array([100.0, 100.0]))
+    assert tel.on_position(mav.local_position_ned_encode(1000, north, east, 0, 0, 0, 0), 0)
+    assert not tel.on_position(mav.local_position_ned_encode(900, north, east, 0, 0, 0, 0), 0)  # older
+    assert not tel.on_position(mav.local_position_ned_encode(2000, math.nan, east, 0, 0, 0, 0), 0)
+    assert tel.on_position(mav.local_position_ned_encode(2000, -50.0, 500.0, 0, 0, 0, 0), 0)
+    assert (tel.x, tel.y) == (600.0, 600.0)  # clamped into the arena
+    tel.on_distance(mav.distance_sensor_encode(2000, 0, 1500, 1501, 0, 0, 0, 255))  # beyond max: no return
+    tel.on_distance(mav.distance_sensor_encode(2000, 0, 5000, 4000, 0, 1, 1, 255))  # beyond d_max: capped
+    tel.on_distance(mav.distance_sensor_encode(2000, 0, 1500, 330, 0, 2, 2, 255))
+    assert tel.ranges[:3] == [150.0, 150.0, pytest.approx(33.0)]
+    tel.on_obstacle(
+        mav.obstacle_distance_3d_encode(2000, 0, mavlink.MAV_FRAME_LOCAL_NED, 3, 1e6, -1e6, 0, 0, 1)
+    )
+    assert tel.obstacles() == [(-600.0, -600.0)]  # clamped far outside, still an obstacle
+    assert tel.sanitised == {
+        "position_out_of_order": 1,
+        "position_non_finite": 1,
+        "position_outside_arena": 1,
+        "obstacle_out_of_range": 1,
+    }
