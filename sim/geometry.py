@@ -132,39 +132,38 @@ def segment_polygon_contact(
 def _segment_polygon_contact_culled(
     p0: np.ndarray, d: np.ndarray, polys: PolygonSet
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`segment_polygon_contact` for (M, 2) segments: the same clip, run only on the segments that
-    reach a polygon's bounding circle (a step rarely comes near more than one polygon)."""
+    """:func:`segment_polygon_contact` for (M, 2) segments: the same clip, run at once over all faces for
+    just the (segment, polygon) pairs that reach the polygon's bounding circle (a step rarely comes near
+    more than one polygon). Padding faces (0·x ≤ 1) neither bound nor block, as in the dense clip."""
     m = len(p0)
+    n_poly = polys.n_polygons
     px, py, dx, dy = p0[:, 0], p0[:, 1], d[:, 0], d[:, 1]
-    length = np.sqrt(dx * dx + dy * dy)
     centres, radii = polys.bounding_circles
-    t_min = np.full(m, np.inf)
-    idx = np.full(m, -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for i, n_faces in enumerate(polys.face_counts):
-            ox, oy = px - centres[i, 0], py - centres[i, 1]
-            reach = length + (radii[i] + _CULL_SLACK)
-            near = np.flatnonzero(ox * ox + oy * oy <= reach * reach)
-            if near.size == 0:
-                continue
-            qx, qy, ex, ey = px[near], py[near], dx[near], dy[near]
-            t_lo = np.zeros(near.size)
-            t_hi = np.ones(near.size)
-            blocked = np.zeros(near.size, dtype=bool)
-            for f in range(n_faces):
-                nx, ny = polys.normals[i, f]
-                num = polys.offsets[i, f] - (nx * qx + ny * qy)
-                den = nx * ex + ny * ey
-                t = num / den
-                np.maximum(t_lo, np.where(den < 0, t, 0.0), out=t_lo)
-                np.minimum(t_hi, np.where(den > 0, t, np.inf), out=t_hi)
-                blocked |= (den == 0) & (num < 0)
-            hit = (t_lo <= t_hi + CONTACT_TOL) & ~blocked
-            t = np.where(hit, t_lo, np.inf)
-            better = t < t_min[near]
-            t_min[near[better]] = t[better]
-            idx[near[better]] = i
-    return t_min, idx
+    ox = px - centres[:, 0:1]
+    oy = py - centres[:, 1:2]  # (P, M)
+    reach = np.sqrt(dx * dx + dy * dy) + (radii + _CULL_SLACK)[:, None]
+    pairs = np.flatnonzero(ox * ox + oy * oy <= reach * reach)
+    t_all = np.full(n_poly * m, np.inf)
+    if pairs.size:
+        poly, seg = np.divmod(pairs, m)
+        nx = np.take(polys.normals[:, :, 0].T, poly, axis=1)  # (F, Q)
+        ny = np.take(polys.normals[:, :, 1].T, poly, axis=1)
+        qx, qy, ex, ey = px.take(seg), py.take(seg), dx.take(seg), dy.take(seg)
+        num = np.take(polys.offsets.T, poly, axis=1) - (nx * qx + ny * qy)
+        den = nx * ex + ny * ey
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / den
+        t_lo = np.where(den < 0, t, 0.0).max(axis=0)
+        np.maximum(t_lo, 0.0, out=t_lo)
+        t_hi = np.where(den > 0, t, np.inf).min(axis=0)
+        np.minimum(t_hi, 1.0, out=t_hi)
+        blocked = ((den == 0) & (num < 0)).any(axis=0)
+        hit = (t_lo <= t_hi + CONTACT_TOL) & ~blocked
+        t_all[pairs] = np.where(hit, t_lo, np.inf)
+    t_all = t_all.reshape(n_poly, m)
+    idx = t_all.argmin(axis=0)
+    t_min = t_all.min(axis=0)
+    return t_min, np.where(np.isfinite(t_min), idx, -1)
 
 
 def moving_disc_contact(
@@ -181,11 +180,31 @@ def moving_disc_contact(
     c0 = np.asarray(c0, dtype=np.float64)
     c1 = np.asarray(c1, dtype=np.float64)
     shape = np.broadcast_shapes(p0.shape[:-1], p1.shape[:-1], c0.shape[:-2], c1.shape[:-2])
-    t_min = np.full(shape, np.inf)
-    idx = np.full(shape, -1)
     px, py = p0[..., 0], p0[..., 1]
     dpx, dpy = p1[..., 0] - px, p1[..., 1] - py
     r2 = radius * radius
+    batch = (*shape, 2)
+    if p0.ndim == 2 and c0.ndim == 3 and c0.shape[-2] > 0 and p0.shape == p1.shape == batch and (
+        c0.shape == c1.shape == (*shape, *c0.shape[-2:])
+    ):
+        # (N, K) batch: all discs at once on (K, N) arrays (long inner axis), the same arithmetic.
+        cx, cy = c0[:, :, 0].T, c0[:, :, 1].T
+        rx, ry = px - cx, py - cy
+        vx = dpx - (c1[:, :, 0].T - cx)
+        vy = dpy - (c1[:, :, 1].T - cy)
+        a = vx * vx + vy * vy
+        b = rx * vx + ry * vy
+        cc = (rx * rx + ry * ry) - r2
+        disc = b * b - a * cc
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_enter = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+        hit_later = (cc > 0) & (a > 0) & (disc >= 0) & (t_enter >= 0) & (t_enter <= 1.0)
+        t = np.where(cc <= 0, 0.0, np.where(hit_later, t_enter, np.inf))
+        idx = t.argmin(axis=0)
+        t_min = t.min(axis=0)
+        return t_min, np.where(np.isfinite(t_min), idx, -1)
+    t_min = np.full(shape, np.inf)
+    idx = np.full(shape, -1)
     # One disc at a time on (N,) arrays: the same arithmetic as on (N, K, 2), without short-axis reductions.
     with np.errstate(divide="ignore", invalid="ignore"):
         for k in range(c0.shape[-2]):
@@ -243,8 +262,10 @@ def segments_hit_static(
 class RayCaster:
     """Exact ray casting for a fixed set of unit directions (the 8 range sensors) on one map.
 
-    The per-direction terms (``n·u`` for every face, wall reciprocals) are computed once. Loops run over
-    the short axes (faces, polygons, discs) so that every numpy op works on a whole (N, R) batch.
+    The per-direction terms (``n·u`` for every face, wall reciprocals) are computed once. A cast runs a
+    fixed, small number of numpy operations whatever the batch size: polygons and discs are culled to
+    the (origin, obstacle) pairs within reach, and polygon faces are clipped for the (ray, pair)
+    triples whose ray can meet the polygon's bounding circle, all at once.
     """
 
     def __init__(
@@ -262,25 +283,36 @@ class RayCaster:
         self.height = float(height)
         self.directions = np.asarray(directions, dtype=np.float64)
         self.d_max = float(d_max)
+        n_rays = len(self.directions)
         den = np.einsum("rk,pfk->pfr", self.directions, polys.normals)  # (P, F, R)
         with np.errstate(divide="ignore"):
             inv = 1.0 / den
         # Along a ray, face f of a polygon bounds t from below when n·u < 0 (entering), from above when
         # n·u > 0 (exiting); a face parallel to the ray (n·u = 0) blocks it when the origin is outside it.
-        self._inv_in = np.where(den < 0, inv, 0.0)
-        self._inv_out = np.where(den > 0, inv, 0.0)
-        self._off_out = np.where(den > 0, 0.0, np.inf)  # non-exiting faces put no upper bound on t
-        self._parallel = den == 0
-        self._any_parallel = bool(self._parallel.any())
-        self._stride = polys.normals.shape[1]
-        self._n_faces = list(polys.face_counts)
-        self._inv_in = self._inv_in.astype(self.dtype)
-        self._inv_out = self._inv_out.astype(self.dtype)
-        self._off_out = self._off_out.astype(self.dtype)
+        # Padding faces (0·x ≤ 1) have n·u = 0 and room 1 > 0: they never bound or block anything.
+        # Stored face-major, (F, P·R) with column p·R + r, for gathering per (polygon, ray).
+        def face_major(a: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(a.transpose(1, 0, 2).reshape(a.shape[1], -1))
+
+        self._inv_in = face_major(np.where(den < 0, inv, 0.0)).astype(self.dtype)
+        self._inv_out = face_major(np.where(den > 0, inv, 0.0)).astype(self.dtype)
+        self._off_out = face_major(np.where(den > 0, 0.0, np.inf)).astype(self.dtype)
+        self._parallel = face_major(den == 0)
+        # Face planes, (F, P).
+        self._nx = np.ascontiguousarray(polys.normals[:, :, 0].T)
+        self._ny = np.ascontiguousarray(polys.normals[:, :, 1].T)
+        self._off = np.ascontiguousarray(polys.offsets.T)
+        centres, radii = polys.bounding_circles
+        self._cx, self._cy = centres[:, 0].copy(), centres[:, 1].copy()
+        self._circle2 = (radii + _CULL_SLACK) ** 2
+        self._reach2 = (radii + self.d_max + _CULL_SLACK) ** 2
+        self._n_rays = n_rays
         u = self.directions
         with np.errstate(divide="ignore"):
             self._wall_inv = np.where(u != 0, 1.0 / u, np.inf)
         self._wall_ahead = np.where(u > 0, 1.0, 0.0) * np.array([self.width, self.height])
+        # Rays that meet the walls of axis k (u_k ≠ 0).
+        self._wall_rays = [np.flatnonzero(np.isfinite(self._wall_inv[:, k])) for k in range(2)]
 
     def cast(self, origins: np.ndarray, discs: np.ndarray | None = None, radius: float = 0.0) -> np.ndarray:
         """Distances (N, R) from origins (N, 2) along each direction to the first obstacle, capped at d_max.
@@ -292,92 +324,89 @@ class RayCaster:
         px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
         best = self._walls(px, py)
         if self.polys.n_polygons:
-            np.minimum(best, self._polygons(p), out=best)
+            np.minimum(best, self._polygons(px, py), out=best)
         if discs is not None and np.shape(discs)[-2] > 0:
             np.minimum(best, self._discs(px, py, np.asarray(discs, dtype=np.float64), radius), out=best)
         np.minimum(best, self.d_max, out=best)
         return best.T
 
     def _walls(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        best = np.full((len(self.directions), len(px)), np.inf, dtype=self.dtype)
+        best = np.full((self._n_rays, len(px)), np.inf, dtype=self.dtype)
         for k, coord in enumerate((px, py)):
-            for r in range(len(self.directions)):
-                inv = self._wall_inv[r, k]
-                if np.isfinite(inv):
-                    np.minimum(best[r], (self._wall_ahead[r, k] - coord) * inv, out=best[r])
+            rays = self._wall_rays[k]
+            t = (self._wall_ahead[rays, k][:, None] - coord) * self._wall_inv[rays, k][:, None]
+            best[rays] = np.minimum(best[rays], t)
         return np.maximum(best, 0.0, out=best)
 
-    def _polygons(self, p: np.ndarray) -> np.ndarray:
-        polys = self.polys
-        n, r = len(p), len(self.directions)
-        best = np.full((r, n), np.inf, dtype=self.dtype)
-        px, py = p[:, 0], p[:, 1]
-        centres, radii = polys.bounding_circles
-        for i, n_faces in enumerate(self._n_faces):
-            # Only origins within d_max of the polygon's bounding circle can see it.
-            ox, oy = px - centres[i, 0], py - centres[i, 1]
-            reach = radii[i] + self.d_max + _CULL_SLACK
-            near = np.flatnonzero(ox * ox + oy * oy <= reach * reach)
-            if near.size == 0:
-                continue
-            every = near.size == n
-            qx, qy = (px, py) if every else (px[near], py[near])
-            shape = (r, len(qx))
-            t_lo = np.zeros(shape, dtype=self.dtype)
-            t_hi = np.full(shape, self.d_max, dtype=self.dtype)
-            tmp = np.empty(shape, dtype=self.dtype)
-            blocked = None
-            for f in range(n_faces):
-                # The signed room n·x ≤ c leaves at each ray origin (elementwise, never a matmul: BLAS
-                # picks size-dependent kernels, and env i's readings must not depend on the batch size).
-                nx, ny = polys.normals[i, f]
-                num = (polys.offsets[i, f] - (nx * qx + ny * qy)).astype(self.dtype)[None, :]
-                np.multiply(self._inv_in[i, f][:, None], num, out=tmp)
-                np.maximum(t_lo, tmp, out=t_lo)
-                np.multiply(self._inv_out[i, f][:, None], num, out=tmp)
-                tmp += self._off_out[i, f][:, None]
-                np.minimum(t_hi, tmp, out=t_hi)
-                if self._parallel[i, f].any():
-                    b = (num < 0) & self._parallel[i, f][:, None]
-                    blocked = b if blocked is None else blocked | b
-            t_hi += CONTACT_TOL
-            hit = t_lo <= t_hi
-            if blocked is not None:
-                hit &= ~blocked
-            first = np.where(hit, t_lo, np.inf)
-            if every:
-                np.minimum(best, first, out=best)
-            else:
-                best[:, near] = np.minimum(best[:, near], first)
-        return best
+    def _polygons(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        # Gathers use np.take: several times faster than fancy indexing on these shapes.
+        n, n_rays = len(px), self._n_rays
+        # (origin, polygon) pairs within d_max of the polygon's bounding circle.
+        ox = px - self._cx[:, None]
+        oy = py - self._cy[:, None]
+        d2 = ox * ox + oy * oy  # (P, N)
+        pairs = np.flatnonzero(d2 <= self._reach2[:, None])
+        if pairs.size == 0:
+            return np.full((n_rays, n), np.inf, dtype=self.dtype)
+        pair_poly = pairs // n
+        qx, qy, qd2 = ox.take(pairs), oy.take(pairs), d2.take(pairs)
+        # Rays that can meet the bounding circle: the origin is inside it, or the circle lies ahead and
+        # the ray passes within its radius.
+        ahead = -(self.directions[:, 0:1] * qx + self.directions[:, 1:2] * qy)  # (R, Q)
+        circle2 = self._circle2.take(pair_poly)
+        meets = (qd2 <= circle2) | ((ahead >= 0) & (qd2 - ahead * ahead <= circle2))
+        triples = np.flatnonzero(meets)
+        if triples.size == 0:
+            return np.full((n_rays, n), np.inf, dtype=self.dtype)
+        ray, pair = np.divmod(triples, len(pairs))
+        poly = pair_poly.take(pair)
+        origin = pairs.take(pair) - poly * n
+        col = poly * n_rays + ray
+        # The signed room n·x ≤ c leaves at each pair's origin, (F, Q) (elementwise, never a matmul: BLAS
+        # picks size-dependent kernels, and env i's readings must not depend on the batch size).
+        pair_origin = pairs - pair_poly * n
+        room = np.take(self._off, pair_poly, axis=1) - (
+            np.take(self._nx, pair_poly, axis=1) * px.take(pair_origin)
+            + np.take(self._ny, pair_poly, axis=1) * py.take(pair_origin)
+        )
+        # The Cyrus–Beck clip of every triple over all faces at once, (F, T).
+        room = np.take(room.astype(self.dtype), pair, axis=1)
+        t_lo = (np.take(self._inv_in, col, axis=1) * room).max(axis=0)
+        np.maximum(t_lo, 0.0, out=t_lo)
+        t_out = np.take(self._inv_out, col, axis=1) * room
+        t_out += np.take(self._off_out, col, axis=1)
+        t_hi = t_out.min(axis=0)
+        np.minimum(t_hi, self.d_max, out=t_hi)
+        t_hi += CONTACT_TOL
+        hit = t_lo <= t_hi
+        hit &= ~(np.take(self._parallel, col, axis=1) & (room < 0)).any(axis=0)
+        per_poly = np.full(self.polys.n_polygons * n_rays * n, np.inf, dtype=self.dtype)
+        per_poly[(poly * n_rays + ray) * n + origin] = np.where(hit, t_lo, np.inf)
+        return per_poly.reshape(self.polys.n_polygons, n_rays * n).min(axis=0).reshape(n_rays, n)
 
     def _discs(self, px: np.ndarray, py: np.ndarray, c: np.ndarray, radius: float) -> np.ndarray:
-        ux, uy = self.directions[:, 0:1], self.directions[:, 1:2]
-        best = np.full((len(self.directions), len(px)), np.inf)
-        r2 = radius * radius
+        n, n_rays, k = len(px), self._n_rays, c.shape[1]
+        rx = c[:, :, 0].T - px  # (K, N)
+        ry = c[:, :, 1].T - py
+        d2 = rx * rx + ry * ry
         reach = self.d_max + radius + _CULL_SLACK
+        pairs = np.flatnonzero(d2 <= reach * reach)  # discs beyond d_max cannot be seen
+        if pairs.size == 0:
+            return np.full((n_rays, n), np.inf)
+        rx, ry, d2 = rx.take(pairs), ry.take(pairs), d2.take(pairs)
+        b = self.directions[:, 0:1] * rx + self.directions[:, 1:2] * ry  # (R, Q): along-ray closest approach
+        cc = d2 - radius * radius  # > 0 when the origin is outside the disc
+        disc = b * b - cc
         with np.errstate(invalid="ignore"):
-            for k in range(c.shape[1]):
-                rx = c[:, k, 0] - px
-                ry = c[:, k, 1] - py
-                d2 = rx * rx + ry * ry
-                near = np.flatnonzero(d2 <= reach * reach)  # discs beyond d_max cannot be seen
-                if near.size == 0:
-                    continue
-                every = near.size == len(px)
-                if not every:
-                    rx, ry, d2 = rx[near], ry[near], d2[near]
-                b = ux * rx + uy * ry  # (R, N): distance along the ray to the closest approach
-                cc = d2 - r2  # (N,): > 0 when the origin is outside the disc
-                disc = b * b - cc
-                t = b - np.sqrt(disc)  # NaN where the ray misses
-                t = np.where((disc >= 0) & (b >= 0), t, np.inf)
-                t = np.where(cc <= 0, 0.0, t)
-                if every:
-                    np.minimum(best, t, out=best)
-                else:
-                    best[:, near] = np.minimum(best[:, near], t)
-        return best
+            t = b - np.sqrt(disc)  # NaN where the ray misses
+        t = np.where((disc >= 0) & (b >= 0), t, np.inf)
+        t = np.where(cc <= 0, 0.0, t)
+        # pairs = disc·N + origin; slot of (disc, ray, origin) = (disc·R + ray)·N + origin.
+        disc_idx, origin = np.divmod(pairs, n)
+        slots = (disc_idx * n_rays) * n + origin + (np.arange(n_rays) * n)[:, None]
+        per_disc = np.full(k * n_rays * n, np.inf)
+        per_disc[slots] = t
+        return per_disc.reshape(k, n_rays * n).min(axis=0).reshape(n_rays, n)
 
 
 def point_polygon_distance(points: np.ndarray, polys: PolygonSet) -> np.ndarray:
@@ -482,6 +511,18 @@ class ClearanceGrid:
         self.values = values.reshape(self.nx, self.ny)
         self.half_diag = cell * np.sqrt(0.5)
         self._tables: dict[float, np.ndarray] = {}
+        self._cell_lists: dict[float, np.ndarray] = {}
+        # The exact test's edges and faces, flat (P·F,), for clear_exact.
+        a, ab = polys.starts.reshape(-1, 2), (polys.ends - polys.starts).reshape(-1, 2)
+        ab2 = np.sum(ab * ab, axis=1)
+        self._ax, self._ay = a[:, 0].copy(), a[:, 1].copy()
+        self._abx, self._aby = ab[:, 0].copy(), ab[:, 1].copy()
+        with np.errstate(divide="ignore"):
+            self._inv_ab2 = np.where(ab2 > 0, 1.0 / ab2, 0.0)  # padding edges: the vertex itself
+        self._fnx, self._fny = polys.normals[:, :, 0].reshape(-1), polys.normals[:, :, 1].reshape(-1)
+        self._foff = polys.offsets.reshape(-1)
+        # Table statuses are exact for sampled points only if no cell pokes out of the arena.
+        self._exact_cover = self.nx * self.cell == self.width and self.ny * self.cell == self.height
 
     def _table(self, margin: float) -> np.ndarray:
         """Per-cell :meth:`classify` answers for one margin (flat, int8), built on first use."""
@@ -510,9 +551,70 @@ class ClearanceGrid:
         status[~inside] = self.BLOCKED
         return status
 
+    def _cells(self, margin: float) -> np.ndarray:
+        """Flat indices of the cells that can hold points clear by ``margin`` (not BLOCKED)."""
+        cells = self._cell_lists.get(margin)
+        if cells is None:
+            cells = np.flatnonzero(self._table(float(margin)) != self.BLOCKED)
+            self._cell_lists[margin] = cells
+        return cells
+
+    def sample(self, u: np.ndarray, margin: float) -> np.ndarray:
+        """Candidate points (M, 2) from uniforms u (M, 2) in [0, 1): uniform over the cells that are not
+        BLOCKED for ``margin``.
+
+        Every point clear by ``margin`` lies in such a cell and the cells have equal areas, so keeping the
+        candidates that pass the exact test gives points uniform over the free space, like rejection
+        sampling over the whole arena, with far fewer rejections. ``u[:, 0]`` picks the cell and, by its
+        fractional part, the x offset in it; ``u[:, 1]`` the y offset. Without any such cell every point
+        lies outside the arena (so it is BLOCKED).
+        """
+        cells = self._cells(margin)
+        if cells.size == 0:
+            return np.full((len(u), 2), -1.0)
+        v = u[:, 0] * cells.size
+        k = np.minimum(v.astype(np.int64), cells.size - 1)
+        frac = v - k
+        ix, iy = np.divmod(cells[k], self.ny)
+        out = np.empty((len(u), 2))
+        out[:, 0] = (ix + frac) * self.cell
+        out[:, 1] = (iy + u[:, 1]) * self.cell
+        return out
+
+    def sample_classified(self, u: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`sample` and the points' :meth:`classify` status (int8), read off their cells."""
+        pts = self.sample(u, margin)
+        if not (self._exact_cover and margin > self.half_diag) or len(self._cells(margin)) == 0:
+            return pts, self.classify(pts, margin)
+        # A cell touching the arena boundary has its centre within half a cell of a wall, so it can be
+        # CLEAR only for margins below half a cell diagonal: here every CLEAR cell is interior and
+        # the sampled points' cells carry their exact status (UNSURE ones get the exact test).
+        cells = self._cells(margin)
+        k = np.minimum((u[:, 0] * cells.size).astype(np.int64), cells.size - 1)
+        return pts, self._table(float(margin)).take(cells.take(k))
+
     def clear_exact(self, points: np.ndarray, margin: float) -> np.ndarray:
-        """The exact answer for any points (M, 2): at least ``margin`` from every polygon and wall."""
-        return clear_of_static(points, self.polys, self.width, self.height, margin)
+        """The exact answer for any points (M, 2): at least ``margin`` from every polygon and wall.
+
+        Same as ``static_clearance(points) >= margin`` (up to rounding at the margin itself), with
+        squared edge distances and no per-polygon reductions: cheap for the few points it gets.
+        """
+        x = np.asarray(points, dtype=np.float64)
+        px, py = x[:, 0:1], x[:, 1:2]
+        wall = np.minimum(np.minimum(px, self.width - px), np.minimum(py, self.height - py))
+        ok = wall[:, 0] >= margin
+        if self.polys.n_polygons == 0 or len(x) == 0 or margin <= 0:
+            return ok  # polygon distances are ≥ 0: only walls can fail a margin ≤ 0
+        dx, dy = px - self._ax, py - self._ay
+        s = (dx * self._abx + dy * self._aby) * self._inv_ab2
+        np.maximum(s, 0.0, out=s)
+        np.minimum(s, 1.0, out=s)
+        ex = dx - s * self._abx
+        ey = dy - s * self._aby
+        close = (ex * ex + ey * ey < margin * margin).any(axis=1)
+        inside = self._fnx * px + self._fny * py <= self._foff
+        inside = inside.reshape(len(x), *self.polys.offsets.shape).all(axis=2).any(axis=1)
+        return ok & ~close & ~inside
 
     def clear(self, points: np.ndarray, margin: float) -> np.ndarray:
         x = np.asarray(points, dtype=np.float64)
@@ -522,7 +624,6 @@ class ClearanceGrid:
         if unsure.any():
             ok[unsure] = self.clear_exact(x[unsure], margin)
         return ok
-
 
 
 # ------------------------------------------------------------ circle primitives (tangents, crossings)

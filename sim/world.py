@@ -32,33 +32,25 @@ from qnav.sim import geometry, model, rng
 from qnav.sim.maps import Map, load_map
 from qnav.sim.model import Outcome
 
-#: Candidates proposed per env in one rejection-sampling attempt.
-CANDIDATES = 16
+#: Candidates proposed per env in one rejection-sampling attempt. Balls and starts are drawn from the
+#: cells of the clearance grid that can be clear (see :meth:`geometry.ClearanceGrid.sample`), so most
+#: candidates are accepted and a few per attempt suffice.
+CANDIDATES = 8
 #: Attempts of one sampling stage (one ball, the start or the goal) before the env's whole episode is
 #: redrawn. Redrawing matters: a start can leave no room for any goal (a corner next to a ball with a
 #: small λ), and retrying only the goal would then never end.
 STAGE_ATTEMPTS = 25
 #: Redraws of a whole episode before the world declares the map too crowded.
 EPISODE_TRIES = 8
-#: Total attempts per stage before giving up (for messages).
-MAX_SAMPLING_ATTEMPTS = STAGE_ATTEMPTS * EPISODE_TRIES
 #: Counter tag of episode redraws (distinct from the stage tags 100+j, 200 and 300).
 _TAG_REDRAW = 1000
 
 
-#: Ball attempts evaluated together: ball positions are accepted rarely (about 1 in 8 on the default
-#: map), so one round of 3 attempts almost always places every env's ball.
-BALL_BATCH = 3
-
-
 def _all_far(centres: np.ndarray, points: np.ndarray, min_dist: float) -> np.ndarray:
     """True where points (M, 2) are at least min_dist from each of their centres (M, K, 2)."""
-    ok = np.ones(len(points), dtype=bool)
-    for j in range(centres.shape[1]):
-        dx = centres[:, j, 0] - points[:, 0]
-        dy = centres[:, j, 1] - points[:, 1]
-        ok &= np.sqrt(dx * dx + dy * dy) >= min_dist
-    return ok
+    dx = centres[:, :, 0] - points[:, 0:1]
+    dy = centres[:, :, 1] - points[:, 1:2]
+    return (dx * dx + dy * dy >= min_dist * min_dist).all(axis=1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -198,8 +190,11 @@ class BatchWorld:
             raise WorldConfigError(f"lambda must exceed {model.MIN_START_GOAL:g} px, got {lam!r}")
         self.lam = lam_arr.copy()
 
-    def reset_envs(self, envs: np.ndarray, advance: bool = True) -> None:
-        """Start a new episode in the given envs (the next one of their streams when ``advance``)."""
+    def reset_envs(self, envs: np.ndarray, advance: bool = True, observe: bool = True) -> None:
+        """Start a new episode in the given envs (the next one of their streams when ``advance``).
+
+        ``observe=False`` leaves :attr:`obs` of those envs stale (the caller computes it).
+        """
         envs = np.asarray(envs, dtype=np.int64)
         if envs.size == 0:
             return
@@ -211,147 +206,173 @@ class BatchWorld:
         self.pos[envs] = start
         self.goal[envs] = goal
         self.steps[envs] = 0
-        self.obs[envs] = self._observe(start, balls, goal)
+        if observe:
+            self.obs[envs] = self._observe(start, balls, goal)
 
     def _sample_episodes(
         self, keys: np.ndarray, lam: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Balls, start and goal (eqs. 18–20) for each key; an env whose stages fail is redrawn whole."""
-        n = len(keys)
-        balls = np.zeros((n, self.config.n_balls, 2))
+        """Balls, start and goal (eqs. 18–20) for each key; an env whose stages fail is redrawn whole.
+
+        Stage s (ball j: tag 100 + j, start: 200, goal: 300) of an env draws the candidates of attempt a
+        from ``derive(key, tag, a)``; the first attempt's uniforms of every stage come from one call.
+        """
+        n, k = len(keys), self.config.n_balls
+        tags = np.array([*(100 + j for j in range(k)), 200, 300], dtype=np.int64)
+        balls = np.zeros((n, k, 2))
         start = np.zeros((n, 2))
         goal = np.zeros((n, 2))
         pending = np.arange(n)
         for attempt in range(EPISODE_TRIES):
-            k = keys[pending] if attempt == 0 else rng.derive(keys[pending], _TAG_REDRAW, attempt)
-            b, ok = self._sample_balls(k)
+            ek = keys[pending] if attempt == 0 else rng.derive(keys[pending], _TAG_REDRAW, attempt)
+            m = len(ek)
+            stage_keys = rng.derive(np.repeat(ek, len(tags)), np.tile(tags, m))
+            first_u = rng.uniform(rng.derive(stage_keys, 0), 2 * CANDIDATES).reshape(m, len(tags), -1)
+            stage_keys = stage_keys.reshape(m, len(tags))
+            b, ok = self._sample_balls(stage_keys[:, :k], first_u[:, :k])
             rows = np.flatnonzero(ok)
-            s, ok_s = self._sample_start(k[rows], b[rows])
+            s, ok_s = self._sample_start(stage_keys[rows, k], first_u[rows, k], b[rows])
             rows = rows[ok_s]
-            g, ok_g = self._sample_goal(k[rows], s[ok_s], b[rows], lam[pending[rows]])
+            g, ok_g = self._sample_goal(
+                stage_keys[rows, k + 1], first_u[rows, k + 1], s[ok_s], b[rows], lam[pending[rows]]
+            )
             rows = rows[ok_g]
             done = pending[rows]
             balls[done] = b[rows]
             start[done] = s[ok_s][ok_g]
             goal[done] = g[ok_g]
-            pending = np.setdiff1d(pending, done, assume_unique=True)
-            if pending.size == 0:
+            if rows.size == m:
                 return balls, start, goal
+            pending = np.setdiff1d(pending, done, assume_unique=True)
         raise WorldConfigError(
             f"could not place the episode on map {self.map.name!r} after {EPISODE_TRIES} redraws of "
-            f"{STAGE_ATTEMPTS} x {CANDIDATES} candidates (map too crowded for these options)"
+            f"{STAGE_ATTEMPTS} x {CANDIDATES} candidates per ball, start and goal (map too crowded for "
+            "these options)"
         )
 
     def _sample_points(
         self,
-        keys: np.ndarray,
-        tag: int,
+        stage_keys: np.ndarray,
+        first_u: np.ndarray,
         margin: float,
         accept: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
-        propose: Callable[[np.ndarray, np.ndarray], np.ndarray],
-        batch: int = 1,
+        propose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised rejection sampling, :data:`CANDIDATES` proposals per env and attempt.
 
         A candidate is accepted when it is at least ``margin`` from every polygon and wall and
-        ``accept(cand, rows)`` (the other conditions; None: none) holds; ``propose(u, rows)`` maps
-        uniforms (M, 2) to candidates; ``rows`` index the envs being sampled. Each env takes its first
-        accepted candidate in attempt order. ``batch`` attempts are evaluated together (the answer is
-        the same as one by one, the calls fewer). Returns the points and which envs found one within
-        :data:`STAGE_ATTEMPTS` attempts.
+        ``accept(cand, rows)`` (the other conditions; None: none) holds. ``propose(u, rows)`` maps
+        uniforms (M, 2) to candidates (default: uniform over the grid cells that can be clear for
+        ``margin``, which makes the accepted points uniform over the free space); ``rows`` index the envs
+        being sampled. Attempt 0 uses ``first_u`` (N, 2·CANDIDATES), attempt a > 0 the uniforms of
+        ``derive(stage_keys, a)``. Each env takes its first accepted candidate. Returns the points and
+        which envs found one within :data:`STAGE_ATTEMPTS` attempts.
         """
-        n = len(keys)
+        grid = self.clearance
+        n = len(stage_keys)
         out = np.zeros((n, 2))
         found = np.zeros(n, dtype=bool)
         pending = np.arange(n)
-        attempt = 0
-        while pending.size and attempt < STAGE_ATTEMPTS:
-            a = min(batch, STAGE_ATTEMPTS - attempt)
-            m, width = len(pending), a * CANDIDATES
-            counters = np.tile(np.arange(attempt, attempt + a), m)
-            attempt_keys = rng.derive(np.repeat(keys[pending], a), tag, counters)
-            u = rng.uniform(attempt_keys, 2 * CANDIDATES).reshape(-1, 2)
-            rows = np.repeat(pending, width)
-            cand = propose(u, rows)
-            status = self.clearance.classify(cand, margin)
+        slots = np.arange(CANDIDATES)
+        for attempt in range(STAGE_ATTEMPTS):
+            m = len(pending)
+            if attempt == 0:
+                u = first_u.reshape(-1, 2)
+            else:
+                u = rng.uniform(rng.derive(stage_keys[pending], attempt), 2 * CANDIDATES).reshape(-1, 2)
+            rows = np.repeat(pending, CANDIDATES) if (accept or propose) else None
+            if propose is None:
+                cand, status = grid.sample_classified(u, margin)
+            else:
+                cand = propose(u, rows)
+                status = grid.classify(cand, margin)
             if accept is not None:
-                status[~accept(cand, rows)] = geometry.ClearanceGrid.BLOCKED
-            status = status.reshape(m, width)
-            # Only unsure candidates before an env's first surely accepted one can change its pick.
-            sure = status == geometry.ClearanceGrid.CLEAR
-            first_sure = np.where(sure.any(axis=1), np.argmax(sure, axis=1), width)
-            need = (status == geometry.ClearanceGrid.UNSURE) & (np.arange(width) < first_sure[:, None])
-            if need.any():
-                flat = np.flatnonzero(need)
-                exact = self.clearance.clear_exact(cand[flat], margin)
-                grid = geometry.ClearanceGrid
-                status.reshape(-1)[flat] = np.where(exact, grid.CLEAR, grid.BLOCKED)
-            ok = status == geometry.ClearanceGrid.CLEAR
+                status[~accept(cand, rows)] = grid.BLOCKED
+            status = status.reshape(m, CANDIDATES)
+            unsure = status == grid.UNSURE
+            if unsure.any():
+                # Only unsure candidates before an env's first surely accepted one can change its pick.
+                sure = status == grid.CLEAR
+                first_sure = np.where(sure.any(axis=1), sure.argmax(axis=1), CANDIDATES)
+                need = np.flatnonzero(unsure & (slots < first_sure[:, None]))
+                if need.size:
+                    exact = grid.clear_exact(cand.take(need, axis=0), margin)
+                    status.reshape(-1)[need] = np.where(exact, grid.CLEAR, grid.BLOCKED)
+            ok = status == grid.CLEAR
             got = ok.any(axis=1)
-            first = np.argmax(ok, axis=1)
-            chosen = cand.reshape(m, width, 2)[np.arange(m), first]
+            chosen = cand.take(np.arange(m) * CANDIDATES + ok.argmax(axis=1), axis=0)
+            if attempt == 0 and got.all():
+                return chosen, got
             out[pending[got]] = chosen[got]
             found[pending[got]] = True
             pending = pending[~got]
-            attempt += a
+            if pending.size == 0:
+                break
         return out, found
 
-    def _uniform_in_arena(self, u: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        return u * self.size
-
-    def _sample_balls(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _sample_balls(self, stage_keys: np.ndarray, first_u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
-        k = cfg.n_balls
-        balls = np.zeros((len(keys), k, 2))
-        found = np.ones(len(keys), dtype=bool)
+        n, k = stage_keys.shape
+        balls = np.zeros((n, k, 2))
+        found = np.ones(n, dtype=bool)
         r = cfg.ball_radius
         gap = model.LAMBDA_MIN_GAP
         for j in range(k):
-            idx = np.flatnonzero(found)
+            idx = np.flatnonzero(found) if j else np.arange(n)
             placed = balls[idx, :j]
 
             def accept(c: np.ndarray, rows: np.ndarray, placed: np.ndarray = placed) -> np.ndarray:
                 return _all_far(placed[rows], c, 2 * r + gap)
 
-            pts, ok = self._sample_points(
-                keys[idx], 100 + j, r + gap, accept if j else None, self._uniform_in_arena, batch=BALL_BATCH
-            )
+            pts, ok = self._sample_points(stage_keys[idx, j], first_u[idx, j], r + gap, accept if j else None)
             balls[idx, j] = pts
             found[idx[~ok]] = False
         return balls, found
 
-    def _sample_start(self, keys: np.ndarray, balls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _sample_start(
+        self, stage_keys: np.ndarray, first_u: np.ndarray, balls: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         r = self.config.ball_radius
 
         def accept(q: np.ndarray, rows: np.ndarray) -> np.ndarray:
             return _all_far(balls[rows], q, r + model.START_BALL_GAP)
 
-        return self._sample_points(
-            keys, 200, model.START_CLEARANCE, accept if balls.shape[1] else None, self._uniform_in_arena
-        )
+        check = accept if balls.shape[1] else None
+        return self._sample_points(stage_keys, first_u, model.START_CLEARANCE, check)
 
     def _sample_goal(
-        self, keys: np.ndarray, start: np.ndarray, balls: np.ndarray, lam: np.ndarray
+        self,
+        stage_keys: np.ndarray,
+        first_u: np.ndarray,
+        start: np.ndarray,
+        balls: np.ndarray,
+        lam: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         r = self.config.ball_radius
         diag = float(np.hypot(*self.size))
+        everywhere = lam >= diag  # λ covers the arena: the goal is uniform over the free space
 
         def propose(u: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            # Uniform in the disc of radius λ around the start (or the whole arena when λ covers it).
+            # Uniform in the disc of radius λ around the start (free cells where λ covers the arena).
             rad = lam[rows] * np.sqrt(u[:, 0])
             ang = 2 * np.pi * u[:, 1]
             disc = start[rows] + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
-            return np.where((lam[rows] >= diag)[:, None], u * self.size, disc)
+            if not everywhere.any():
+                return disc
+            cand, _ = self.clearance.sample_classified(u, model.GOAL_CLEARANCE)
+            return np.where(everywhere[rows][:, None], cand, disc)
 
         def accept(g: np.ndarray, rows: np.ndarray) -> np.ndarray:
             dx, dy = g[:, 0] - start[rows, 0], g[:, 1] - start[rows, 1]
-            dist = np.sqrt(dx * dx + dy * dy)
-            ok = (dist > model.MIN_START_GOAL) & (dist < lam[rows])
+            dist2 = dx * dx + dy * dy
+            ok = (dist2 > model.MIN_START_GOAL**2) & (dist2 < lam[rows] ** 2)
             if balls.shape[1]:
                 ok &= _all_far(balls[rows], g, r + model.GOAL_BALL_GAP)
             return ok
 
-        return self._sample_points(keys, 300, model.GOAL_CLEARANCE, accept, propose)
+        return self._sample_points(
+            stage_keys, first_u, model.GOAL_CLEARANCE, accept, None if everywhere.all() else propose
+        )
 
     # ------------------------------------------------------------------ stepping
     def _observe(self, pos: np.ndarray, balls: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -406,36 +427,49 @@ class BatchWorld:
         t_stop = np.where(hit, t_hit, 1.0)
         new_pos = p0 + t_stop[:, None] * (p1 - p0)
         new_pos[blocked] = p0[blocked]
-        reached = (~hit) & (np.linalg.norm(new_pos - self.goal, axis=1) <= cfg.goal_radius)
+        gx, gy = new_pos[:, 0] - self.goal[:, 0], new_pos[:, 1] - self.goal[:, 1]
+        reached = (~hit) & (np.sqrt(gx * gx + gy * gy) <= cfg.goal_radius)
         outcome[reached] = Outcome.GOAL
 
         self.steps += 1
-        terminated = np.isin(outcome, (Outcome.GOAL, Outcome.BALL, Outcome.POLYGON, Outcome.WALL))
+        # GOAL, BALL, POLYGON and WALL (1..4) end the episode; RUNNING and POLYGON_CONTINUE do not.
+        terminated = (outcome >= Outcome.GOAL) & (outcome <= Outcome.WALL)
         truncated = (~terminated) & (self.steps >= cfg.max_steps)
         outcome[truncated] = Outcome.TIMEOUT
         reward = np.full(self.n, model.REWARD_STEP)
         reward[hit] = model.REWARD_COLLISION
         reward[reached] = model.REWARD_GOAL
 
-        moved = np.linalg.norm(new_pos - p0, axis=1)
+        mx, my = new_pos[:, 0] - p0[:, 0], new_pos[:, 1] - p0[:, 1]
+        moved = np.sqrt(mx * mx + my * my)
         self.pos = new_pos
         self.balls = c1
-        self.obs = self._observe(new_pos, c1, self.goal)
-        result = StepResult(
+        done = np.flatnonzero(terminated | truncated) if self.autoreset else np.zeros(0, dtype=np.int64)
+        final_obs = None
+        if done.size:
+            # Reset first, then observe the new episodes and the finished ones' last states in one cast.
+            last_pos, last_balls, last_goal = new_pos[done], c1[done], self.goal[done]
+            self.balls = c1.copy()
+            self.reset_envs(done, observe=False)
+            obs = self._observe(
+                np.concatenate([self.pos, last_pos]),
+                np.concatenate([self.balls, last_balls]),
+                np.concatenate([self.goal, last_goal]),
+            )
+            self.obs = obs[: self.n]
+            final_obs = np.full_like(self.obs, np.nan)
+            final_obs[done] = obs[self.n :]
+        else:
+            self.obs = self._observe(new_pos, c1, self.goal)
+        return StepResult(
             obs=self.obs,
             reward=reward,
             terminated=terminated,
             truncated=truncated,
             outcome=outcome,
             moved=moved,
+            final_obs=final_obs,
         )
-        done = np.flatnonzero(terminated | truncated)
-        if self.autoreset and done.size:
-            result.final_obs = np.full_like(self.obs, np.nan)
-            result.final_obs[done] = self.obs[done]
-            self.reset_envs(done)
-            result.obs = self.obs
-        return result
 
     def set_episode(
         self,
@@ -464,7 +498,7 @@ class BatchWorld:
             return c0
         u = rng.uniform(rng.derive(step_keys, rng.STREAM_BALLS), k)
         direction = np.minimum((u * model.N_ACTIONS).astype(np.int64), model.N_ACTIONS - 1)
-        c1 = c0 + self.kappa[:, None, None] * model.BALL_DIRECTIONS[direction]
+        c1 = c0 + self.kappa[:, None, None] * model.BALL_DIRECTIONS.take(direction, axis=0)
         lo = cfg.ball_radius
         hi = self.size - cfg.ball_radius
         c1 = np.where(c1 < lo, 2 * lo - c1, c1)
