@@ -114,32 +114,39 @@ class RiskModel:
         p, f = self.normals.shape[:2]
         self._flat_normals = self.normals.reshape(p * f, 2)
         self._flat_offsets = np.where(self._normal_sq > 0, self.offsets, 1e300).reshape(p * f)
-        self._cov = self.noise.covariances(64)
+        self._cov: np.ndarray
+        self._var: np.ndarray | None
+        self._grow(64)
 
     def covariances(self, steps: np.ndarray) -> np.ndarray:
         """Σ at the given step indices (M,) → (M, 2, 2)."""
         steps = np.asarray(steps, dtype=np.int64)
-        top = int(steps.max(initial=0))
-        if top >= len(self._cov):
-            self._cov = self.noise.covariances(max(top + 1, 2 * len(self._cov)))
+        self._ensure(int(steps.max(initial=0)))
         return self._cov[steps]
 
-    def _isotropic_table(self) -> np.ndarray | None:
-        c = self._cov
-        if np.all(c[:, 0, 1] == 0) and np.all(c[:, 1, 0] == 0) and np.all(c[:, 0, 0] == c[:, 1, 1]):
-            return c[:, 0, 0]
-        return None
+    def _ensure(self, top: int) -> None:
+        """Make the Σ table cover step ``top``."""
+        if top >= len(self._cov):
+            self._grow(max(top + 1, 2 * len(self._cov)))
+
+    def _grow(self, n: int) -> None:
+        """Σ[0..n−1], and σ²[0..n−1] when every Σ is isotropic (σ² I), for the fast path."""
+        c = self.noise.covariances(n - 1)
+        self._cov = c
+        iso = np.all(c[:, 0, 1] == 0) and np.all(c[:, 1, 0] == 0) and np.all(c[:, 0, 0] == c[:, 1, 1])
+        self._var = c[:, 0, 0].copy() if iso else None
 
     def risk_at_steps(self, means: np.ndarray, steps: np.ndarray) -> np.ndarray:
         """:meth:`point_risk` for states at step indices (M,), i.e. covariance Σ[step]."""
         mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
-        covs = self.covariances(steps)
-        var = self._isotropic_table()
+        steps = np.asarray(steps, dtype=np.int64)
+        self._ensure(int(steps.max(initial=0)))
+        var = self._var
         if var is None:
-            return self.point_risk(mu, covs)
-        s = var[np.asarray(steps, dtype=np.int64)]
+            return self.point_risk(mu, self._cov[steps])
+        s = var[steps]
         if not np.all(s > 0):
-            return self.point_risk(mu, covs)
+            return self.point_risk(mu, self._cov[steps])
         sigma = np.sqrt(s)[:, None]
         p = self.normals.shape[0]
         zs = []
@@ -160,8 +167,11 @@ class RiskModel:
         """
         mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
         covs = np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2)
-        isotropic = bool(np.all(covs[:, 0, 1] == 0) and np.all(covs[:, 1, 0] == 0)
-                         and np.all(covs[:, 0, 0] == covs[:, 1, 1]))
+        isotropic = bool(
+            np.all(covs[:, 0, 1] == 0)
+            and np.all(covs[:, 1, 0] == 0)
+            and np.all(covs[:, 0, 0] == covs[:, 1, 1])
+        )
         s = covs[:, 0, 0]
         zs = []
         if self.normals.shape[0]:
@@ -172,8 +182,11 @@ class RiskModel:
                 var = np.einsum("pfi,mij,pfj->mpf", self.normals, covs, self.normals)
             zs.append(_z(num, var).min(axis=-1))
         num = self.wall_offsets[None] - mu @ self.wall_normals.T
-        var = (np.repeat(s[:, None], 4, axis=1) if isotropic
-               else np.einsum("wi,mij,wj->mw", self.wall_normals, covs, self.wall_normals))
+        var = (
+            np.repeat(s[:, None], 4, axis=1)
+            if isotropic
+            else np.einsum("wi,mij,wj->mw", self.wall_normals, covs, self.wall_normals)
+        )
         zs.append(_z(num, var))
         if len(self.balls):
             rel = mu[:, None, :] - self.balls[None]  # (M, K, 2)

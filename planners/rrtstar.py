@@ -74,6 +74,7 @@ class RRTStar(Planner):
         self.children: list[list[int]] = []
         self.goal_nodes: list[int] = []
         self.total_iterations = 0
+        self._batch_row = -1
         self._samples = np.zeros((0, 2))
         self._sample_pos = 0
         self.step = (problem.noise or NoiseModel()).step
@@ -170,7 +171,13 @@ class RRTStar(Planner):
         self._connect(x, nbrs, dist, free, near)
 
     def _connect(
-        self, x: np.ndarray, cand: np.ndarray, dist: np.ndarray, free: np.ndarray, near: int
+        self,
+        x: np.ndarray,
+        cand: np.ndarray,
+        dist: np.ndarray,
+        free: np.ndarray,
+        near: int,
+        in_goal: bool | None = None,
     ) -> None:
         """Insert x with the best admissible parent among ``cand`` and rewire; ``free`` = swept check."""
         dist = np.hypot(*(self.index.points[cand] - x).T)  # one formula on every path (bitwise-stable)
@@ -195,11 +202,14 @@ class RRTStar(Planner):
                 if good and c < self.cost_to_come[j] - COST_EPS and self._rewire_still_ok(j, s):
                     self._reparent(j, new, c, s)
         assert self.problem is not None
-        if self.problem.in_goal(x)[0]:
+        if self.problem.in_goal(x)[0] if in_goal is None else in_goal:
             self.goal_nodes.append(new)
 
     def _rewire_still_ok(self, node: int, new_clock: float) -> bool:
         return True
+
+    def _precompute_batch(self, nbr0: np.ndarray, xs: np.ndarray, free_tree: np.ndarray) -> None:
+        """Hook: batch-wide work for the edges nbr0[i] → xs[i] (CC-RRT*: their risk)."""
 
     def _batch(self, size: int, clock: TerminationClock, iterations: int) -> int:
         """Up to ``size`` iterations with speculative batched queries; returns the iterations done.
@@ -229,21 +239,19 @@ class RRTStar(Planner):
         free_near = free_all[size * kk : size * kk + size]
         free_pair = np.zeros((size, size), dtype=bool)
         free_pair[ii, jj] = free_all[size * kk + size :]
-        inserted_ids: list[int] = []
-        inserted_pos: list[np.ndarray] = []
-        inserted_spec: list[int] = []  # batch index whose speculative position the vertex has, or -1
+        self._precompute_batch(nbr0, xs, free_tree)
+        in_goal = problem.in_goal(xs)
+        b_pos = np.empty((size, 2))  # vertices inserted by this batch so far
+        b_ids = np.empty(size, dtype=np.int64)
+        b_spec = np.empty(size, dtype=np.int64)  # batch index whose speculative position it has, or −1
+        m = 0
         done = 0
         for i in range(size):
             if clock.done(iterations + done):
                 break
             done += 1
             before = self.n_nodes
-            if inserted_ids:
-                pos = np.asarray(inserted_pos)
-                d_new = np.hypot(*(pos - xs_rand[i]).T)
-                fallback = bool(d_new.min() < d0[i])
-            else:
-                fallback = False
+            fallback = m > 0 and bool(np.hypot(*(b_pos[:m] - xs_rand[i]).T).min() < d0[i])
             if fallback:
                 self._iterate_one(xs_rand[i])
                 spec = -1
@@ -252,36 +260,38 @@ class RRTStar(Planner):
             else:
                 x = xs[i]
                 k_i = self._k()
-                cand = nbr0[i]
-                dist = nd0[i]
-                free = free_tree[i]
-                if inserted_ids:
-                    pos = np.asarray(inserted_pos)
-                    b_ids = np.asarray(inserted_ids)
-                    b_dist = np.hypot(*(pos - x).T)
-                    b_spec = np.asarray(inserted_spec)
-                    b_free = np.zeros(len(b_ids), dtype=bool)
-                    known = b_spec >= 0
-                    b_free[known] = free_pair[i, b_spec[known]]
-                    if (~known).any():
-                        b_free[~known] = problem.segments_free(
-                            pos[~known], np.broadcast_to(x, pos[~known].shape)
-                        )
-                    cand = np.concatenate([cand, b_ids])
-                    dist = np.concatenate([dist, b_dist])
-                    free = np.concatenate([free, b_free])
+                cand, dist, free = nbr0[i], nd0[i], free_tree[i]
+                if m:
+                    b_dist = np.hypot(*(b_pos[:m] - x).T)
+                    # Only batch vertices closer than the k-th old neighbour can enter the k nearest.
+                    threshold = nd0[i, k_i - 1] if kk >= k_i else np.inf
+                    close = np.flatnonzero(b_dist <= threshold)
+                    if close.size:
+                        spec_c = b_spec[close]
+                        free_c = np.zeros(close.size, dtype=bool)
+                        known = spec_c >= 0
+                        free_c[known] = free_pair[i, spec_c[known]]
+                        if not known.all():
+                            unknown = b_pos[close[~known]]
+                            free_c[~known] = problem.segments_free(unknown, np.broadcast_to(x, unknown.shape))
+                        cand = np.concatenate([cand, b_ids[close]])
+                        dist = np.concatenate([dist, b_dist[close]])
+                        free = np.concatenate([free, free_c])
                 keep = np.lexsort((cand, dist))[:k_i]
                 cand, dist, free = cand[keep], dist[keep], free[keep]
-                if near0[i] not in cand:
+                if not (cand == near0[i]).any():
                     cand = np.append(cand, near0[i])
                     dist = np.append(dist, np.hypot(*(x - self.index.points[near0[i]])))
                     free = np.append(free, free_near[i])
-                self._connect(x, cand, dist, free, int(near0[i]))
+                self._batch_row = i
+                self._connect(x, cand, dist, free, int(near0[i]), bool(in_goal[i]))
+                self._batch_row = -1
                 spec = i
             if self.n_nodes > before:
-                inserted_ids.append(self.n_nodes - 1)
-                inserted_pos.append(self.index.points[self.n_nodes - 1].copy())
-                inserted_spec.append(spec)
+                b_pos[m] = self.index.points[self.n_nodes - 1]
+                b_ids[m] = self.n_nodes - 1
+                b_spec[m] = spec
+                m += 1
         return done
 
     def _batch_size(self) -> int:
@@ -357,16 +367,46 @@ class CCRRTStar(RRTStar):
         self.budget = problem.risk_budget
         super()._setup(problem)
 
+    def _precompute_batch(self, nbr0: np.ndarray, xs: np.ndarray, free_tree: np.ndarray) -> None:
+        """Risk of every free edge nbr0[i] → xs[i] at the clocks of the batch start, in one call.
+
+        A cached value is used only while its parent's clock is unchanged (a rewire may lower it), so
+        results are identical to computing each edge when it is needed.
+        """
+        size, kk = nbr0.shape
+        self._pre_ids = nbr0
+        self._pre_clock = self.clock[nbr0]
+        self._pre_worst = np.full((size, kk), np.inf)
+        self._pre_via = np.zeros((size, kk))
+        rows, cols = np.nonzero(free_tree)
+        if rows.size:
+            ids = nbr0[rows, cols]
+            worst, c = self.risk.edges_max_risk(self.index.points[ids], self._pre_clock[rows, cols], xs[rows])
+            self._pre_worst[rows, cols] = worst
+            self._pre_via[rows, cols] = c
+
     def _admissible_in(
         self, cand: np.ndarray, x: np.ndarray, free: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         ok = free.copy()
         clock_via = np.zeros(len(cand))
-        if ok.any():
-            pts = self.index.points[cand[ok]]
-            worst, c = self.risk.edges_max_risk(pts, self.clock[cand[ok]], np.broadcast_to(x, pts.shape))
-            clock_via[ok] = c
-            ok[ok] = worst <= self.budget
+        worst = np.full(len(cand), np.inf)
+        todo = ok.copy()
+        i = self._batch_row
+        if i >= 0 and todo.any():
+            match = cand[:, None] == self._pre_ids[i][None, :]
+            has = match.any(axis=1)
+            col = match.argmax(axis=1)
+            cached = todo & has & (self.clock[cand] == self._pre_clock[i, col])
+            worst[cached] = self._pre_worst[i, col[cached]]
+            clock_via[cached] = self._pre_via[i, col[cached]]
+            todo &= ~cached
+        if todo.any():
+            pts = self.index.points[cand[todo]]
+            w, c = self.risk.edges_max_risk(pts, self.clock[cand[todo]], np.broadcast_to(x, pts.shape))
+            worst[todo] = w
+            clock_via[todo] = c
+        ok &= worst <= self.budget
         return ok, clock_via
 
     def _admissible_out(self, new: int, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -104,23 +104,24 @@ def test_costs_approach_the_visibility_graph_optimum():
         assert gaps[2] < 0.03, gaps
 
 
-def test_batched_rrt_star_builds_exactly_the_sequential_tree():
-    problem = Problem(load_map("default"), (50, 50), (550, 550), balls=[(300, 300), (150, 450)])
+@pytest.mark.parametrize("cls", [RRTStar, CCRRTStar])
+def test_batched_rrt_star_builds_exactly_the_sequential_tree(cls: type):
+    problem = Problem(
+        load_map("default"), (50, 50), (550, 550), balls=[(300, 300), (150, 450)], noise=NoiseModel()
+    )
     trees = []
     for max_batch in (1, 32):
-        planner = RRTStar(seed=7, max_batch=max_batch).setup(problem)
+        planner = cls(seed=7, max_batch=max_batch).setup(problem)
         res = planner.solve(Termination(iterations=1500))
+        n = planner.n_nodes
         trees.append(
-            (
-                planner.index.points[: planner.n_nodes].copy(),
-                planner.parent[: planner.n_nodes].copy(),
-                res.cost,
-            )
+            (planner.index.points[:n].copy(), planner.parent[:n].copy(), planner.clock[:n].copy(), res.cost)
         )
-    (p1, par1, c1), (p2, par2, c2) = trees
+    (p1, par1, c1, cost1), (p2, par2, c2, cost2) = trees
     assert np.array_equal(p1, p2)
     assert np.array_equal(par1, par2)
-    assert c1 == c2
+    assert np.array_equal(c1, c2)
+    assert cost1 == cost2
 
 
 def test_same_seed_same_path_and_solve_continues_the_search():
