@@ -66,6 +66,8 @@ class TrainConfig:
     """Let the fixed input layer also feed goal − robot and obstacle − robot (same function class)."""
     lr: float = 1e-4
     """Adam learning rate (paper: 1e-4)."""
+    lr_final: float = 0.0
+    """When > 0, the learning rate anneals linearly from ``lr`` to this over the run (sharper Q-values late)."""
     gamma: float = 0.99
     """Discount factor γ (paper: 0.99)."""
     n_step: int = 1
@@ -136,7 +138,7 @@ class TrainConfig:
             (self.lambda_start > model.MIN_START_GOAL, f"lambda_start must exceed {model.MIN_START_GOAL:g}"),
             (self.lambda_step >= 0, "lambda_step must be ≥ 0"),
             (self.hidden >= 1, "hidden must be ≥ 1"),
-            (self.lr > 0, "lr must be > 0"),
+            (self.lr > 0 and self.lr_final >= 0, "lr must be > 0 and lr_final ≥ 0"),
             (self.length_cost >= 0 and self.shaping >= 0, "shaping and length_cost must be ≥ 0"),
             (0 < self.gamma <= 1, "gamma must be in (0, 1]"),
             (self.n_step >= 1, "n_step must be ≥ 1"),

@@ -203,6 +203,10 @@ class Trainer:
     # ---------------------------------------------------------------- learning
     def update(self) -> float:
         cfg = self.cfg
+        if cfg.lr_final > 0:
+            frac = min(1.0, self.c.env_steps / cfg.total_env_steps)
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
         idx, weights = self.replay.sample(cfg.batch_size, beta_at(cfg, self.c.env_steps))
         rp = self.replay
         obs = torch.from_numpy(rp.obs[idx])
