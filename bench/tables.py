@@ -228,6 +228,11 @@ def make_act(cfg: TablesConfig):
     except (TypeError, ValueError):
         pass
     policy = load_policy(cfg.model, **kwargs)
+    meta = getattr(policy, "metadata", None)
+    if meta is not None and hasattr(meta, "check_fits"):
+        from qnav.sim.maps import load_map
+
+        meta.check_fits(map_hash=load_map(cfg.map).hash, source=str(cfg.model))  # a model is tied to its map
     q_fn = getattr(policy, "q_values", None) or getattr(policy, "q", None)
     return policy.act, q_fn if callable(q_fn) else None, "DQN"
 
@@ -459,6 +464,7 @@ def run_environment(cfg: TablesConfig, env: dict, want_paths: bool = False) -> d
     if want_paths:
         out["paths"] = {k: np.asarray(v).tolist() for k, v in paths.items()}
         out["env"] = {"start": start.tolist(), "goal": goal.tolist(), "balls": balls.tolist()}
+        out["env_index"] = e
     return out
 
 
@@ -478,7 +484,9 @@ def measure(cfg: TablesConfig, progress=None) -> dict:
     envs = sample_environments(cfg)
     t_start = time.perf_counter()
     results: list[dict] = []
-    payloads = [(asdict(cfg), env, env["env"] == 0) for env in envs]
+    # The figure shows the environment with the longest start–goal distance (the most to look at).
+    fig_env = max(envs, key=lambda env: float(np.hypot(*(env["goal"] - env["start"]))))["env"]
+    payloads = [(asdict(cfg), env, env["env"] == fig_env) for env in envs]
     if cfg.jobs == 1:
         for i, p in enumerate(payloads):
             results.append(_run_env_job(p))
@@ -502,7 +510,6 @@ def measure(cfg: TablesConfig, progress=None) -> dict:
     report["markdown"] = render_markdown(report, cfg)
     report["records"] = records
     report["bounds"] = bounds
-    del np
     return report
 
 
@@ -889,7 +896,7 @@ def _save_png(fig, path: Path) -> None:
 
 
 def draw_figures(report: dict, out: Path, cfg: TablesConfig) -> list[Path]:
-    """Fig. 2 style: every planner's path on environment 0, and the DQN's greedy-action quiver."""
+    """Fig. 2 style: every planner's path on one environment, and the DQN's greedy-action quiver."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -915,7 +922,9 @@ def draw_figures(report: dict, out: Path, cfg: TablesConfig) -> list[Path]:
         table, _, name = key.partition(":")
         title = (name or table).replace("DQN", dqn)
         ax.set_title(f"T{table} {title}" if name else title, fontsize=8)
-    fig.suptitle("Paths on environment 0 (T1: static, T2: noise, T3: moving balls + noise)", fontsize=9)
+    fig.suptitle(f"Paths on environment {fig_env['env_index']} (T1: static, T2: noise, T3: moving balls + noise; "
+                 "balls drawn at t = 0)", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     written = [out / "fig2_paths.png"]
     _save_png(fig, written[0])
     plt.close(fig)
@@ -925,7 +934,8 @@ def draw_figures(report: dict, out: Path, cfg: TablesConfig) -> list[Path]:
 
 
 def _quiver_figure(cfg: TablesConfig, env: dict, world_map, dqn_label: str):
-    """Greedy action of the policy at grid points (goal and balls of env 0); colour = max Q if available."""
+    """Greedy action of the policy at grid points (goal and balls of the figure environment); colour = max Q
+    when the policy has ``q_values``."""
     import matplotlib.pyplot as plt
     import numpy as np
     from qnav.runtime import state as state_layout
@@ -981,5 +991,5 @@ def _quiver_figure(cfg: TablesConfig, env: dict, world_map, dqn_label: str):
             scale=0.05,
             width=0.004,
         )
-    ax.set_title(f"{dqn_label}: greedy action per position (environment 0)", fontsize=9)
+    ax.set_title(f"{dqn_label}: greedy action per position (figure environment)", fontsize=9)
     return fig
