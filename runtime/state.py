@@ -15,6 +15,8 @@ the network, so callers pass raw px.
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 STATE_LAYOUT_VERSION = 1
@@ -88,3 +90,46 @@ def build_state(
         batch_out,
     )
     return res[0]
+
+
+def fill_state(
+    out: np.ndarray,
+    robot_x: float,
+    robot_y: float,
+    ranges: list[float],
+    obstacles: list[tuple[float, float]],
+    goal_x: float,
+    goal_y: float,
+) -> np.ndarray:
+    """The runtime's per-step fast path: one state written into ``out`` (24,) float32, no numpy temporaries.
+
+    Same values as :func:`build_state` of the same inputs (a test proves it): the real obstacles are the
+    ``obstacles`` pairs, ordered by squared distance from the robot (stable on ties), the first
+    :data:`N_OBSTACLE_SLOTS` kept; a pair with a non-finite distance counts as missing (as in
+    :func:`build_states`); empty slots get :data:`PAD_POINT`. ``out`` must be C-contiguous.
+    """
+    near = []
+    for k, (ox, oy) in enumerate(obstacles):
+        dx = ox - robot_x
+        dy = oy - robot_y
+        d = dx * dx + dy * dy
+        if d - d == 0.0:  # finite (inf − inf and NaN are NaN)
+            near.append((d, k, ox, oy))  # k breaks ties: input order, as the stable argsort
+    near.sort()
+    values = [robot_x, robot_y, *ranges]
+    for j in range(N_OBSTACLE_SLOTS):
+        if j < len(near):
+            values.append(near[j][2])
+            values.append(near[j][3])
+        else:
+            values.extend(PAD_POINT)
+    values.append(goal_x)
+    values.append(goal_y)
+    try:
+        _STATE_STRUCT.pack_into(out, 0, *values)  # float64 → float32 rounds to nearest, like numpy
+    except (OverflowError, struct.error, TypeError):
+        out[:] = values  # beyond float32 (numpy makes ±inf) or an unusual buffer
+    return out
+
+
+_STATE_STRUCT = struct.Struct(f"={STATE_DIM}f")
