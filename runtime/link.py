@@ -77,59 +77,47 @@ class SetpointPacker:
 
     Shares ``mav``'s sequence number and signing state (key, link id, timestamp counter), so frames
     from :meth:`pack` and from ``msg.pack(mav)`` interleave exactly as if pymavlink packed them all.
+    Header and payload are one ``struct`` call (the payload never ends in a zero byte when the frame
+    number is not 0, so MAVLink 2's trailing-zero truncation never shortens it); the CRC is
+    :func:`x25_crc`'s, continued over the message's CRC_EXTRA byte.
     """
 
-    def __init__(
-        self,
-        mav: mavlink.MAVLink,
-        target_system: int,
-        target_component: int,
-        coordinate_frame: int = mavlink.MAV_FRAME_LOCAL_NED,
-        type_mask: int = 0x0DF8,
-    ):
+    def __init__(self, mav: mavlink.MAVLink, target_system: int, target_component: int,
+                 coordinate_frame: int = mavlink.MAV_FRAME_LOCAL_NED, type_mask: int = 0x0DF8):
+        if coordinate_frame == 0 or _SPT.ordered_fieldnames[-1] != "coordinate_frame":
+            raise ValueError("SetpointPacker needs a non-zero coordinate frame as the last payload byte")
         self.mav = mav
-        self._payload = _SPT.unpacker  # wire order, little-endian
-        self._crc_extra = bytes([_SPT.crc_extra])
-        self._msgid = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
-        fixed = {
-            "target_system": target_system,
-            "target_component": target_component,
-            "coordinate_frame": coordinate_frame,
-            "type_mask": type_mask,
-        }
+        self._frame = struct.Struct(_HEADER.format + _SPT.unpacker.format.lstrip("<"))
+        self._length = _SPT.unpacker.size
+        self._crc_extra = bytes([_REVERSE_BITS[_SPT.crc_extra]])  # bit-reversed, for crc_hqx
+        msgid = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+        fixed = {"target_system": target_system, "target_component": target_component,
+                 "coordinate_frame": coordinate_frame, "type_mask": type_mask}
         names = list(_SPT.ordered_fieldnames)
-        self._template = [fixed.get(n, 0.0 if n != "time_boot_ms" else 0) for n in names]
-        self._slots = tuple(names.index(n) for n in ("time_boot_ms", "x", "y", "z"))
+        # header: magic, length, incompat flags, compat flags, seq, sysid, compid, msgid low 16, msgid high 8
+        self._header = [_V2, self._length, 0, 0, 0, mav.srcSystem, mav.srcComponent, msgid & 0xFFFF,
+                        msgid >> 16]
+        self._values = self._header + [fixed.get(n, 0.0 if n != "time_boot_ms" else 0) for n in names]
+        h = len(self._header)
+        self._slots = tuple(h + names.index(n) for n in ("time_boot_ms", "x", "y", "z"))
 
     def pack(self, time_boot_ms: int, north: float, east: float, down: float) -> bytes:
         """One frame with position (north, east, down) metres; advances the sequence number."""
-        values = self._template
+        mav = self.mav
+        values = self._values
+        sign = mav.signing.sign_outgoing
+        values[2] = 1 if sign else 0
+        values[4] = mav.seq
+        values[5], values[6] = mav.srcSystem, mav.srcComponent
         i_time, i_x, i_y, i_z = self._slots
         values[i_time] = time_boot_ms & 0xFFFFFFFF
         values[i_x] = north
         values[i_y] = east
         values[i_z] = down
-        payload = self._payload.pack(*values)
-        if payload[-1] == 0:  # MAVLink 2 drops trailing zero bytes (keeping one)
-            payload = payload.rstrip(b"\0") or b"\0"
-        mav = self.mav
-        sign = mav.signing.sign_outgoing
-        msgid = self._msgid
-        header = _HEADER.pack(
-            _V2,
-            len(payload),
-            1 if sign else 0,
-            0,
-            mav.seq,
-            mav.srcSystem,
-            mav.srcComponent,
-            msgid & 0xFFFF,
-            msgid >> 16,
-        )
+        body = self._frame.pack(*values)
         mav.seq = (mav.seq + 1) % 256
-        body = header + payload
-        crc = x25_crc(body[1:] + self._crc_extra)
-        frame = body + crc.to_bytes(2, "little")
+        c = binascii.crc_hqx(self._crc_extra, binascii.crc_hqx(body[1:].translate(_REVERSE_BITS), 0xFFFF))
+        frame = body + bytes((_REVERSE_BITS[c >> 8], _REVERSE_BITS[c & 0xFF]))
         if sign:
             sig = mav.signing
             frame += struct.pack("<BQ", sig.link_id, sig.timestamp)[:7]
@@ -359,6 +347,12 @@ class VehicleLink:
                 if len(self._pending) > _MAX_PENDING:
                     self.stats.junk_bytes += len(self._pending)
                     self._pending.clear()
+        return out
+
+    def decode_datagram(self, data: bytes, t_ns: int = 0) -> list[tuple[object, int]]:
+        """The accepted messages of one datagram's worth of bytes (what a UDP read does with them)."""
+        out: list[tuple[object, int]] = []
+        self._scan(data, t_ns, out, final=True)
         return out
 
     def _scan(self, buf: bytes | bytearray, t_ns: int, out: list, final: bool, consumed: bool = False) -> int:

@@ -393,6 +393,76 @@ class VehicleState:
         return self.custom_mode == RoverMode.GUIDED
 
 
+# ------------------------------------------------------------------------------------- the hot path
+class StepPlanner:
+    """The per-step hot path: telemetry values → state → Q-values → action → setpoint frame.
+
+    ``runner`` is anything with a ``state`` (24,) float32 buffer, a ``q`` (8,) output and ``run()``
+    (:class:`~qnav.runtime.policy.SingleStateRunner` in the runtime; the benchmarks plug torch and numpy
+    runners into the same step). No numpy array is allocated per step.
+    """
+
+    def __init__(
+        self,
+        runner,
+        guard: LoopGuard | None,
+        moves: list[list[float]],
+        frame: ScalarFrame,
+        packer,
+        budget_ns: int,
+    ):
+        self.runner, self.guard, self.moves, self.frame, self.packer = runner, guard, moves, frame, packer
+        self.budget_ns = budget_ns
+        self.inference_ns = 0
+        self.hold_reason = ""
+        self.last_ned = (0.0, 0.0)
+
+    def plan(
+        self,
+        x: float,
+        y: float,
+        ranges: list[float],
+        obstacles: list[tuple[float, float]],
+        goal_x: float,
+        goal_y: float,
+        rx_ns: int,
+    ) -> tuple[float, float, int]:
+        """Target (x, y) px and the action (−1: hold at (x, y), see :attr:`hold_reason`)."""
+        runner = self.runner
+        S.fill_state(runner.state, x, y, ranges, obstacles, goal_x, goal_y)
+        t0 = time.perf_counter_ns()
+        try:
+            runner.run()
+            q = runner.q.tolist()
+            total = sum(q)  # NaN or ±inf if any value is (8 float32 values cannot overflow a float64)
+            ok = total - total == 0.0
+        except Exception:  # any failure of the session is a hold, not a crash
+            ok = False
+        t1 = time.perf_counter_ns()
+        self.inference_ns = t1 - t0
+        if not ok:
+            self.hold_reason = "inference"
+            return x, y, -1
+        if t1 - rx_ns > self.budget_ns:
+            self.hold_reason = "budget"
+            return x, y, -1
+        if self.guard is not None:
+            sx, sy = runner.state[0:2].tolist()  # the position as the state holds it (float32), as in eval
+            action = self.guard.choose_one(q, sx, sy)
+        else:
+            action = max(range(len(q)), key=q.__getitem__)
+        mx, my = self.moves[action]
+        return x + mx, y + my, action
+
+    def setpoint(self, time_ms: int, x: float, y: float, down: float) -> bytes | None:
+        """The SET_POSITION_TARGET_LOCAL_NED frame of target (x, y) px; None if it would not be finite."""
+        north, east = self.frame.to_ned(x, y)
+        if not (north - north == 0.0 and east - east == 0.0):
+            return None
+        self.last_ned = (north, east)
+        return self.packer.pack(time_ms, north, east, down)
+
+
 # ---------------------------------------------------------------------------------------- companion
 class Companion:
     """One run of the planner against one vehicle (see the module docstring)."""
@@ -438,6 +508,7 @@ class Companion:
         self.outcome: str | None = None
         self.outcome_detail = ""
         self._packer = None
+        self.planner: StepPlanner | None = None
         self._last_setpoint: tuple[int, float, float, float] | None = None
         self._last_send = -math.inf
         self._last_heartbeat_out = -math.inf
@@ -663,14 +734,13 @@ class Companion:
             pass
 
     def _send_setpoint(self, time_ms: int, x: float, y: float) -> bytes | None:
-        """Pack and send a setpoint at map px (x, y); never a non-finite one."""
-        north, east = self.telemetry.fast.to_ned(x, y)
-        if not (_finite(north) and _finite(east)):
-            return None
+        """Pack and send a setpoint at map px (x, y) (not logged: callers log); never a non-finite one."""
         down = self.telemetry.down
-        frame = self._packer.pack(time_ms, north, east, down)
+        frame = self.planner.setpoint(time_ms, x, y, down)
+        if frame is None:
+            return None
         self.link.write(frame)
-        self._last_setpoint = (time_ms, north, east, down)
+        self._last_setpoint = (time_ms, *self.planner.last_ned, down)
         self._last_send = time.monotonic()
         return frame
 
@@ -744,6 +814,9 @@ class Companion:
             v.component_id,
             mavlink.MAV_FRAME_LOCAL_NED,
             protocol.SETPOINT_TYPE_MASK,
+        )
+        self.planner = StepPlanner(
+            self.runner, self.guard, self.moves, self.telemetry.fast, self._packer, self.budget_ns
         )
 
     def _query_vehicle(self) -> None:
@@ -886,60 +959,41 @@ class Companion:
 
     # ------------------------------------------------------------------------------- the step
     def _step(self, rx_ns: int, decoded_ns: int) -> None:
-        """One planner step on the current telemetry: state → Q → action → setpoint (the hot path)."""
+        """One planner step on the current telemetry and its bookkeeping (the hot path is in StepPlanner)."""
         tel = self.telemetry
         x, y = tel.x, tel.y
         t_ms = tel.time_ms
         self._stepped_ms = t_ms
-        runner = self.runner
-        action = -1
-        inference_ns = 0
-        if not tel.sensors_fresh(self.options.telemetry_timeout_s * 1000.0):
-            self.holds["stale"] += 1
-            tx, ty = x, y
+        planner = self.planner
+        if tel.sensors_fresh(self.options.telemetry_timeout_s * 1000.0):
+            tx, ty, action = planner.plan(
+                x, y, tel.ranges, tel.obstacles(), self.goal[0], self.goal[1], rx_ns
+            )
+            if action < 0:
+                self.holds[planner.hold_reason] += 1
         else:
-            S.fill_state(runner.state, x, y, tel.ranges, tel.obstacles(), self.goal[0], self.goal[1])
-            t0 = time.perf_counter_ns()
-            try:
-                runner.run()
-                q = runner.q.tolist()
-                ok = all(v - v == 0.0 for v in q)
-            except Exception:
-                ok = False
-            t1 = time.perf_counter_ns()
-            inference_ns = t1 - t0
-            if not ok:
-                self.holds["inference"] += 1
-                tx, ty = x, y
-            elif t1 - rx_ns > self.budget_ns:
-                self.holds["budget"] += 1
-                tx, ty = x, y
-            else:
-                if self.guard is not None:
-                    sx, sy = runner.state[0:2].tolist()  # the position as the state holds it (float32)
-                    action = self.guard.choose_one(q, sx, sy)
-                else:
-                    action = max(range(len(q)), key=q.__getitem__)
-                mx, my = self.moves[action]
-                tx, ty = x + mx, y + my
-        frame = self._send_setpoint(t_ms, tx, ty)
+            tx, ty, action = x, y, -1
+            planner.inference_ns = 0
+            self.holds["stale"] += 1
+        frame = planner.setpoint(t_ms, tx, ty, tel.down)
+        if frame is not None:
+            self.link.write(frame)
+            self._last_setpoint = (t_ms, *planner.last_ned, tel.down)
+            self._last_send = time.monotonic()
         t_out = time.perf_counter_ns()
         self._holding_stale = False
         self.steps += 1
         step_ns = t_out - rx_ns
         if step_ns > self.budget_ns:
             self.late += 1
-        self.latency.record(step_ns, t_out - decoded_ns, inference_ns)
+        self.latency.record(step_ns, t_out - decoded_ns, planner.inference_ns)
         if frame is not None:
             self.link.log(frame)
         self.path.append([self.steps, t_ms, round(x, 4), round(y, 4), action])
         if self.options.progress is not None:
             g = self.goal
-            self.options.progress(
-                Progress(
-                    self.steps, t_ms, (x, y), g, math.hypot(x - g[0], y - g[1]), action, step_ns / 1000.0
-                )
-            )
+            dist = math.hypot(x - g[0], y - g[1])
+            self.options.progress(Progress(self.steps, t_ms, (x, y), g, dist, action, step_ns / 1000.0))
 
     # --------------------------------------------------------------------------------- summary
     def summary(self) -> dict:

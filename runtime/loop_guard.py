@@ -55,30 +55,36 @@ class LoopGuard:
         """:meth:`choose` for a guard of one episode (n = 1) without numpy temporaries: the runtime's step.
 
         ``q`` holds the 8 finite Q-values, (x, y) is the position. Same action and the same history
-        update as ``choose(q[None], [[x, y]])`` (a test proves it); scalar float64 arithmetic in the
-        same order as the vectorised version.
+        update as ``choose(q[None], [[x, y]])`` (a test proves it): actions are tried best Q first (ties
+        by index, like argmax), the first whose nominal next position is not tabu wins, all tabu → the
+        plain argmax; distances in the same float64 arithmetic as the vectorised version.
         """
         if self.n != 1:
             raise ValueError("choose_one needs a guard of one episode (n = 1)")
-        history = self.history[0].tolist()
-        best, best_q = -1, -np.inf
-        plain, plain_q = 0, q[0]
-        for a, (mx, my) in enumerate(self._move_list):
-            qa = q[a]
-            if qa > plain_q:
-                plain, plain_q = a, qa
-            cx, cy = x + mx, y + my
-            tabu = False
-            for hx, hy in history:
-                dx, dy = cx - hx, cy - hy
-                if dx * dx + dy * dy < self.radius2:  # NaN history → False
-                    tabu = True
+        slots = self.history[0]
+        history = [(hx, hy) for hx, hy in slots.tolist() if hx == hx]  # NaN: empty slot
+        best = max(range(len(q)), key=q.__getitem__)  # the first of equal maxima, like argmax
+        choice = best
+        if history and self._tabu(best, x, y, history):
+            for a in sorted(range(len(q)), key=q.__getitem__, reverse=True)[1:]:  # stable on ties
+                if not self._tabu(a, x, y, history):
+                    choice = a
                     break
-            if not tabu and (best < 0 or qa > best_q):
-                best, best_q = a, qa
-        self.history[0, self.head % self.horizon] = (x, y)
+        k = self.head % self.horizon
+        slots[k, 0] = x
+        slots[k, 1] = y
         self.head += 1
-        return plain if best < 0 else best
+        return choice
+
+    def _tabu(self, action: int, x: float, y: float, history: list[tuple[float, float]]) -> bool:
+        mx, my = self._move_list[action]
+        cx, cy = x + mx, y + my
+        r2 = self.radius2
+        for hx, hy in history:
+            dx, dy = cx - hx, cy - hy
+            if dx * dx + dy * dy < r2:
+                return True
+        return False
 
 
 class GuardedPolicy:

@@ -108,11 +108,13 @@ class SingleStateRunner:
         self._binding.bind_cpu_input(INPUT_NAME, self._input)
         self._binding.bind_output(Q_OUTPUT, "cpu", 0, np.float32, list(self._output.shape),
                                   self._output.ctypes.data)
-        self._run = session.run_with_iobinding
+        # The C++ session's method directly: InferenceSession.run_with_iobinding is a thin Python wrapper.
+        self._run = session._sess.run_with_iobinding
+        self._native_binding = self._binding._iobinding
 
     def run(self) -> np.ndarray:
         """Q-values (8,) of :attr:`state`, written into :attr:`q` (returned)."""
-        self._run(self._binding)
+        self._run(self._native_binding, None)
         return self.q
 
     def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:

@@ -181,3 +181,12 @@ def test_bad_connection_strings_are_one_line_errors(url):
     with pytest.raises(LinkError) as err:
         parse_connection(url)
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_fill_state_beyond_float32_matches_numpy():
+    out = np.zeros(state.STATE_DIM, dtype=np.float32)
+    state.fill_state(out, 1.0, 2.0, [150.0] * 8, [(1e39, 5.0)], 1e39, -1e39)
+    expected = state.build_state(np.array([1.0, 2.0]), np.full(8, 150.0), np.array([[1e39, 5.0]]),
+                                 np.array([1e39, -1e39]))
+    np.testing.assert_array_equal(out, expected)

@@ -1,0 +1,445 @@
+"""``qnav bench latency``: per-step latency of the runtime, as p50 / p99 and ratios against torch eager.
+
+Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one thread everywhere):
+
+* **state** — :func:`qnav.runtime.state.fill_state` (the runtime's fast path) and ``build_state`` (the
+  batch reference of one state);
+* **inference** — onnxruntime through the runtime's IOBinding runner, onnxruntime ``session.run``, torch
+  eager (the same three folded layers as the ONNX graph, ``inference_mode``), plain numpy matmuls
+  (preallocated outputs), and the training module ``DuelingQNet`` in torch eager;
+* **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.loop.StepPlanner`: state,
+  inference, loop guard, setpoint → LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED encode; no network) with
+  each inference back end plugged in; the torch-eager step is the baseline of the ratios;
+* **decode** — one step's telemetry datagram (8 DISTANCE_SENSOR, 4 OBSTACLE_DISTANCE_3D, DEBUG_VECT,
+  LOCAL_POSITION_NED) through the runtime link's decoder: what precedes a step in the live loop;
+* **rt-rrt\\*** — one replanning step of the RT-RRT* baseline (``RTRRTAgent.decide``: re-root, update the
+  balls, one round of a fixed number of tree expansions, take the step) on the same kind of episode.
+
+The cases are shared with the pytest-benchmark suite ``bench/test_bench_runtime.py``. Timings depend on
+the machine and its load: the table says which machine, and ratios are measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+DEFAULT_STEPS = 20_000
+DEFAULT_WARMUP = 2_000
+RRT_ITERATIONS = 20
+BASELINE = "step: torch eager"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", metavar="FILE", help="exported .onnx model (default: the shipped model)")
+    p.add_argument(
+        "--steps", type=int, default=DEFAULT_STEPS, metavar="N", help=f"timed calls per row ({DEFAULT_STEPS})"
+    )
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=DEFAULT_WARMUP,
+        metavar="N",
+        help=f"untimed calls first ({DEFAULT_WARMUP})",
+    )
+    p.add_argument("--no-torch", action="store_true", help="skip the torch rows (and the ratios)")
+    p.add_argument("--no-rrt", action="store_true", help="skip the RT-RRT* row")
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+
+
+# ------------------------------------------------------------------------------------------- cases
+@dataclass
+class Case:
+    """One row: ``fn`` is timed; ``after`` (untimed) runs after each call."""
+
+    name: str
+    fn: Callable[[], object]
+    after: Callable[[], object] | None = None
+    calls: int | None = None  # fewer calls for slow rows
+
+
+@dataclass
+class Scene:
+    """A realistic single-step input: an eval episode's start on the model's map, four balls."""
+
+    x: float
+    y: float
+    ranges: list[float]
+    obstacles: list[tuple[float, float]]
+    goal: tuple[float, float]
+    world: object = field(repr=False, default=None)
+
+
+def make_scene(n_balls: int = 4, seed: int | None = None) -> Scene:
+    from qnav.sim.world import BatchWorld, WorldConfig
+    from qnav.train.evaluate import EVAL_SEED
+
+    world = BatchWorld(
+        1, WorldConfig(n_balls=n_balls), seed=EVAL_SEED if seed is None else seed, autoreset=True
+    )
+    ranges = world.sensors()[0].tolist()
+    return Scene(
+        float(world.pos[0, 0]),
+        float(world.pos[0, 1]),
+        ranges,
+        [tuple(b) for b in world.balls[0].tolist()],
+        (float(world.goal[0, 0]), float(world.goal[0, 1])),
+        world,
+    )
+
+
+class TorchRunner:
+    """torch eager behind the runtime's runner interface (``state``, ``q``, ``run()``)."""
+
+    def __init__(self, net):
+        import numpy as np
+        import torch
+
+        self.torch, self.net = torch, net.eval()
+        self._input = np.zeros((1, 24), dtype=np.float32)
+        self.state = self._input[0]
+        self.q = np.zeros(8, dtype=np.float32)
+        self._tensor = torch.from_numpy(self._input)
+
+    def run(self):
+        with self.torch.inference_mode():
+            out = self.net(self._tensor)
+        self.q[:] = out.numpy()[0]
+        return self.q
+
+
+class NumpyRunner:
+    """The folded three-layer network as numpy matmuls into preallocated buffers."""
+
+    def __init__(self, layers):
+        import numpy as np
+
+        self.layers = [
+            (np.ascontiguousarray(w, dtype=np.float32), np.asarray(b, dtype=np.float32)) for w, b in layers
+        ]
+        self._input = np.zeros((1, 24), dtype=np.float32)
+        self.state = self._input[0]
+        self._hidden = [np.zeros((1, w.shape[1]), dtype=np.float32) for w, _ in self.layers]
+        self.q = self._hidden[-1][0]
+        self.np = np
+
+    def run(self):
+        np = self.np
+        x = self._input
+        last = len(self.layers) - 1
+        for i, ((w, b), h) in enumerate(zip(self.layers, self._hidden, strict=True)):
+            np.matmul(x, w, out=h)
+            h += b
+            if i < last:
+                np.maximum(h, 0.0, out=h)
+            x = h
+        return self.q
+
+
+def folded_layers(model_path: str | Path):
+    """(W [in, out], b) of the exported graph's three Gemm layers, read with the onnx package."""
+    import onnx
+    from onnx import numpy_helper
+
+    inits = {i.name: numpy_helper.to_array(i) for i in onnx.load(str(model_path)).graph.initializer}
+    return [(inits[f"layer{i}.weight"], inits[f"layer{i}.bias"]) for i in range(3)]
+
+
+def torch_sequential(layers):
+    """The folded network as a torch module (same weights, same function as the ONNX graph)."""
+    import torch
+    from torch import nn
+
+    mods = []
+    for i, (w, b) in enumerate(layers):
+        lin = nn.Linear(w.shape[0], w.shape[1])
+        with torch.no_grad():
+            lin.weight.copy_(torch.from_numpy(w.T.copy()))
+            lin.bias.copy_(torch.from_numpy(b.copy()))
+        mods.append(lin)
+        if i < len(layers) - 1:
+            mods.append(nn.ReLU())
+    return nn.Sequential(*mods)
+
+
+def build_cases(
+    model_path: str | Path, torch: bool = True, rrt: bool = True, rrt_iterations: int = RRT_ITERATIONS
+) -> list[Case]:
+    """Every row of the table, ready to time."""
+    import numpy as np
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    from qnav.runtime import state as S
+    from qnav.runtime.frames import MapFrame
+    from qnav.runtime.link import SetpointPacker
+    from qnav.runtime.loop import ScalarFrame, StepPlanner
+    from qnav.runtime.loop_guard import LoopGuard
+    from qnav.runtime.policy import OnnxPolicy
+
+    policy = OnnxPolicy(model_path)
+    meta = policy.metadata
+    scene = make_scene(int(meta.architecture.get("n_balls", 4)))
+    frame = ScalarFrame.of(
+        MapFrame.for_map(float(meta.architecture.get("height", 600.0)), scale=meta.px_to_m)
+    )
+    moves = (meta.b_px * np.asarray(meta.actions, dtype=np.float64)).tolist()
+    x, y, ranges, obstacles, (gx, gy) = scene.x, scene.y, scene.ranges, scene.obstacles, scene.goal
+    out = np.zeros(S.STATE_DIM, dtype=np.float32)
+    robot, r_arr, o_arr, g_arr = np.array([x, y]), np.array(ranges), np.array(obstacles), np.array([gx, gy])
+    cases = [
+        Case("state: fill_state (runtime)", lambda: S.fill_state(out, x, y, ranges, obstacles, gx, gy)),
+        Case("state: build_state (reference)", lambda: S.build_state(robot, r_arr, o_arr, g_arr)),
+    ]
+    ort_runner = policy.single_state_runner()
+    S.fill_state(ort_runner.state, x, y, ranges, obstacles, gx, gy)
+    batch = ort_runner.state.reshape(1, -1).copy()
+    cases += [
+        Case("inference: onnxruntime IOBinding (runtime)", ort_runner.run),
+        Case("inference: onnxruntime session.run", lambda: policy.q_values(batch)),
+    ]
+    layers = folded_layers(model_path)
+    runners: dict[str, object] = {"onnxruntime (runtime)": ort_runner}
+    if torch:
+        import torch as th
+
+        th.set_num_threads(1)
+        torch_runner = TorchRunner(torch_sequential(layers))
+        torch_runner.state[:] = ort_runner.state
+        runners["torch eager"] = torch_runner
+        cases.append(Case("inference: torch eager", torch_runner.run))
+        from qnav.train.network import DuelingQNet
+
+        arch = meta.architecture
+        dueling = TorchRunner(
+            DuelingQNet(
+                int(arch.get("hidden", 512)),
+                float(arch.get("width", 600.0)),
+                float(arch.get("height", 600.0)),
+                float(meta.d_max),
+                bool(arch.get("relative_features", False)),
+            )
+        )
+        dueling.state[:] = ort_runner.state
+        cases.append(Case("inference: torch eager, training module", dueling.run))
+    numpy_runner = NumpyRunner(layers)
+    numpy_runner.state[:] = ort_runner.state
+    runners["numpy"] = numpy_runner
+    cases.append(Case("inference: numpy matmul", numpy_runner.run))
+
+    for label, runner in runners.items():
+        guard = LoopGuard(1, np.asarray(meta.actions, dtype=np.float64), meta.b_px)
+        packer = SetpointPacker(mavlink.MAVLink(None, srcSystem=1, srcComponent=191), 1, 1)
+        planner = StepPlanner(runner, guard, moves, frame, packer, budget_ns=10**12)
+
+        def step(planner=planner) -> bytes:
+            tx, ty, _ = planner.plan(x, y, ranges, obstacles, gx, gy, time.perf_counter_ns())
+            return planner.setpoint(1000, tx, ty, 0.0)
+
+        cases.append(Case(f"step: {label}", step))
+
+    cases.append(_decode_case())
+    if rrt:
+        cases.append(_rrt_case(scene, rrt_iterations))
+    return cases
+
+
+def _decode_case() -> Case:
+    """One step's telemetry datagram, decoded by the runtime link (a real loopback socket, never read)."""
+    import numpy as np
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    from qnav.runtime.frames import MapFrame
+    from qnav.runtime.link import VehicleLink
+    from qnav.runtime.loop import WANTED
+    from qnav.sim import model, protocol
+
+    frame = MapFrame.for_map(600.0)
+    scene = make_scene()
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    sample = protocol.WorldSample(
+        1000, np.array(scene.ranges), np.array(scene.obstacles), np.array(scene.goal), model.GOAL_RADIUS
+    )
+    msgs = protocol.encode_world_set(mav, sample, frame, model.D_MAX, 600 * 2**0.5)
+    ne = frame.to_ned(np.array([scene.x, scene.y]))
+    msgs.append(mav.local_position_ned_encode(1000, float(ne[0]), float(ne[1]), 0.0, 0.0, 0.0, 0.0))
+    datagram = b""
+    for m in msgs:
+        datagram += m.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+    link = VehicleLink("udpin:127.0.0.1:0", wanted=WANTED)
+    return Case(f"decode: one step's telemetry ({len(msgs)} frames)", lambda: link.decode_datagram(datagram))
+
+
+def _rrt_case(scene: Scene, iterations: int) -> Case:
+    from qnav.planners.problem import Termination
+    from qnav.planners.rollout import RTRRTAgent
+
+    world = scene.world
+    agent = RTRRTAgent(Termination(iterations=iterations), seed=0)
+    agent.reset(world)
+    state = {"move": None, "steps": 0}
+
+    def decide() -> None:
+        state["move"] = agent.decide(world)
+
+    def advance() -> None:
+        if state["move"] is None:
+            return
+        r = world.step_moves(state["move"].reshape(1, 2))
+        state["steps"] += 1
+        if r.terminated[0] or r.truncated[0] or state["steps"] >= 60:
+            state["steps"] = 0
+            agent.reset(world)
+
+    return Case(f"rt-rrt*: replanning step ({iterations} expansions)", decide, advance, calls=100)
+
+
+# ------------------------------------------------------------------------------------------ timing
+def time_case(case: Case, calls: int, warmup: int):
+    """Per-call times in ns (numpy int64 array)."""
+    import numpy as np
+
+    n = case.calls if case.calls is not None else calls
+    w = min(warmup, max(10, n // 10)) if case.calls is not None else warmup
+    fn, after = case.fn, case.after
+    for _ in range(w):
+        fn()
+        if after is not None:
+            after()
+    out = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        t0 = clock()
+        fn()
+        out[i] = clock() - t0
+        if after is not None:
+            after()
+    return out
+
+
+def summarize(name: str, ns) -> dict:
+    import numpy as np
+
+    us = ns / 1000.0
+    p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
+    return {
+        "name": name,
+        "calls": len(ns),
+        "p50_us": float(p50),
+        "p99_us": float(p99),
+        "p99.9_us": float(p999),
+        "max_us": float(us.max()),
+        "mean_us": float(us.mean()),
+    }
+
+
+def add_ratios(rows: list[dict]) -> None:
+    """``x_vs_torch``: how many times faster than torch eager (step rows vs the torch step, inference rows vs
+    torch inference), at p50 and p99."""
+    by_name = {r["name"]: r for r in rows}
+    for r in rows:
+        group = r["name"].split(":")[0]
+        base = by_name.get({"step": BASELINE, "inference": "inference: torch eager"}.get(group, ""))
+        if base is None:
+            continue
+        r["x_vs_torch_p50"] = base["p50_us"] / r["p50_us"]
+        r["x_vs_torch_p99"] = base["p99_us"] / r["p99_us"]
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = ""
+    if hasattr(os, "getloadavg"):
+        load = ", load avg " + " ".join(f"{v:.2f}" for v in os.getloadavg())
+    system = f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
+    return f"{cpu}, {os.cpu_count()} cores, {system}{load}"
+
+
+def format_table(rows: list[dict], label: str) -> str:
+    lines = [
+        f"qnav bench latency — {label}",
+        f"{'':52s} {'p50 µs':>9s} {'p99 µs':>9s} {'p99.9 µs':>9s} {'max µs':>9s}  "
+        f"{'× vs torch (p50/p99)':>20s}",
+    ]
+    for r in rows:
+        ratio = f"{r['x_vs_torch_p50']:.2f} / {r['x_vs_torch_p99']:.2f}" if "x_vs_torch_p50" in r else ""
+        lines.append(
+            f"{r['name']:52s} {r['p50_us']:9.1f} {r['p99_us']:9.1f} {r['p99.9_us']:9.1f} {r['max_us']:9.1f}"
+            f"  {ratio:>20s}"
+        )
+    return "\n".join(lines)
+
+
+def default_model() -> Path:
+    from qnav.runtime.demo import shipped_model_path
+    from qnav.runtime.errors import QnavError
+
+    path = shipped_model_path()
+    if path is None:
+        raise QnavError("the shipped model models/qnav-default.onnx is missing: pass --model FILE")
+    return path
+
+
+def measure(
+    model_path: str | Path,
+    calls: int = DEFAULT_STEPS,
+    warmup: int = DEFAULT_WARMUP,
+    torch: bool = True,
+    rrt: bool = True,
+) -> dict:
+    """Build and time every case; the result as a JSON-ready dict."""
+    label = machine()
+    rows = [summarize(c.name, time_case(c, calls, warmup)) for c in build_cases(model_path, torch, rrt)]
+    add_ratios(rows)
+    return {
+        "format": "qnav-bench-latency/1",
+        "machine": label,
+        "model": str(model_path),
+        "calls": calls,
+        "rows": rows,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from qnav.runtime.errors import QnavError
+
+    if args.steps < 100 or args.warmup < 0:
+        raise QnavError("--steps must be ≥ 100 and --warmup ≥ 0")
+    model_path = Path(args.model) if args.model else default_model()
+    if not model_path.is_file():
+        raise QnavError(f"model not found: {model_path}")
+    torch = not args.no_torch
+    if torch:
+        try:
+            import onnx as _onnx  # noqa: F401
+            import torch as _  # noqa: F401
+        except ImportError:
+            raise QnavError(
+                "the torch rows need the train extra (pip install 'qnav[train]'); or pass --no-torch"
+            ) from None
+    result = measure(model_path, args.steps, args.warmup, torch, not args.no_rrt)
+    print(format_table(result["rows"], result["machine"]))
+    if args.json:
+        from qnav.sim.tlog import atomic_write_json
+
+        atomic_write_json(args.json, result)
+        print(f"results: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    from qnav.runtime.cli import main
+
+    sys.exit(main(["bench", "latency", *sys.argv[1:]]))
