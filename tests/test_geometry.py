@@ -171,6 +171,26 @@ def test_raycaster_matches_brute_force(map_name: str) -> None:
     assert not mismatches, mismatches[:10]
 
 
+def test_raycaster_is_independent_of_the_batch() -> None:
+    """Env i's readings must not depend on how many origins are cast beside it (they once did, through a
+    BLAS matmul): bit-identical one by one and in a batch, including origins on polygon boundaries."""
+    world_map = load_map("default")
+    polys = geometry.PolygonSet.from_map(world_map)
+    caster = geometry.RayCaster(polys, 600, 600, model.SENSOR_DIRECTIONS, D_MAX)
+    rng = np.random.default_rng(8)
+    p0 = rng.uniform(0, 600, (300, 2))
+    p1 = p0 + rng.uniform(-60, 60, (300, 2))
+    t, _ = geometry.segment_polygon_contact(p0, p1, polys)
+    hit = np.isfinite(t)
+    on_boundary = p0[hit] + t[hit, None] * (p1[hit] - p0[hit])  # contact points, like a stopped robot
+    origins = np.concatenate([p0, on_boundary])
+    discs = rng.uniform(0, 600, (len(origins), 4, 2))
+    batch = caster.cast(origins, discs, 30.0)
+    for i in range(len(origins)):
+        np.testing.assert_array_equal(caster.cast(origins[i : i + 1], discs[i : i + 1], 30.0)[0], batch[i])
+    assert hit.sum() > 20
+
+
 def test_raycaster_float32_is_close() -> None:
     world_map = load_map("default")
     polys = geometry.PolygonSet.from_map(world_map)
@@ -395,6 +415,37 @@ def test_clearance_is_closed_at_exact_distances(margin: float) -> None:
     ):
         assert query(exact).tolist() == [True] * 3
         assert query(closer).tolist() == [False] * 3
+
+
+@pytest.mark.parametrize("margin", [5.0, 22.0, 60.0])
+def test_clearance_grid_sampling(margin: float) -> None:
+    """ClearanceGrid.sample covers the free space (every clear point lies in a sampled cell),
+    sample_classified's statuses agree with classify, and clear_exact with static_clearance."""
+    world_map = load_map("default")
+    polys = geometry.PolygonSet.from_map(world_map)
+    grid = geometry.ClearanceGrid(polys, 600, 600)
+    u = np.random.default_rng(int(margin)).uniform(0, 1, (20_000, 2))
+    pts, status = grid.sample_classified(u, margin)
+    assert np.array_equal(status, grid.classify(pts, margin))
+    assert (status != grid.BLOCKED).all()
+    assert np.array_equal(grid.sample(u, margin), pts)
+    truth = geometry.static_clearance(pts, polys, 600, 600) >= margin
+    assert np.array_equal(grid.clear_exact(pts, margin), truth)
+    assert np.array_equal(grid.clear(pts, margin), truth)
+    assert truth.mean() > 0.5  # most candidates are usable
+    # Every clear point of the arena lies in a cell sample() can return.
+    probe = np.random.default_rng(1).uniform(0, 600, (20_000, 2))
+    clear = geometry.static_clearance(probe, polys, 600, 600) >= margin
+    assert (grid.classify(probe[clear], margin) != grid.BLOCKED).all()
+
+
+def test_clearance_grid_without_free_cells() -> None:
+    polys = geometry.PolygonSet.from_vertices(
+        [np.array([(0, 0), (600, 0), (600, 590), (0, 590)], dtype=float)]
+    )
+    grid = geometry.ClearanceGrid(polys, 600, 600)
+    pts, status = grid.sample_classified(np.full((5, 2), 0.5), 60.0)
+    assert (status == grid.BLOCKED).all() and not grid.clear(pts, 60.0).any()
 
 
 def test_segments_hit_static_combines_everything() -> None:

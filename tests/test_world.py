@@ -313,6 +313,48 @@ def test_every_sampled_goal_is_reachable_on_the_lattice(cfg: WorldConfig, count:
     assert (outcome_at_end == Outcome.GOAL).all()
 
 
+def test_a_start_without_room_for_its_goal_is_redrawn(map_file) -> None:
+    """A 30-px strip above a block: starts fit in it (clearance 5) but no goal within λ = 40 does
+    (clearance 22). Such episodes must be redrawn, not retried forever (which used to raise)."""
+    pocket = map_file([[(0, 30), (300, 30), (300, 600), (0, 600)]])
+    world = BatchWorld(500, WorldConfig(map=pocket, n_balls=0, lam=40.0), seed=0)
+    _check_starts(world)
+    for _ in range(5):
+        r = world.step(np.random.default_rng(0).integers(0, 8, 500))
+        _check_starts(world, np.flatnonzero(r.terminated | r.truncated))
+
+
+def _free_fractions(world: BatchWorld, margin: float, bins: int) -> np.ndarray:
+    """Share of the free space (clearance ≥ margin) in each of bins x bins squares, from a 1-px grid."""
+    xs = np.arange(0.5, world.map.width, 1.0)
+    pts = np.stack(np.meshgrid(xs, xs, indexing="ij"), axis=-1).reshape(-1, 2)
+    free = np.concatenate(
+        [geometry.static_clearance(c, world.polys, 600, 600) >= margin for c in np.array_split(pts, 20)]
+    )
+    counts = np.histogram2d(pts[free, 0], pts[free, 1], bins=bins, range=[[0, 600], [0, 600]])[0]
+    return counts.reshape(-1) / counts.sum()
+
+
+@pytest.mark.parametrize(
+    ("n_balls", "margin"),
+    [(0, model.START_CLEARANCE), (1, model.BALL_RADIUS + model.LAMBDA_MIN_GAP)],
+    ids=["starts", "first-ball"],
+)
+def test_episode_starts_are_uniform_over_the_free_space(n_balls: int, margin: float) -> None:
+    """Chi-square of 20 000 sampled starts (no balls) and first balls against the free area per square."""
+    from scipy import stats
+
+    world = BatchWorld(20_000, WorldConfig(n_balls=n_balls), seed=12)
+    pts = world.pos if n_balls == 0 else world.balls[:, 0]
+    expected = _free_fractions(world, margin, 6) * len(pts)
+    observed = np.histogram2d(pts[:, 0], pts[:, 1], bins=6, range=[[0, 600], [0, 600]])[0].reshape(-1)
+    keep = expected > 0
+    assert observed[~keep].sum() == 0
+    assert (
+        stats.chisquare(observed[keep], expected[keep] * observed.sum() / expected[keep].sum()).pvalue > 1e-3
+    )
+
+
 def test_crowded_map_gives_a_clear_error(map_file) -> None:
     crowded = map_file([[(0, 0), (600, 0), (600, 520), (0, 520)]])
     with pytest.raises(WorldConfigError, match="could not place") as exc:
