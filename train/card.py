@@ -68,6 +68,7 @@ def cmd_card(args: argparse.Namespace) -> int:
         "produced_by": f"qnav train --config <run>/config.toml --out {run}  (then: qnav card {run})",
         "config": cfg,
         "config_hash": ck.get("config_hash"),
+        "world_fingerprint": ck.get("world_fingerprint"),
         "seed": cfg["seed"],
         "map": ck.get("map"),
         "checkpoint": args.checkpoint,
@@ -83,7 +84,7 @@ def cmd_card(args: argparse.Namespace) -> int:
         "eval": {"episodes": args.episodes, "seed": ev.EVAL_SEED, **results},
         "training_evals": history,
     }
-    slim = {k: ck[k] for k in ("arch", "model", "config", "config_hash", "map", "counters")}
+    slim = {k: ck[k] for k in ("arch", "model", "config", "config_hash", "map", "counters", "world_fingerprint")}
     slim["last_eval"] = ck.get("last_eval")
     pt = out / f"{args.name}.pt"
     save_checkpoint(pt, slim)

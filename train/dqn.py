@@ -86,6 +86,34 @@ def world_config(cfg: TrainConfig, noise: bool | None = None, kappa: float | Non
     )
 
 
+def world_fingerprint(cfg: TrainConfig, episodes: int = 3, steps: int = 20) -> str:
+    """Hash of the training worlds' first episodes and steps (starts, goals, balls, a fixed action sequence).
+
+    Stored in checkpoints and the model card: a test recomputes it, so any change of the world's sampling
+    or dynamics that would make the shipped model impossible to regenerate is caught.
+    """
+    import hashlib
+
+    wc = world_config(cfg).replace(lam=cfg.lambda_start)
+    world = BatchWorld(cfg.n_envs, wc, seeds=[cfg.seed * TRAIN_SEED_STRIDE + i for i in range(cfg.n_envs)],
+                       autoreset=True)
+    i = np.arange(cfg.n_envs)
+    frac = 1.0 if cfg.noise else cfg.noise_fraction
+    world.noise[:] = np.floor((i + 1) * frac) > np.floor(i * frac)
+    n_moving = int(round(cfg.moving_fraction * cfg.n_envs))
+    if n_moving:
+        world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
+    h = hashlib.sha256()
+    for e in range(episodes):
+        h.update(np.round(world.obs.astype(np.float64), 3).tobytes())
+        for t in range(steps):
+            r = world.step(((i + t + e) % model.N_ACTIONS).astype(np.int64))
+            h.update(np.round(r.obs.astype(np.float64), 3).tobytes())
+            h.update(r.outcome.tobytes())
+        world.reset_envs(i)
+    return h.hexdigest()[:16]
+
+
 class TorchPolicy:
     """Greedy policy of a torch Q-network: ``act(states) -> actions``."""
 
@@ -164,6 +192,7 @@ class Trainer:
         self.replay = PrioritizedReplay(cfg.buffer_size, S.STATE_DIM, cfg.per_alpha, cfg.per_eps, self.rng)
         self.nstep = NStepBuffer(cfg.n_step, cfg.n_envs, S.STATE_DIM, cfg.gamma)
         self.c = Counters()
+        self.fingerprint = world_fingerprint(cfg)
         self.obs = self.world.obs.copy()
         self.last_loss = float("nan")
         self.metrics: list[dict] = []
@@ -259,6 +288,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "config": self.cfg.to_dict(),
             "config_hash": self.cfg.hash(),
+            "world_fingerprint": self.fingerprint,
             "map": {"name": w.map.name, "hash": w.map.hash},
             "counters": {k: v for k, v in vars(self.c).items()},
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
