@@ -36,23 +36,23 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
 
 
-def loop_env_steps_per_s(n: int, steps: int, seed: int = 0) -> float:
+def loop_env_steps_per_s(n: int, steps: int, seed: int = 0) -> tuple[float, float]:
     """Step n single Gymnasium envs in a Python loop (reset on episode end), as a user without the batch
-    world would; env-steps per second."""
+    world would; env-steps per second of wall-clock and of this process's CPU time."""
     envs = [gym.make(gym_env.ENV_ID, **OPTIONS) for _ in range(n)]
     for i, env in enumerate(envs):
         env.reset(seed=seed + i)
     actions = np.random.default_rng(seed).integers(0, 8, (steps, n))
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for row in actions:
         for env, action in zip(envs, row, strict=True):
             _, _, terminated, truncated, _ = env.step(int(action))
             if terminated or truncated:
                 env.reset()
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     for env in envs:
         env.close()
-    return n * steps / elapsed
+    return n * steps / elapsed, n * steps / cpu
 
 
 @pytest.mark.parametrize("n", [1, 64, 1024])
@@ -73,15 +73,24 @@ def test_batch_world_throughput(benchmark, n: int, capsys: pytest.CaptureFixture
         return
     seconds = benchmark.stats.stats.median
     batch_rate = n * steps / seconds
-    loop_rate = loop_env_steps_per_s(n, LOOP_STEPS[n])
+    # The same work timed in CPU seconds of this process: on a shared machine this is what the world
+    # costs; wall-clock also counts the time other processes held the cores.
+    cpu = time.process_time()
+    run()
+    batch_cpu_rate = n * steps / (time.process_time() - cpu)
+    loop_rate, loop_cpu_rate = loop_env_steps_per_s(n, LOOP_STEPS[n])
     ratio = batch_rate / loop_rate
-    rounds = benchmark.stats.stats.rounds + 1  # + the warm-up round
+    rounds = benchmark.stats.stats.rounds + 2  # + the warm-up and the CPU-timed rounds
     info = {
         "machine": machine(),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "n_envs": n,
         "env_steps_per_s": round(batch_rate),
         "loop_env_steps_per_s": round(loop_rate),
         "ratio_vs_loop": round(ratio, 1),
+        "cpu_env_steps_per_s": round(batch_cpu_rate),
+        "cpu_loop_env_steps_per_s": round(loop_cpu_rate),
+        "cpu_ratio_vs_loop": round(batch_cpu_rate / loop_cpu_rate, 1),
         "resets_per_step": round(resets[0] / (rounds * steps * n), 3),
         "target_env_steps_per_s": TARGET_STEPS_PER_S if n == 1024 else None,
         "target_ratio": TARGET_RATIO if n == 1024 else None,
@@ -89,7 +98,8 @@ def test_batch_world_throughput(benchmark, n: int, capsys: pytest.CaptureFixture
     benchmark.extra_info.update(info)
     with capsys.disabled():
         print(
-            f"\n[bench_world] N={n:5d}: {batch_rate:10.0f} env-steps/s batch, {loop_rate:8.0f} env-steps/s "
-            f"loop of single Gymnasium envs, ratio {ratio:6.1f}x "
-            f"({info['resets_per_step']:.3f} resets per env-step; {info['machine']})"
+            f"\n[bench_world] N={n:5d}: batch {batch_rate:9.0f} env-steps/s (CPU time {batch_cpu_rate:9.0f}), "
+            f"loop of single Gymnasium envs {loop_rate:7.0f} (CPU {loop_cpu_rate:7.0f}), "
+            f"ratio {ratio:6.1f}x; {info['resets_per_step']:.3f} resets per env-step; {info['machine']}, "
+            f"load {info['load_average_1min']}"
         )

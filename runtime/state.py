@@ -58,13 +58,17 @@ def build_states(
     if k == 0:
         out[:, OBSTACLES] = slots.reshape(n, -1)
         return out
-    dist2 = np.sum((obstacles - robot[:, None, :]) ** 2, axis=-1)
+    # Component-wise and with flat takes: numpy's short-axis sums and take_along_axis are slow here.
+    dx = obstacles[:, :, 0] - robot[:, 0:1]
+    dy = obstacles[:, :, 1] - robot[:, 1:2]
+    dist2 = dx * dx + dy * dy
     if valid is not None:
         dist2 = np.where(valid, dist2, np.inf)
     order = np.argsort(dist2, axis=1, kind="stable")[:, :N_OBSTACLE_SLOTS]
-    chosen = np.take_along_axis(obstacles, order[..., None], axis=1)
-    real = np.isfinite(np.take_along_axis(dist2, order, axis=1))
-    m = chosen.shape[1]
+    m = order.shape[1]
+    flat = (np.arange(n)[:, None] * k + order).reshape(-1)
+    chosen = obstacles.reshape(-1, 2).take(flat, axis=0).reshape(n, m, 2)
+    real = np.isfinite(dist2.reshape(-1).take(flat)).reshape(n, m)
     slots[:, :m] = np.where(real[..., None], chosen, PAD_POINT)
     out[:, OBSTACLES] = slots.reshape(n, -1)
     return out
