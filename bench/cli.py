@@ -12,7 +12,8 @@ import importlib
 
 #: subcommand → (module, help)
 SUBCOMMANDS = {
-    "latency": ("qnav.bench.latency", "per-step latency of the runtime: state build, inference, full step (p50/p99, ratios)"),
+    "latency": ("qnav.bench.latency",
+                "per-step latency of the runtime: state build, inference, full step (p50/p99, ratios)"),
     "tables": ("qnav.bench.tables", "reproduce the paper's comparison tables (DQN vs sampling-based planners)"),
 }
 

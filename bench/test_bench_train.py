@@ -48,7 +48,8 @@ def test_learner_update(benchmark, trainer):
     upd = benchmark.stats.stats.median
     benchmark.extra_info.update(machine=MACHINE, updates_per_s=round(1 / upd, 1), batch=trainer.cfg.batch_size,
                                 update_over_forward=round(upd / fwd, 2))
-    print(f"\nlearner: {1 / upd:.1f} updates/s (batch {trainer.cfg.batch_size}), {upd / fwd:.2f}x one forward; {MACHINE}")
+    print(f"\nlearner: {1 / upd:.1f} updates/s (batch {trainer.cfg.batch_size}), "
+          f"{upd / fwd:.2f}x one forward; {MACHINE}")
 
 
 def test_collection_step(benchmark, trainer):

@@ -11,15 +11,14 @@ Both folds are exact algebra; the verification below bounds what float rounding 
 
 from __future__ import annotations
 
-import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 from qnav.runtime import state as S
 from qnav.runtime.errors import QnavError
+from qnav.runtime.fileio import FileWriteError, atomic_write_bytes
 from qnav.runtime.model_metadata import ACTION_OUTPUT, INPUT_NAME, METADATA_KEY, Q_OUTPUT, ModelMetadata
 
 DEFAULT_OPSET = 17
@@ -75,28 +74,6 @@ def build_model(layers: list[tuple[np.ndarray, np.ndarray]], metadata: ModelMeta
     m.doc_string = "qnav dueling Double-DQN planner: raw 24-d state in px -> Q-values of the 8 paper actions"
     onnx.checker.check_model(m, full_check=True)
     return m
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise ExportError(f"cannot write {path}: folder {path.parent} does not exist")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise ExportError(f"cannot write {path}: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise ExportError(f"cannot write {path}: {exc.strerror}") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass
@@ -162,7 +139,6 @@ def export_checkpoint(
     """Export ``checkpoint`` to ``out`` (atomically), after verifying ORT against torch."""
     import onnx
     import torch
-
     from qnav.runtime.cli import qnav_version
     from qnav.runtime.frames import DEFAULT_SCALE_M_PER_PX
     from qnav.sim import model as M
@@ -184,7 +160,8 @@ def export_checkpoint(
         actions=M.ACTIONS.tolist(), b_px=M.B_GAIN, px_to_m=DEFAULT_SCALE_M_PER_PX,
         map_name=world_map.name, map_hash=world_map.hash, obstacle_slots=S.N_OBSTACLE_SLOTS,
         pad_point=list(S.PAD_POINT), d_max=float(net.arch["d_max"]), goal_radius=M.GOAL_RADIUS,
-        architecture={"type": "dueling-double-dqn", **net.arch, "layers": f"24-{net.arch['hidden']}-{net.arch['hidden']}-8 (folded)",
+        architecture={"type": "dueling-double-dqn", **net.arch,
+                      "layers": f"24-{net.arch['hidden']}-{net.arch['hidden']}-8 (folded)",
                       "n_balls": int(cfg.get("n_balls", 4))},
         train_config_hash=str(ckpt.get("config_hash", "")), seed=int(cfg.get("seed", 0)),
         qnav_version=qnav_version(), eval=card_eval or {},
@@ -193,7 +170,6 @@ def export_checkpoint(
     data = model_proto.SerializeToString()
 
     import onnxruntime as ort
-
     from qnav.runtime.policy import session_options
 
     sess = ort.InferenceSession(data, session_options(), providers=["CPUExecutionProvider"])
@@ -206,8 +182,12 @@ def export_checkpoint(
     log(f"verify: {ver.states} states, max |dQ| = {ver.max_abs_dq:.2e} (bound {MAX_ABS_DQ:g}), "
         f"argmax mismatches {ver.argmax_mismatches}/{ver.argmax_compared}")
     if not ver.ok:
-        raise ExportError(f"verification failed: max |dQ| {ver.max_abs_dq:.2e}, {ver.argmax_mismatches} argmax mismatches")
-    atomic_write_bytes(out, data)
+        raise ExportError(f"verification failed: max |dQ| {ver.max_abs_dq:.2e}, "
+                          f"{ver.argmax_mismatches} argmax mismatches")
+    try:
+        atomic_write_bytes(out, data)
+    except FileWriteError as exc:
+        raise ExportError(str(exc)) from None
     onnx.checker.check_model(str(out), full_check=True)
     report = ExportReport(str(out), ver, meta)
     if int8:
@@ -219,7 +199,6 @@ def quantize_int8(fp32_path: Path, states: np.ndarray, q_fp32: np.ndarray, log=p
     """Dynamic int8 quantisation with onnxruntime's tools; returns argmax agreement and the file path."""
     import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
-
     from qnav.runtime.policy import session_options
 
     out = fp32_path.with_name(fp32_path.stem + ".int8.onnx")

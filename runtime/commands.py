@@ -24,7 +24,7 @@ def _lazy(module: str, attr: str) -> Callable:
             from qnav.runtime.errors import QnavError
 
             missing = getattr(exc, "name", None) or str(exc)
-            raise QnavError(f"this command needs {missing!r}: install qnav[train] (pip install 'qnav[train]')") from None
+            raise QnavError(f"this command needs {missing!r}: pip install 'qnav[train]'") from None
         return getattr(mod, attr)(*args, **kwargs)
 
     return call

@@ -30,7 +30,9 @@ class MapFrame:
     """Constant NED down coordinate of the vehicle."""
 
     @classmethod
-    def for_map(cls, height_px: float, scale: float = DEFAULT_SCALE_M_PER_PX, offset_ne: tuple[float, float] = (0.0, 0.0)) -> MapFrame:
+    def for_map(
+        cls, height_px: float, scale: float = DEFAULT_SCALE_M_PER_PX, offset_ne: tuple[float, float] = (0.0, 0.0)
+    ) -> MapFrame:
         """Frame with the map's bottom-left corner at NED (offset_n, offset_e)."""
         ox = -offset_ne[1] / scale
         oy = height_px + offset_ne[0] / scale

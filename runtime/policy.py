@@ -10,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 from qnav.runtime import state as S
 from qnav.runtime.errors import QnavError
 from qnav.runtime.model_metadata import (
@@ -56,7 +55,7 @@ class OnnxPolicy:
             self.session = ort.InferenceSession(
                 str(self.path), session_options(intra_threads, optimized_path), providers=["CPUExecutionProvider"]
             )
-        except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types for a bad file
+        except Exception as exc:
             first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
             raise ModelLoadError(f"cannot load ONNX model {self.path}: {first}") from None
         props = self.session.get_modelmeta().custom_metadata_map
@@ -68,7 +67,9 @@ class OnnxPolicy:
             raise ModelMetadataError(f"{self.path}: expected one input named {INPUT_NAME!r}")
         shape = inputs[0].shape
         if len(shape) != 2 or shape[1] != S.STATE_DIM or inputs[0].type != "tensor(float)":
-            raise ModelMetadataError(f"{self.path}: input must be float32 [N, {S.STATE_DIM}], got {inputs[0].type} {shape}")
+            raise ModelMetadataError(
+                f"{self.path}: input must be float32 [N, {S.STATE_DIM}], got {inputs[0].type} {shape}"
+            )
         outputs = {o.name: o for o in self.session.get_outputs()}
         if Q_OUTPUT not in outputs or len(outputs[Q_OUTPUT].shape) != 2 or outputs[Q_OUTPUT].shape[1] != 8:
             raise ModelMetadataError(f"{self.path}: expected output {Q_OUTPUT!r} float32 [N, 8]")

@@ -9,7 +9,6 @@ sees a half-written log under the final name.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import struct
 import tempfile
@@ -18,6 +17,7 @@ import time
 from pathlib import Path
 
 from qnav.runtime.errors import QnavError
+from qnav.runtime.fileio import atomic_write_bytes, atomic_write_json
 
 _TS = struct.Struct(">Q")
 
@@ -48,25 +48,8 @@ def prepare_log_dir(path: str | Path) -> Path:
     return p
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: temp file in the same folder, fsync, rename."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        os.fchmod(fd, _FILE_MODE)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: str | Path, obj: object) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, allow_nan=False) + "\n").encode())
+# One implementation of atomic writes for all of qnav (re-exported here for the sim's modules).
+__all__ = ["atomic_write_bytes", "atomic_write_json"]
 
 
 class TlogWriter:

@@ -46,7 +46,7 @@ def exported(small_checkpoint, tmp_path_factory) -> tuple[Path, ox.ExportReport]
 
 
 def test_graph_checks_and_metadata(exported):
-    path, rep = exported
+    path, _rep = exported
     m = onnx.load(str(path))
     onnx.checker.check_model(m, full_check=True)
     assert [i.name for i in m.graph.input] == ["state"]

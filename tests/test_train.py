@@ -13,7 +13,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from qnav.runtime.errors import QnavError  # noqa: E402
 from qnav.train import dqn  # noqa: E402
 from qnav.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from qnav.train.config import ConfigError, TrainConfig, field_docs  # noqa: E402
@@ -118,13 +117,13 @@ def test_nstep_returns_and_flush():
     f = np.array([False, False])
     out = [nb.push(obs(t), np.array([t, t]), np.array([1.0, 10.0 * t]), obs(t + 1), f, f) for t in range(3)]
     assert out[0] is None and out[1] is None
-    s, a, r, s2, d = out[2]
+    _s, a, r, s2, d = out[2]
     np.testing.assert_array_equal(a, [0, 0])
     np.testing.assert_allclose(r, [1 + g + g * g, 0 + 10 * g + 20 * g * g], rtol=1e-6)
     np.testing.assert_allclose(d, [g**3, g**3], rtol=1e-6)
     assert s2[0, 0] == 3
     # env 1 terminates at t=3: its three pending starts (t=1, 2, 3) flush with discount 0; env 0 emits t=1
-    s, a, r, s2, d = nb.push(obs(3), np.array([3, 3]), np.array([1.0, 30.0]), obs(4), np.array([False, True]), f)
+    _, a, r, _, d = nb.push(obs(3), np.array([3, 3]), np.array([1.0, 30.0]), obs(4), np.array([False, True]), f)
     assert sorted(a[d == 0].tolist()) == [1, 2, 3]
     r1 = {int(x): float(y) for x, y in zip(a[d == 0], r[d == 0], strict=True)}
     assert r1[3] == pytest.approx(30.0)

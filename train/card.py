@@ -33,12 +33,12 @@ def add_card_arguments(p: argparse.ArgumentParser) -> None:
 
 def cmd_card(args: argparse.Namespace) -> int:
     import torch
-
     from qnav.export.onnx_export import export_checkpoint
+    from qnav.runtime.fileio import machine_description
     from qnav.sim.world import WorldConfig
     from qnav.train import evaluate as ev
     from qnav.train.checkpoint import load_checkpoint, save_checkpoint
-    from qnav.train.dqn import TorchPolicy, machine_description, network_from_checkpoint
+    from qnav.train.dqn import TorchPolicy, network_from_checkpoint
 
     run = Path(args.run)
     src = run / args.checkpoint
@@ -139,13 +139,9 @@ def render_markdown(card: dict) -> str:
 
 
 def _write(path: Path, text: str) -> None:
-    import os
-    import tempfile
+    from qnav.runtime.fileio import atomic_write_text
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def _require(path: Path) -> None:

@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 import torch
-
 from qnav.runtime.errors import QnavError
 
 CHECKPOINT_FORMAT = "qnav-dqn-checkpoint"
@@ -72,8 +71,9 @@ def load_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
-        raise CheckpointError(f"cannot read checkpoint {path}: corrupt or not a qnav checkpoint ({type(exc).__name__})") from None
+    except Exception as exc:
+        kind = type(exc).__name__
+        raise CheckpointError(f"cannot read checkpoint {path}: corrupt or not a qnav checkpoint ({kind})") from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a qnav DQN checkpoint")
     if data.get("version") != CHECKPOINT_VERSION:

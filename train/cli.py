@@ -54,7 +54,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", default=None, help="map (default: the model's)")
     p.add_argument("--no-lattice", action="store_true", help="skip the lattice-optimum comparison")
     p.add_argument("--no-loop-guard", action="store_true",
-                   help="plain argmax (the deployed planner avoids revisiting its last positions: runtime/loop_guard.py)")
+                   help="plain argmax (the deployed planner avoids revisiting its last positions; "
+                        "runtime/loop_guard.py)")
     p.add_argument("--json", help="also write the results as JSON to this file")
     p.add_argument("--episodes-json", help="write per-episode records as JSON to this file")
 
@@ -120,7 +121,8 @@ def format_summary(s: dict) -> str:
         ("  wall", pct(s["collision_wall"])),
         ("timeout", pct(s["timeout"])),
         ("mean steps", f"{s['mean_steps']:.2f}"),
-        ("mean path cost (success)", "-" if s["mean_path_cost_success"] is None else f"{s['mean_path_cost_success']:.1f} px"),
+        ("mean path cost (success)",
+         "-" if s["mean_path_cost_success"] is None else f"{s['mean_path_cost_success']:.1f} px"),
         ("cost / lattice optimum", "-" if s["mean_cost_over_lattice"] is None
          else f"{s['mean_cost_over_lattice']:.4f} (over {s['lattice_compared']} episodes)"),
     ]
@@ -131,15 +133,10 @@ def format_summary(s: dict) -> str:
 
 
 def _write_json(path: str, data) -> None:
-    import os
-    import tempfile
+    from qnav.runtime.fileio import atomic_write_json
 
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=1)
-    os.replace(tmp, p)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, data)
 
 
 def add_export_arguments(p: argparse.ArgumentParser) -> None:

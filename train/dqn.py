@@ -12,9 +12,7 @@ import csv
 import io
 import json
 import math
-import os
 import platform
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-
 from qnav.runtime import state as S
 from qnav.runtime.errors import QnavError
+from qnav.runtime.fileio import atomic_write_text, machine_description
 from qnav.sim import model
 from qnav.sim.world import BatchWorld, WorldConfig
 from qnav.train import evaluate as ev
@@ -100,7 +98,7 @@ def world_fingerprint(cfg: TrainConfig, episodes: int = 3, steps: int = 20) -> s
     i = np.arange(cfg.n_envs)
     frac = 1.0 if cfg.noise else cfg.noise_fraction
     world.noise[:] = np.floor((i + 1) * frac) > np.floor(i * frac)
-    n_moving = int(round(cfg.moving_fraction * cfg.n_envs))
+    n_moving = round(cfg.moving_fraction * cfg.n_envs)
     if n_moving:
         world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
     h = hashlib.sha256()
@@ -180,7 +178,7 @@ class Trainer:
         i = np.arange(cfg.n_envs)
         frac = 1.0 if cfg.noise else cfg.noise_fraction
         self.world.noise[:] = np.floor((i + 1) * frac) > np.floor(i * frac)
-        n_moving = int(round(cfg.moving_fraction * cfg.n_envs))
+        n_moving = round(cfg.moving_fraction * cfg.n_envs)
         if n_moving:
             self.world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
         self.diagonal = float(np.hypot(*self.world.size))
@@ -325,13 +323,6 @@ class Trainer:
 
 
 # ----------------------------------------------------------------------------- files
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def _write_csv(path: Path, rows: list[dict]) -> None:
     if not rows:
         return
@@ -340,19 +331,7 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     writer = csv.DictWriter(buf, fieldnames=keys)
     writer.writeheader()
     writer.writerows(rows)
-    _atomic_write_text(path, buf.getvalue())
-
-
-def machine_description() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+    atomic_write_text(path, buf.getvalue())
 
 
 def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: bool = True) -> dict:
@@ -370,12 +349,13 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
                 trainer.metrics = list(csv.DictReader(fh))
     elif ckpt_path.exists():
         raise QnavError(f"{out} already holds a run; use --resume or another --out")
-    _atomic_write_text(out / "config.toml", cfg.to_toml())
+    atomic_write_text(out / "config.toml", cfg.to_toml())
     tb = _tensorboard(out)
     bar = _progress(cfg, progress, trainer.c.env_steps)
     t0 = time.perf_counter() - trainer.c.wall_time
     last_ckpt = last_log = time.perf_counter()
-    next_eval = (trainer.c.env_steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps if cfg.eval_every_steps else None
+    every = cfg.eval_every_steps
+    next_eval = (trainer.c.env_steps // every + 1) * every if every else None
 
     def elapsed() -> float:
         return time.perf_counter() - t0
@@ -389,7 +369,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         if tb:
             for k in ("success", "collision", "timeout", "mean_steps"):
                 tb.add_scalar(f"eval/{k}", summary[k], trainer.c.env_steps)
-        _atomic_write_text(out / "eval.json", json.dumps(trainer.evals, indent=1))
+        atomic_write_text(out / "eval.json", json.dumps(trainer.evals, indent=1))
         return summary
 
     def do_checkpoint() -> None:
@@ -455,7 +435,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
 def _tensorboard(out: Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
-    except Exception:  # noqa: BLE001 - tensorboard is optional
+    except Exception:
         return None
     return SummaryWriter(str(out / "tb"))
 

@@ -12,7 +12,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-
 from qnav.sim import lattice
 from qnav.sim.model import Outcome
 from qnav.sim.world import BatchWorld, WorldConfig

@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch import nn
-
 from qnav.runtime import state as S
 from qnav.sim import model
+from torch import nn
 
 
 def input_map(width: float, height: float, d_max: float, relative: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-
 from qnav.runtime.errors import QnavError
 
 
@@ -55,7 +54,6 @@ def run(args: argparse.Namespace) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     from qnav.runtime.policy import load_policy
     from qnav.runtime.state import build_states
     from qnav.sim import geometry, model

@@ -1,0 +1,69 @@
+"""Atomic file writes and the machine label: the one place for both (logs, checkpoints, models, reports).
+
+Every file qnav writes goes to a temp file in the destination folder, is fsync'ed, then renamed over the
+target, so a reader never sees a half-written file and a killed run leaves the previous version intact.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import tempfile
+from pathlib import Path
+
+from qnav.runtime.errors import QnavError
+
+_FILE_MODE = 0o644
+
+
+class FileWriteError(QnavError):
+    """A file could not be written."""
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: temp file in the same folder, fsync, rename."""
+    p = Path(path)
+    if not p.parent.is_dir():
+        raise FileWriteError(f"cannot write {p}: folder {p.parent} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    except OSError as exc:
+        raise FileWriteError(f"cannot write {p}: {exc.strerror or exc}") from None
+    try:
+        os.fchmod(fd, _FILE_MODE)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise FileWriteError(f"cannot write {p}: {exc.strerror or exc}") from None
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_json(path: str | Path, obj: object, indent: int | None = 1) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=indent, allow_nan=False, default=str) + "\n").encode())
+
+
+def machine_description() -> str:
+    """CPU model, core count and OS: the label every benchmark figure and model card carries."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
