@@ -257,6 +257,7 @@ class BatchWorld:
         margin: float,
         accept: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
         propose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        start_attempt: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised rejection sampling, :data:`CANDIDATES` proposals per env and attempt.
 
@@ -266,7 +267,8 @@ class BatchWorld:
         ``margin``, which makes the accepted points uniform over the free space); ``rows`` index the envs
         being sampled. Attempt 0 uses ``first_u`` (N, 2·CANDIDATES), attempt a > 0 the uniforms of
         ``derive(stage_keys, a)``. Each env takes its first accepted candidate. Returns the points and
-        which envs found one within :data:`STAGE_ATTEMPTS` attempts.
+        which envs found one within :data:`STAGE_ATTEMPTS` attempts (from ``start_attempt`` on, for
+        envs whose earlier attempts are known to have failed).
         """
         grid = self.clearance
         n = len(stage_keys)
@@ -274,7 +276,7 @@ class BatchWorld:
         found = np.zeros(n, dtype=bool)
         pending = np.arange(n)
         slots = np.arange(CANDIDATES)
-        for attempt in range(STAGE_ATTEMPTS):
+        for attempt in range(start_attempt, STAGE_ATTEMPTS):
             m = len(pending)
             if attempt == 0:
                 u = first_u.reshape(-1, 2)
@@ -311,22 +313,53 @@ class BatchWorld:
         return out, found
 
     def _sample_balls(self, stage_keys: np.ndarray, first_u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        cfg = self.config
+        """Ball centres, one stage per ball (each must keep its gap to the earlier ones).
+
+        Fast path: the first attempt of every ball at once, with one exact check of all its unsure
+        candidates; an env whose ball j has no accepted candidate there continues through
+        :meth:`_sample_points` from ball j's second attempt on (the same picks as stage by stage).
+        """
         n, k = stage_keys.shape
         balls = np.zeros((n, k, 2))
         found = np.ones(n, dtype=bool)
-        r = cfg.ball_radius
-        gap = model.LAMBDA_MIN_GAP
+        if k == 0:
+            return balls, found
+        grid = self.clearance
+        r = self.config.ball_radius
+        margin = r + model.LAMBDA_MIN_GAP
+        far = 2 * r + model.LAMBDA_MIN_GAP
+        cand, status = grid.sample_classified(first_u.reshape(-1, 2), margin)
+        unsure = np.flatnonzero(status == grid.UNSURE)
+        if unsure.size:
+            exact = grid.clear_exact(cand.take(unsure, axis=0), margin)
+            status[unsure] = np.where(exact, grid.CLEAR, grid.BLOCKED)
+        static_ok = (status == grid.CLEAR).reshape(n, k, CANDIDATES)
+        cand = cand.reshape(n, k, CANDIDATES, 2)
+        resume = np.full(n, k)  # the ball each env continues with on the slow path (k: none)
+        everyone = np.arange(n)
         for j in range(k):
-            idx = np.flatnonzero(found) if j else np.arange(n)
-            placed = balls[idx, :j]
+            ok = static_ok[:, j]
+            if j:
+                dx = cand[:, j, :, 0, None] - balls[:, None, :j, 0]  # (N, C, j)
+                dy = cand[:, j, :, 1, None] - balls[:, None, :j, 1]
+                ok = ok & (dx * dx + dy * dy >= far * far).all(axis=2)
+            balls[:, j] = cand[everyone, j, ok.argmax(axis=1)]
+            resume[(resume == k) & ~ok.any(axis=1)] = j
+        for j0 in np.unique(resume[resume < k]):
+            group = np.flatnonzero(resume == j0)
+            for j in range(j0, k):
+                idx = group[found[group]]
+                placed = balls[idx, :j]
 
-            def accept(c: np.ndarray, rows: np.ndarray, placed: np.ndarray = placed) -> np.ndarray:
-                return _all_far(placed[rows], c, 2 * r + gap)
+                def accept(c: np.ndarray, rows: np.ndarray, placed: np.ndarray = placed) -> np.ndarray:
+                    return _all_far(placed[rows], c, far)
 
-            pts, ok = self._sample_points(stage_keys[idx, j], first_u[idx, j], r + gap, accept if j else None)
-            balls[idx, j] = pts
-            found[idx[~ok]] = False
+                pts, ok = self._sample_points(
+                    stage_keys[idx, j], first_u[idx, j], margin, accept if j else None,
+                    start_attempt=1 if j == j0 else 0,
+                )
+                balls[idx, j] = pts
+                found[idx[~ok]] = False
         return balls, found
 
     def _sample_start(
@@ -427,6 +460,9 @@ class BatchWorld:
         t_stop = np.where(hit, t_hit, 1.0)
         new_pos = p0 + t_stop[:, None] * (p1 - p0)
         new_pos[blocked] = p0[blocked]
+        # A wall contact point computed as p0 + t·d can round to 1e-15 px outside the arena (and so out of
+        # the observation space): the robot stops on the wall.
+        np.clip(new_pos, 0.0, self.size, out=new_pos)
         gx, gy = new_pos[:, 0] - self.goal[:, 0], new_pos[:, 1] - self.goal[:, 1]
         reached = (~hit) & (np.sqrt(gx * gx + gy * gy) <= cfg.goal_radius)
         outcome[reached] = Outcome.GOAL

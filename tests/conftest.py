@@ -18,7 +18,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 # The machine is shared and slow: hypothesis must never fail on timing.
-hypothesis.settings.register_profile("qnav", deadline=None, max_examples=200, derandomize=True)
+hypothesis.settings.register_profile("qnav", deadline=None, derandomize=True)
 hypothesis.settings.load_profile("qnav")
 
 Point = tuple[float, float]

@@ -30,9 +30,7 @@ def test_registered() -> None:
     assert env.observation_space.shape == (24,) and env.observation_space.dtype == np.float32
 
 
-@pytest.mark.parametrize(
-    "options", [{}, OPTIONS, {"map": "corridor", "obstacles": 0}, {"obstacles": 6, "lam": 90.0}]
-)
+@pytest.mark.parametrize("options", [{}, OPTIONS, {"map": "corridor", "obstacles": 0}, {"obstacles": 6, "lam": 90.0}])
 def test_gymnasium_check_env(options: dict) -> None:
     env = gym_env.PathPlanningEnv(**options)
     with warnings.catch_warnings():
@@ -50,9 +48,7 @@ def test_stable_baselines3_check_env() -> None:
 
 
 def test_options_reach_the_world() -> None:
-    env = make(
-        map="corridor", noise=True, kappa=7.5, obstacles=2, lam=120.0, max_steps=33, polygon_terminal=False
-    )
+    env = make(map="corridor", noise=True, kappa=7.5, obstacles=2, lam=120.0, max_steps=33, polygon_terminal=False)
     cfg = env.unwrapped.world.config
     assert (cfg.map, cfg.noise, cfg.kappa, cfg.n_balls, cfg.lam, cfg.max_steps, cfg.polygon_terminal) == (
         "corridor",
@@ -84,6 +80,25 @@ def test_observations_stay_in_the_space() -> None:
             assert env.observation_space.contains(obs), obs
             obs, _ = env.reset()
     assert {"RUNNING", "WALL"} <= outcomes
+
+
+def test_every_observation_is_in_the_space() -> None:
+    """Including terminal ones at wall contacts, where p0 + t·d once rounded to −4e-15 px."""
+    venv = gym.make_vec(
+        gym_env.ENV_ID, num_envs=256, vectorization_mode="vector_entry_point", map="empty", obstacles=0, noise=True
+    )
+    space = venv.unwrapped.single_observation_space
+    obs, _ = venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    finals = 0
+    for _ in range(150):
+        obs, _, _, _, infos = venv.step(rng.integers(0, 8, 256))
+        assert all(space.contains(o) for o in obs)
+        for o in infos.get("final_obs", ())[infos.get("_final_obs", np.zeros(0, bool))]:
+            assert space.contains(o), o
+            finals += 1
+    assert finals > 1000
+    venv.close()
 
 
 def test_lambda_option_on_reset() -> None:
@@ -163,9 +178,7 @@ def test_vector_env_matches_single_envs_with_autoreset() -> None:
 
 
 def test_vector_options_and_errors() -> None:
-    venv = gym.make_vec(
-        gym_env.ENV_ID, num_envs=4, vectorization_mode="vector_entry_point", map="corridor", lam=70.0
-    )
+    venv = gym.make_vec(gym_env.ENV_ID, num_envs=4, vectorization_mode="vector_entry_point", map="corridor", lam=70.0)
     obs, _ = venv.reset(seed=2, options={"lam": 45.0})
     d = np.linalg.norm(obs[:, state_layout.ROBOT] - obs[:, state_layout.GOAL], axis=1)
     assert (d < 45.0).all()
