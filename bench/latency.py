@@ -79,9 +79,7 @@ def make_scene(n_balls: int = 4, seed: int | None = None) -> Scene:
     from qnav.sim.world import BatchWorld, WorldConfig
     from qnav.train.evaluate import EVAL_SEED
 
-    world = BatchWorld(
-        1, WorldConfig(n_balls=n_balls), seed=EVAL_SEED if seed is None else seed, autoreset=True
-    )
+    world = BatchWorld(1, WorldConfig(n_balls=n_balls), seed=EVAL_SEED if seed is None else seed, autoreset=True)
     ranges = world.sensors()[0].tolist()
     return Scene(
         float(world.pos[0, 0]),
@@ -119,9 +117,7 @@ class NumpyRunner:
     def __init__(self, layers):
         import numpy as np
 
-        self.layers = [
-            (np.ascontiguousarray(w, dtype=np.float32), np.asarray(b, dtype=np.float32)) for w, b in layers
-        ]
+        self.layers = [(np.ascontiguousarray(w, dtype=np.float32), np.asarray(b, dtype=np.float32)) for w, b in layers]
         self._input = np.zeros((1, 24), dtype=np.float32)
         self.state = self._input[0]
         self._hidden = [np.zeros((1, w.shape[1]), dtype=np.float32) for w, _ in self.layers]
@@ -183,9 +179,7 @@ def build_cases(
     policy = OnnxPolicy(model_path)
     meta = policy.metadata
     scene = make_scene(int(meta.architecture.get("n_balls", 4)))
-    frame = ScalarFrame.of(
-        MapFrame.for_map(float(meta.architecture.get("height", 600.0)), scale=meta.px_to_m)
-    )
+    frame = ScalarFrame.of(MapFrame.for_map(float(meta.architecture.get("height", 600.0)), scale=meta.px_to_m))
     moves = (meta.b_px * np.asarray(meta.actions, dtype=np.float64)).tolist()
     x, y, ranges, obstacles, (gx, gy) = scene.x, scene.y, scene.ranges, scene.obstacles, scene.goal
     out = np.zeros(S.STATE_DIM, dtype=np.float32)
@@ -299,7 +293,11 @@ def _rrt_case(scene: Scene, iterations: int) -> Case:
 
 # ------------------------------------------------------------------------------------------ timing
 def time_case(case: Case, calls: int, warmup: int):
-    """Per-call times in ns (numpy int64 array)."""
+    """Per-call wall-clock and thread-CPU times in ns: two numpy int64 arrays.
+
+    On a shared machine the wall-clock tail is mostly the scheduler (another process holding the core for a
+    time slice); the thread's CPU time leaves that out and shows the tail of the code itself.
+    """
     import numpy as np
 
     n = case.calls if case.calls is not None else calls
@@ -309,23 +307,27 @@ def time_case(case: Case, calls: int, warmup: int):
         fn()
         if after is not None:
             after()
-    out = np.empty(n, dtype=np.int64)
-    clock = time.perf_counter_ns
+    wall = np.empty(n, dtype=np.int64)
+    cpu = np.empty(n, dtype=np.int64)
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
     for i in range(n):
+        c0 = cpu_clock()
         t0 = clock()
         fn()
-        out[i] = clock() - t0
+        t1 = clock()
+        cpu[i] = cpu_clock() - c0
+        wall[i] = t1 - t0
         if after is not None:
             after()
-    return out
+    return wall, cpu
 
 
-def summarize(name: str, ns) -> dict:
+def summarize(name: str, ns, cpu_ns=None) -> dict:
     import numpy as np
 
     us = ns / 1000.0
     p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
-    return {
+    row = {
         "name": name,
         "calls": len(ns),
         "p50_us": float(p50),
@@ -334,11 +336,15 @@ def summarize(name: str, ns) -> dict:
         "max_us": float(us.max()),
         "mean_us": float(us.mean()),
     }
+    if cpu_ns is not None:
+        c50, c99 = np.percentile(cpu_ns / 1000.0, [50, 99])
+        row.update(cpu_p50_us=float(c50), cpu_p99_us=float(c99))
+    return row
 
 
 def add_ratios(rows: list[dict]) -> None:
-    """``x_vs_torch``: how many times faster than torch eager (step rows vs the torch step, inference rows vs
-    torch inference), at p50 and p99."""
+    """``x_vs_torch_*``: how many times faster than torch eager (step rows vs the torch step, inference rows
+    vs torch inference), at the wall-clock p50 and p99 and at the CPU-time p99."""
     by_name = {r["name"]: r for r in rows}
     for r in rows:
         group = r["name"].split(":")[0]
@@ -347,6 +353,8 @@ def add_ratios(rows: list[dict]) -> None:
             continue
         r["x_vs_torch_p50"] = base["p50_us"] / r["p50_us"]
         r["x_vs_torch_p99"] = base["p99_us"] / r["p99_us"]
+        if "cpu_p99_us" in r and "cpu_p99_us" in base:
+            r["x_vs_torch_cpu_p99"] = base["cpu_p99_us"] / r["cpu_p99_us"]
 
 
 def machine() -> str:
@@ -368,14 +376,20 @@ def machine() -> str:
 def format_table(rows: list[dict], label: str) -> str:
     lines = [
         f"qnav bench latency — {label}",
-        f"{'':52s} {'p50 µs':>9s} {'p99 µs':>9s} {'p99.9 µs':>9s} {'max µs':>9s}  "
-        f"{'× vs torch (p50/p99)':>20s}",
+        "times in µs; wall = perf_counter around each call, cpu = the thread's CPU time of the call; "
+        "× = times faster than torch eager",
+        f"{'':48s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s} {'cpu p99':>8s}  {'× p50':>6s} {'× p99':>6s}"
+        f" {'× cpu p99':>9s}",
     ]
+
+    def ratio(r: dict, key: str, width: int) -> str:
+        return f"{r[key]:{width}.2f}" if key in r else " " * width
+
     for r in rows:
-        ratio = f"{r['x_vs_torch_p50']:.2f} / {r['x_vs_torch_p99']:.2f}" if "x_vs_torch_p50" in r else ""
+        cpu99 = f"{r['cpu_p99_us']:8.1f}" if "cpu_p99_us" in r else " " * 8
         lines.append(
-            f"{r['name']:52s} {r['p50_us']:9.1f} {r['p99_us']:9.1f} {r['p99.9_us']:9.1f} {r['max_us']:9.1f}"
-            f"  {ratio:>20s}"
+            f"{r['name']:48s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['p99.9_us']:8.1f} {r['max_us']:8.1f} {cpu99}"
+            f"  {ratio(r, 'x_vs_torch_p50', 6)} {ratio(r, 'x_vs_torch_p99', 6)} {ratio(r, 'x_vs_torch_cpu_p99', 9)}"
         )
     return "\n".join(lines)
 
@@ -399,7 +413,7 @@ def measure(
 ) -> dict:
     """Build and time every case; the result as a JSON-ready dict."""
     label = machine()
-    rows = [summarize(c.name, time_case(c, calls, warmup)) for c in build_cases(model_path, torch, rrt)]
+    rows = [summarize(c.name, *time_case(c, calls, warmup)) for c in build_cases(model_path, torch, rrt)]
     add_ratios(rows)
     return {
         "format": "qnav-bench-latency/1",

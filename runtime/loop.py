@@ -71,6 +71,11 @@ PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO, PX4_SUB_LOITER = 4, 3
 #: qnav sim parameters the runtime reads (a real autopilot does not have them).
 SIM_PARAMS = ("SIM_SCALE", "SIM_D_MAX", "SIM_GOAL_RADIUS", "SIM_LOCKSTEP")
+#: Streams asked of an autopilot that is not qnav sim: (message id, interval µs).
+STREAM_REQUESTS = (
+    (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000),
+    (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1_000_000),
+)
 #: ArduPilot EKF_STATUS_REPORT flags that GUIDED position control needs.
 EKF_POSITION_FLAGS = mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS
 #: Outcomes (summary ``outcome``) and whether they are a success.
@@ -111,11 +116,7 @@ class RunOptions:
 
     def validate(self) -> RunOptions:
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
-            ok = (
-                isinstance(value, int | float)
-                and math.isfinite(value)
-                and (value >= 0 if allow_zero else value > 0)
-            )
+            ok = isinstance(value, int | float) and math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
             if not ok:
                 raise QnavError(
                     f"{name} must be a {'non-negative' if allow_zero else 'positive'} number, got {value!r}"
@@ -196,9 +197,7 @@ def _finite(v: float) -> bool:
 class Telemetry:
     """The newest sensor values of the vehicle in map px, sanitised (every fix is counted)."""
 
-    def __init__(
-        self, frame: MapFrame, d_max_px: float, arena_px: tuple[float, float], obstacle_max_age_ms: int
-    ):
+    def __init__(self, frame: MapFrame, d_max_px: float, arena_px: tuple[float, float], obstacle_max_age_ms: int):
         self.frame = frame
         self.fast = ScalarFrame.of(frame)
         self.d_max = float(d_max_px)
@@ -479,9 +478,7 @@ class Companion:
         self.options = options = (options or RunOptions()).validate()
         arch = self.meta.architecture or {}
         arena = options.arena_px or (float(arch.get("width", 600.0)), float(arch.get("height", 600.0)))
-        self.frame = MapFrame.for_map(
-            arena[1], scale=self.meta.px_to_m, offset_ne=tuple(options.map_origin_ned)
-        )
+        self.frame = MapFrame.for_map(arena[1], scale=self.meta.px_to_m, offset_ne=tuple(options.map_origin_ned))
         self.telemetry = Telemetry(self.frame, self.meta.d_max, arena, options.obstacle_max_age_ms)
         self.runner = policy.single_state_runner()
         self.guard = (
@@ -702,9 +699,7 @@ class Companion:
         p = [*params, *([0.0] * (7 - len(params)))]
         for attempt in range(3):
             self._pending_acks.pop(command, None)
-            self.link.send(
-                self.link.mav.command_long_encode(v.system_id, v.component_id, command, attempt, *p)
-            )
+            self.link.send(self.link.mav.command_long_encode(v.system_id, v.component_id, command, attempt, *p))
             deadline = time.monotonic() + wait
             while time.monotonic() < deadline:
                 self._poll(min(0.05, deadline - time.monotonic()))
@@ -841,6 +836,24 @@ class Companion:
             self.goal_radius = params["SIM_GOAL_RADIUS"]
         if self.options.lockstep is None:
             self.lockstep = params.get("SIM_LOCKSTEP", 0.0) == 1.0
+        if v.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and "SIM_LOCKSTEP" not in params:
+            # A real ArduPilot streams only what was asked for (SRn_* rates may be 0 on this port):
+            # positions at the step rate, EKF status to know when arming makes sense.
+            for msg_id, interval_us in STREAM_REQUESTS:
+                msg = self.link.mav.command_long_encode(
+                    v.system_id,
+                    v.component_id,
+                    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    0,
+                    msg_id,
+                    interval_us,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+                self.link.send(msg)
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.options.connect_timeout_s
@@ -886,9 +899,7 @@ class Companion:
         if not v.in_offboard_mode():
             result = self._set_mode(PX4_MAIN_OFFBOARD if v.is_px4 else RoverMode.GUIDED)
             if result != mavlink.MAV_RESULT_ACCEPTED:
-                raise RunError(
-                    f"vehicle refused {'OFFBOARD' if v.is_px4 else 'GUIDED'}: {_result_name(result)}"
-                )
+                raise RunError(f"vehicle refused {'OFFBOARD' if v.is_px4 else 'GUIDED'}: {_result_name(result)}")
         if not v.armed:
             self._arm()
         v.custom_mode = (PX4_MAIN_OFFBOARD << 16) if v.is_px4 else int(RoverMode.GUIDED)
@@ -966,9 +977,7 @@ class Companion:
         self._stepped_ms = t_ms
         planner = self.planner
         if tel.sensors_fresh(self.options.telemetry_timeout_s * 1000.0):
-            tx, ty, action = planner.plan(
-                x, y, tel.ranges, tel.obstacles(), self.goal[0], self.goal[1], rx_ns
-            )
+            tx, ty, action = planner.plan(x, y, tel.ranges, tel.obstacles(), self.goal[0], self.goal[1], rx_ns)
             if action < 0:
                 self.holds[planner.hold_reason] += 1
         else:

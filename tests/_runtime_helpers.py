@@ -36,13 +36,13 @@ def port_of(sim) -> int:
     return int(sim.endpoint.rsplit(":", 1)[1])
 
 
-def start_sim(scenario, **config):
+def start_sim(scenario, mavlink_url: str = "udpin:127.0.0.1:0", **config):
     """A VehicleSim on a free loopback UDP port (lockstep without timeout unless told otherwise)."""
     from qnav.sim.sitl import SimConfig, VehicleSim
 
     config.setdefault("lockstep", True)
     config.setdefault("lockstep_timeout_s", 0.0)
-    return VehicleSim(SimConfig(scenario=scenario, mavlink="udpin:127.0.0.1:0", **config)).start()
+    return VehicleSim(SimConfig(scenario=scenario, mavlink=mavlink_url, **config)).start()
 
 
 def runtime_url(sim) -> str:

@@ -237,3 +237,51 @@ def test_path_png_is_a_valid_image(tmp_path):
     raw = np.frombuffer(zlib.decompress(chunks[b"IDAT"]), dtype=np.uint8).reshape(h, 1 + 3 * w)
     assert (w, h) == (5, 7) and (raw[:, 0] == 0).all()
     np.testing.assert_array_equal(raw[:, 1:].reshape(h, w, 3), img)
+
+
+def test_runtime_through_the_perception_component_beside_a_bare_vehicle(policy):
+    """The ArduPilot-SITL recipe's wiring, with `qnav sim --no-world` standing in for the autopilot.
+
+    vehicle (no sensors, no balls) ⇄ perception component (world set around the vehicle, router) ⇄ runtime.
+    """
+    from qnav.sim.perception import PerceptionConfig, PerceptionSim
+
+    world = Scenario(map="default", seed=2, obstacles=4, kappa=0.0, start=(60.0, 300.0), goal=(300.0, 560.0))
+    vehicle = start_sim(world.with_overrides(obstacles=0), lockstep=False, speedup=2.0, publish_world=False)
+    perception = PerceptionSim(
+        PerceptionConfig(scenario=world, vehicle=runtime_url(vehicle), mavlink="udpin:127.0.0.1:0")
+    ).start()
+    try:
+        summary = drive(
+            policy, f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}", RunOptions(connect_timeout_s=15.0)
+        )
+    finally:
+        perception.stop()
+        vehicle.stop()
+    assert summary["outcome"] == "goal"
+    assert summary["vehicle"]["component_id"] == 1  # the autopilot, not the perception component
+    assert summary["lockstep"] is False
+    assert perception.env.current.outcome == "goal"
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("transport", ["tcp", "udpin"])
+def test_other_connection_kinds_reach_the_goal(policy, transport):
+    """tcp: the runtime connects to the sim's TCP server; udpin: the runtime listens, the sim sends to it."""
+    if transport == "tcp":
+        sim = start_sim(EVAL_EPISODE, mavlink_url="tcpin:127.0.0.1:0")
+        url = f"tcp:127.0.0.1:{sim.endpoint.rsplit(':', 1)[1]}"
+    else:
+        port = _free_udp_port()
+        sim = start_sim(EVAL_EPISODE, mavlink_url=f"udpout:127.0.0.1:{port}")
+        url = f"udpin:127.0.0.1:{port}"
+    try:
+        summary = drive(policy, url, RunOptions(connect_timeout_s=10.0))
+    finally:
+        sim.stop()
+    assert summary["outcome"] == "goal" and sim.env.current.outcome == "goal"
