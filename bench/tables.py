@@ -123,9 +123,7 @@ def add_tables_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``qnav bench tables``."""
     parser.add_argument("--quick", action="store_true", help="CI-sized run: 3 envs x 2 trials, small budgets")
     parser.add_argument("--envs", type=int, help=f"number of environments (default {FULL_ENVS})")
-    parser.add_argument(
-        "--trials", type=int, help=f"trials per environment and planner (default {FULL_TRIALS})"
-    )
+    parser.add_argument("--trials", type=int, help=f"trials per environment and planner (default {FULL_TRIALS})")
     parser.add_argument("--jobs", type=int, default=1, help="parallel single-threaded worker processes")
     parser.add_argument("--model", default=DEFAULT_MODEL, help="trained DQN (ONNX) for the DQN rows")
     parser.add_argument(
@@ -146,9 +144,7 @@ def add_tables_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         help="per-step compute budget of RT-RRT* and re-planning CC-RRT* (default 50)",
     )
-    parser.add_argument(
-        "--risk-budget", type=float, help="per-step risk budget of the chance-constrained planners"
-    )
+    parser.add_argument("--risk-budget", type=float, help="per-step risk budget of the chance-constrained planners")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -198,7 +194,8 @@ def run_tables(args: argparse.Namespace) -> int:
             "or use --oracle for the lattice stand-in policy)"
         )
     out = Path(args.out)
-    report = measure(cfg, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    # numpy is already imported by the CLI, so its thread limit only applies in fresh worker processes.
+    report = measure(cfg, progress=lambda msg: print(msg, file=sys.stderr, flush=True), isolate=True)
     written = write_outputs(report, out, cfg)
     print(report["markdown"])
     print(f"wrote {', '.join(str(p) for p in written)}", file=sys.stderr)
@@ -475,8 +472,12 @@ def _run_env_job(payload: tuple[dict, dict, bool]) -> dict:
 
 
 # ---------------------------------------------------------------------- whole run
-def measure(cfg: TablesConfig, progress=None) -> dict:
-    """Run every environment (in ``cfg.jobs`` processes) and build the report (tables, ratios, JSON)."""
+def measure(cfg: TablesConfig, progress=None, isolate: bool = False) -> dict:
+    """Run every environment (in ``cfg.jobs`` processes) and build the report (tables, ratios, JSON).
+
+    With ``isolate`` even a single job runs in a fresh worker process, so the one-thread limits of
+    :func:`limit_threads` hold for libraries that the calling process had already imported.
+    """
     import numpy as np
 
     cfg.validate()
@@ -487,7 +488,7 @@ def measure(cfg: TablesConfig, progress=None) -> dict:
     # The figure shows the environment with the longest start–goal distance (the most to look at).
     fig_env = max(envs, key=lambda env: float(np.hypot(*(env["goal"] - env["start"]))))["env"]
     payloads = [(asdict(cfg), env, env["env"] == fig_env) for env in envs]
-    if cfg.jobs == 1:
+    if cfg.jobs == 1 and not isolate:
         for i, p in enumerate(payloads):
             results.append(_run_env_job(p))
             _progress(progress, i + 1, len(payloads), t_start)
@@ -608,9 +609,7 @@ def summarise(records: list[dict], bounds: list[dict], cfg: TablesConfig, dqn_la
                 continue
             ratios[f"table{table}: DQN cost / {other} cost"] = paired_mean_ratio(table, "DQN", other, "cost")
             key = "step_time" if table == "3" else "time"
-            ratios[f"table{table}: {other} compute / DQN compute"] = paired_mean_ratio(
-                table, other, "DQN", key
-            )
+            ratios[f"table{table}: {other} compute / DQN compute"] = paired_mean_ratio(table, other, "DQN", key)
     agreement = {}
     for ours, ref in (("RRT*", "RRT* (OMPL)"), ("FMT*", "FMT* (OMPL)")):
         if ref in tables.get("1", {}):
@@ -857,9 +856,7 @@ def write_outputs(report: dict, out: Path, cfg: TablesConfig) -> list[Path]:
         "tables.md": report["markdown"].encode(),
         "tables.csv": summary_csv(report).encode(),
         "records.csv": records_csv(report["records"]).encode(),
-        "tables.json": json.dumps(
-            _json_safe({k: v for k, v in report.items() if k != "markdown"}), indent=1
-        ).encode(),
+        "tables.json": json.dumps(_json_safe({k: v for k, v in report.items() if k != "markdown"}), indent=1).encode(),
     }
     for name, data in files.items():
         _atomic_write(out / name, data)
@@ -922,8 +919,11 @@ def draw_figures(report: dict, out: Path, cfg: TablesConfig) -> list[Path]:
         table, _, name = key.partition(":")
         title = (name or table).replace("DQN", dqn)
         ax.set_title(f"T{table} {title}" if name else title, fontsize=8)
-    fig.suptitle(f"Paths on environment {fig_env['env_index']} (T1: static, T2: noise, T3: moving balls + noise; "
-                 "balls drawn at t = 0)", fontsize=9)
+    fig.suptitle(
+        f"Paths on environment {fig_env['env_index']} (T1: static, T2: noise, T3: moving balls + noise; "
+        "balls drawn at t = 0)",
+        fontsize=9,
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     written = [out / "fig2_paths.png"]
     _save_png(fig, written[0])
@@ -947,13 +947,9 @@ def _quiver_figure(cfg: TablesConfig, env: dict, world_map, dqn_label: str):
     grid = np.stack(np.meshgrid(xs, ys, indexing="xy"), axis=-1).reshape(-1, 2)
     polys = geometry.PolygonSet.from_map(world_map)
     balls = np.asarray(env["balls"], dtype=np.float64)
-    free = ~geometry.segments_hit_static(
-        grid, grid, polys, world_map.width, world_map.height, balls, model.BALL_RADIUS
-    )
+    free = ~geometry.segments_hit_static(grid, grid, polys, world_map.width, world_map.height, balls, model.BALL_RADIUS)
     pts = grid[free]
-    caster = geometry.RayCaster(
-        polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, model.D_MAX
-    )
+    caster = geometry.RayCaster(polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, model.D_MAX)
     ball_rep = np.broadcast_to(balls, (len(pts), *balls.shape))
     ranges = caster.cast(pts, ball_rep, model.BALL_RADIUS)
     goals = np.broadcast_to(np.asarray(env["goal"], dtype=np.float64), pts.shape)

@@ -143,18 +143,12 @@ def test_dqn_sized_step_vs_planners(benchmark, problem: Problem):
 
     noisy = problem.with_changes(noise=NoiseModel())
     baselines = {
-        "rrt_star_s": timed(lambda: RRTStar(seed=1).setup(problem).solve(Termination(iterations=ITERATIONS)))[
-            0
-        ],
+        "rrt_star_s": timed(lambda: RRTStar(seed=1).setup(problem).solve(Termination(iterations=ITERATIONS)))[0],
         "fmt_star_s": timed(
             lambda: FMTStar(seed=1, n_samples=SAMPLES).setup(problem).solve(Termination(iterations=10**9))
         )[0],
-        "cc_rrt_star_s": timed(
-            lambda: CCRRTStar(seed=1).setup(noisy).solve(Termination(iterations=ITERATIONS))
-        )[0],
-        "rt_rrt_star_round_s": timed(
-            lambda: RTRRTStar(seed=1).setup(problem).solve(Termination(iterations=100))
-        )[0],
+        "cc_rrt_star_s": timed(lambda: CCRRTStar(seed=1).setup(noisy).solve(Termination(iterations=ITERATIONS)))[0],
+        "rt_rrt_star_round_s": timed(lambda: RTRRTStar(seed=1).setup(problem).solve(Termination(iterations=100)))[0],
         "visibility_graph_s": timed(lambda: visibility_graph_shortest_path(problem))[0],
     }
     benchmark(step)

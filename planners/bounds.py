@@ -240,9 +240,7 @@ def visibility_graph_shortest_path(problem: Problem) -> PlanResult:
         path.append(entry[last])
     path_arr = _with_arcs(np.array(path), chain, g, balls, radius)
     cost = float(dist[sink]) if np.isfinite(dist[sink]) else math.inf
-    return PlanResult(
-        name, True, path_arr, cost, elapsed, info={"graph_vertices": n, "graph_edges": len(g.src)}
-    )
+    return PlanResult(name, True, path_arr, cost, elapsed, info={"graph_vertices": n, "graph_edges": len(g.src)})
 
 
 def _arc_free(vis: _Visibility, centre: np.ndarray, radius: float, a0: float, span: float) -> bool:
@@ -311,9 +309,7 @@ def lattice_bound(problem: Problem) -> PlanResult:
     )
     elapsed = compute_clock() - t0
     if not lp.reachable:
-        return PlanResult.unsolved(
-            "Lattice (8 actions)", elapsed, reason="no lattice path reaches the goal ball"
-        )
+        return PlanResult.unsolved("Lattice (8 actions)", elapsed, reason="no lattice path reaches the goal ball")
     return PlanResult(
         "Lattice (8 actions)",
         True,

@@ -37,11 +37,17 @@ from scipy.spatial import cKDTree
 _UNVISITED, _OPEN, _CLOSED = 0, 1, 2
 
 
-def sample_free(problem: Problem, n: int, rng: np.random.Generator, batch: int = 2048) -> np.ndarray:
-    """``n`` points drawn uniformly from the free space (rejection sampling, batched exact checks)."""
+def sample_free(
+    problem: Problem, n: int, rng: np.random.Generator, batch: int = 2048, max_batches: int = 500
+) -> np.ndarray:
+    """Up to ``n`` points drawn uniformly from the free space (rejection sampling, batched exact checks).
+
+    Fewer come back only when the free space is almost empty (under ~n / (max_batches · batch) of the
+    arena): the planner then searches what it has and reports unsolved if that is not enough.
+    """
     out: list[np.ndarray] = []
     have = 0
-    for _ in range(10000):
+    for _ in range(max_batches):
         if have >= n:
             break
         cand = rng.random((batch, 2)) * problem.size
@@ -79,8 +85,11 @@ class FMTStar(Planner):
         d = 2.0
         self.k = min(n - 1, math.ceil((2 * self.radius_multiplier) ** d * (math.e / d) * math.log(n + 1)))
         self.points = pts
-        _, nbrs = cKDTree(pts).query(pts, k=self.k + 1)
-        self.neighbours = nbrs[:, 1:].astype(np.int64)  # drop self
+        if self.k >= 1:
+            _, nbrs = cKDTree(pts).query(pts, k=self.k + 1)
+            self.neighbours = nbrs[:, 1:].astype(np.int64)  # drop self
+        else:  # no free sample at all: only the start
+            self.neighbours = np.zeros((n, 0), dtype=np.int64)
         self.cost_to_come = np.full(n, np.inf)
         self.parent = np.full(n, -1, dtype=np.int64)
         self.clock = np.zeros(n)
@@ -171,8 +180,6 @@ class RobustFMTStar(FMTStar):
     def _admissible(self, parents: np.ndarray, xs: np.ndarray) -> np.ndarray:
         ok = super()._admissible(parents, xs)
         if ok.any():
-            worst, _ = self.risk.edges_max_risk(
-                self.points[parents[ok]], self.clock[parents[ok]], self.points[xs[ok]]
-            )
+            worst, _ = self.risk.edges_max_risk(self.points[parents[ok]], self.clock[parents[ok]], self.points[xs[ok]])
             ok[ok] = worst <= self.budget
         return ok

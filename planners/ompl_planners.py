@@ -114,9 +114,7 @@ class _OMPLPlanner:
         if not problem.points_free(problem.goal)[0]:
             # OMPL rejects an invalid goal state outright; the goal ball may still be reachable, but
             # the reference cannot express that: report unsolved rather than crash.
-            return PlanResult.unsolved(
-                self.name, 0.0, reason="goal centre is not in free space (OMPL GoalState)"
-            )
+            return PlanResult.unsolved(self.name, 0.0, reason="goal centre is not in free space (OMPL GoalState)")
         objs = self._make()
         si, pdef = objs[2], objs[4]
         planner = planner_cls(si)
@@ -134,7 +132,7 @@ class _OMPLPlanner:
         )
         edges = []
         for i in range(pd.numVertices()):
-            with contextlib.suppress(Exception):
+            with contextlib.suppress(TypeError, RuntimeError):  # a vertex without edge list
                 for j in pd.getEdges(i):
                     edges.append((i, int(j)))
         data = PlannerData(verts, np.array(edges, dtype=np.int64).reshape(-1, 2))
@@ -183,9 +181,7 @@ class OMPLFMTStar(_OMPLPlanner):
             p.setExtendedFMT(False)  # type: ignore[attr-defined]
 
         def make_ptc(planner: object):
-            budget = (
-                termination.time_s if termination is not None and termination.time_s is not None else math.inf
-            )
+            budget = termination.time_s if termination is not None and termination.time_s is not None else math.inf
             t0 = compute_clock()
             return lambda: compute_clock() - t0 >= budget
 

@@ -168,9 +168,7 @@ class RiskModel:
         mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
         covs = np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2)
         isotropic = bool(
-            np.all(covs[:, 0, 1] == 0)
-            and np.all(covs[:, 1, 0] == 0)
-            and np.all(covs[:, 0, 0] == covs[:, 1, 1])
+            np.all(covs[:, 0, 1] == 0) and np.all(covs[:, 1, 0] == 0) and np.all(covs[:, 0, 0] == covs[:, 1, 1])
         )
         s = covs[:, 0, 0]
         zs = []
@@ -210,9 +208,7 @@ class RiskModel:
         """Risk of a planned polyline executed in steps of ≤ B px per axis along it."""
         return self.steps_risk(execution_points(path, self.noise.step))
 
-    def edges_max_risk(
-        self, p0: np.ndarray, clock0: np.ndarray, p1: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def edges_max_risk(self, p0: np.ndarray, clock0: np.ndarray, p1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Largest per-step risk along edges p0→p1 (M, 2) that start at step clock ``clock0`` (M,).
 
         The steps checked are every whole step t with clock0 < t < clock1 (the point the robot reaches

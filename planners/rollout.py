@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from qnav.planners.problem import (
+    DEFAULT_RISK_BUDGET,
     NoiseModel,
     Problem,
     Termination,
@@ -174,9 +175,7 @@ class OnlineAgent:
 
 def _current_problem(world: BatchWorld, ball_clearance: float, risk_budget: float) -> Problem:
     noise = NoiseModel() if world.config.noise else None
-    problem = Problem.from_world(
-        world, 0, noise=noise, ball_clearance=ball_clearance, risk_budget=risk_budget
-    )
+    problem = Problem.from_world(world, 0, noise=noise, ball_clearance=ball_clearance, risk_budget=risk_budget)
     return problem.relaxed_for_start()  # the robot may already be inside a ball's margin
 
 
@@ -199,7 +198,7 @@ class RTRRTAgent(OnlineAgent):
         self.planner = RTRRTStar(seed=seed, **planner_options)  # type: ignore[arg-type]
 
     def reset(self, world: BatchWorld) -> None:
-        self.planner.setup(_current_problem(world, self.ball_clearance, 0.05))
+        self.planner.setup(_current_problem(world, self.ball_clearance, DEFAULT_RISK_BUDGET))
         self._fresh = True
 
     def decide(self, world: BatchWorld) -> np.ndarray:
@@ -221,7 +220,7 @@ class ReplanAgent(OnlineAgent):
         per_step: Termination,
         seed: int = 0,
         ball_clearance: float = 0.0,
-        risk_budget: float = 0.05,
+        risk_budget: float = DEFAULT_RISK_BUDGET,
         name: str = "replan",
     ):
         self.factory = planner_factory

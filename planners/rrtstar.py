@@ -116,9 +116,7 @@ class RRTStar(Planner):
         return len(self.index)
 
     # ------------------------------------------------------------------ admissibility hooks
-    def _admissible_in(
-        self, cand: np.ndarray, x: np.ndarray, free: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _admissible_in(self, cand: np.ndarray, x: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Which collision-free edges cand → x are admissible, and the step count x would get via each."""
         pts = self.index.points[cand]
         return free, self.clock[cand] + step_clock(pts, x, self.step)
@@ -126,9 +124,7 @@ class RRTStar(Planner):
     def _admissible_out(self, new: int, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Which (collision-free, improving) rewires new → targets are admissible, and their step counts."""
         pts = self.index.points[targets]
-        return np.ones(len(targets), dtype=bool), self.clock[new] + step_clock(
-            self.index.points[new], pts, self.step
-        )
+        return np.ones(len(targets), dtype=bool), self.clock[new] + step_clock(self.index.points[new], pts, self.step)
 
     # ------------------------------------------------------------------ search
     def _next_sample(self) -> np.ndarray:
@@ -325,9 +321,7 @@ class RRTStar(Planner):
             return PlanResult.unsolved(self.name, elapsed, iterations, data, "start is not in free space")
         goal = self.best_goal_node()
         if goal < 0:
-            return PlanResult.unsolved(
-                self.name, elapsed, iterations, data, "no tree vertex in the goal ball"
-            )
+            return PlanResult.unsolved(self.name, elapsed, iterations, data, "no tree vertex in the goal ball")
         path = self.path_to(goal)
         return PlanResult(self.name, True, path, path_length(path), elapsed, iterations, data, info)
 
@@ -385,9 +379,7 @@ class CCRRTStar(RRTStar):
             self._pre_worst[rows, cols] = worst
             self._pre_via[rows, cols] = c
 
-    def _admissible_in(
-        self, cand: np.ndarray, x: np.ndarray, free: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _admissible_in(self, cand: np.ndarray, x: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ok = free.copy()
         clock_via = np.zeros(len(cand))
         worst = np.full(len(cand), np.inf)

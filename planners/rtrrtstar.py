@@ -96,9 +96,7 @@ class RTRRTStar(Planner):
     def _edge_cost(self, parent: int, node: int) -> float:
         if self.blocked[node] or not math.isfinite(self.cost_to_come[parent]):
             return math.inf
-        return float(
-            self.cost_to_come[parent] + np.hypot(*(self.index.points[node] - self.index.points[parent]))
-        )
+        return float(self.cost_to_come[parent] + np.hypot(*(self.index.points[node] - self.index.points[parent])))
 
     def _propagate(self, node: int) -> None:
         """Recompute cost-to-come below ``node`` (handles ∞ for blocked edges)."""
@@ -293,11 +291,7 @@ class RTRRTStar(Planner):
         data = PlannerData.from_parents(self.index.points[: self.n_nodes], self.parent[: self.n_nodes])
         info = {"nodes": self.n_nodes, "partial_path": path, "root": self.root}
         if not reaches:
-            reason = (
-                "start is not in free space"
-                if not self.start_ok
-                else "no reachable vertex in the goal ball yet"
-            )
+            reason = "start is not in free space" if not self.start_ok else "no reachable vertex in the goal ball yet"
             result = PlanResult.unsolved(self.name, elapsed, iterations, data, reason)
             result.info.update(info)
             return result

@@ -77,9 +77,7 @@ class NeighbourIndex:
         else:
             dist, ids = d_b, i_b
         order = np.argsort(dist, axis=1, kind="stable")[:, :k]
-        return np.take_along_axis(ids, order, axis=1).astype(np.int64), np.take_along_axis(
-            dist, order, axis=1
-        )
+        return np.take_along_axis(ids, order, axis=1).astype(np.int64), np.take_along_axis(dist, order, axis=1)
 
     def within(self, q: np.ndarray, radius: float) -> np.ndarray:
         """Indices of all points within ``radius`` of q (unordered)."""

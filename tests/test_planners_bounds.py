@@ -59,13 +59,9 @@ def test_circle_bitangents_outer_and_inner():
 
 
 def test_segment_and_circle_crossings():
-    t = geometry.segment_circle_crossings(
-        np.array([[0.0, 0.0]]), np.array([[10.0, 0.0]]), np.array([5.0, 0.0]), 2.0
-    )
+    t = geometry.segment_circle_crossings(np.array([[0.0, 0.0]]), np.array([[10.0, 0.0]]), np.array([5.0, 0.0]), 2.0)
     assert t[0] == pytest.approx([0.3, 0.7])
-    miss = geometry.segment_circle_crossings(
-        np.array([[0.0, 5.0]]), np.array([[10.0, 5.0]]), np.array([5.0, 0.0]), 2.0
-    )
+    miss = geometry.segment_circle_crossings(np.array([[0.0, 5.0]]), np.array([[10.0, 5.0]]), np.array([5.0, 0.0]), 2.0)
     assert np.isnan(miss).all()
     cc = geometry.circle_circle_crossings(np.array([0.0, 0.0]), 5.0, np.array([[8.0, 0.0], [20.0, 0.0]]), 5.0)
     assert sorted(cc[0, :, 1].tolist()) == pytest.approx([-3.0, 3.0])
@@ -90,9 +86,7 @@ def test_visibility_graph_around_a_square():
 
 def test_visibility_graph_around_a_disc_uses_tangents_and_an_arc():
     d, r = 200.0, 50.0
-    res = visibility_graph_shortest_path(
-        Problem(EMPTY, (100, 300), (500, 300), balls=[(300, 300)], ball_radius=r)
-    )
+    res = visibility_graph_shortest_path(Problem(EMPTY, (100, 300), (500, 300), balls=[(300, 300)], ball_radius=r))
     expected = 2 * math.sqrt(d * d - r * r) + r * (math.pi - 2 * math.acos(r / d)) - 30
     assert res.cost == pytest.approx(expected, rel=1e-7)
 

@@ -144,9 +144,7 @@ def test_dqn_executed_path_risk_uses_its_own_steps():
         np.array([[300.0, 80.0], [80.0, 300.0]]),
         seeds=[5],
     )[0]
-    problem = Problem(
-        "default", ep.points[0], ep.goal, balls=[[300.0, 80.0], [80.0, 300.0]], noise=NoiseModel()
-    )
+    problem = Problem("default", ep.points[0], ep.goal, balls=[[300.0, 80.0], [80.0, 300.0]], noise=NoiseModel())
     rep = steps_risk(problem, ep.points)
     assert rep.n_steps == ep.steps
     assert rep.per_step[0] == 0.0

@@ -62,15 +62,11 @@ def test_avoids_a_ball_that_crosses_its_path(seed: int):
     problem = Problem(EMPTY, (100, 300), (500, 300), ball_clearance=21.0)
 
     def ball_at(k: int) -> np.ndarray:
-        return np.array(
-            [[300.0, 230.0 + 10.0 * k]]
-        )  # crosses y = 300 at k = 7, when a straight robot is there
+        return np.array([[300.0, 230.0 + 10.0 * k]])  # crosses y = 300 at k = 7, when a straight robot is there
 
     # A robot going straight would be hit: the crossing is real.
     straight = [np.array([100.0 + 30.0 * k, 300.0]) for k in range(15)]
-    assert any(
-        step_hits(problem, straight[k], straight[k + 1], ball_at(k), ball_at(k + 1)) for k in range(14)
-    )
+    assert any(step_hits(problem, straight[k], straight[k + 1], ball_at(k), ball_at(k + 1)) for k in range(14))
     planner = RTRRTStar(seed=seed).setup(problem.with_changes(balls=ball_at(0)))
     _, result = drive(planner, problem, ball_at, lambda k: problem.goal, steps=80)
     assert result == "goal"

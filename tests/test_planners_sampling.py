@@ -64,9 +64,7 @@ def test_paths_are_collision_free_and_reach_the_goal(name: str, case: str):
     if case == "corridor":
         problem = Problem(load_map("corridor"), (60, 100), (540, 520), noise=NoiseModel())
     else:
-        problem = Problem(
-            SQUARE, (60, 300), (540, 300), balls=[(150, 300), (450, 250), (300, 500)], noise=NoiseModel()
-        )
+        problem = Problem(SQUARE, (60, 300), (540, 300), balls=[(150, 300), (450, 250), (300, 500)], noise=NoiseModel())
     factory, term = PLANNERS[name]
     res = factory(3).setup(problem).solve(term)
     assert res.solved, res.info
@@ -87,11 +85,7 @@ def test_costs_approach_the_visibility_graph_optimum():
     for factory in (lambda n, s: FMTStar(seed=s, n_samples=n), lambda n, s: RRTStar(seed=s)):
         means = []
         for n in (150, 600, 3000):
-            term = (
-                Termination(iterations=10**9)
-                if isinstance(factory(1, 0), FMTStar)
-                else Termination(iterations=n)
-            )
+            term = Termination(iterations=10**9) if isinstance(factory(1, 0), FMTStar) else Termination(iterations=n)
             costs = []
             for seed in range(3):
                 res = factory(n, seed).setup(problem).solve(term)
@@ -106,17 +100,13 @@ def test_costs_approach_the_visibility_graph_optimum():
 
 @pytest.mark.parametrize("cls", [RRTStar, CCRRTStar])
 def test_batched_rrt_star_builds_exactly_the_sequential_tree(cls: type):
-    problem = Problem(
-        load_map("default"), (50, 50), (550, 550), balls=[(300, 300), (150, 450)], noise=NoiseModel()
-    )
+    problem = Problem(load_map("default"), (50, 50), (550, 550), balls=[(300, 300), (150, 450)], noise=NoiseModel())
     trees = []
     for max_batch in (1, 32):
         planner = cls(seed=7, max_batch=max_batch).setup(problem)
         res = planner.solve(Termination(iterations=1500))
         n = planner.n_nodes
-        trees.append(
-            (planner.index.points[:n].copy(), planner.parent[:n].copy(), planner.clock[:n].copy(), res.cost)
-        )
+        trees.append((planner.index.points[:n].copy(), planner.parent[:n].copy(), planner.clock[:n].copy(), res.cost))
     (p1, par1, c1, cost1), (p2, par2, c2, cost2) = trees
     assert np.array_equal(p1, p2)
     assert np.array_equal(par1, par2)
@@ -148,9 +138,7 @@ def test_chance_constrained_planners_go_around_a_risky_gap():
     # CC-RRT* and Robust-FMT* go around the blocks while the plain planners take the gap.
     from qnav.planners.risk import path_risk
 
-    gap = make_map(
-        [[250, 100], [350, 100], [350, 288], [250, 288]], [[250, 312], [350, 312], [350, 500], [250, 500]]
-    )
+    gap = make_map([[250, 100], [350, 100], [350, 288], [250, 288]], [[250, 312], [350, 312], [350, 500], [250, 500]])
     problem = Problem(gap, (60, 300), (540, 300), noise=NoiseModel(), risk_budget=0.01)
     plain = FMTStar(seed=2, n_samples=2000).setup(problem).solve(Termination(iterations=10**9))
     robust = RobustFMTStar(seed=2, n_samples=2000).setup(problem).solve(Termination(iterations=10**9))

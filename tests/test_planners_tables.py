@@ -48,9 +48,7 @@ def test_measure_builds_all_three_tables_with_valid_records(tmp_path):
     cfg = tiny_config(jobs=2)  # two single-threaded worker processes, one environment each
     report = tables.measure(cfg)
     summ = report["summary"]
-    assert {"RRT*", "FMT*", "RT-RRT*", "DQN", "Visibility graph (exact)", "Lattice (8 actions)"} <= set(
-        summ["1"]
-    )
+    assert {"RRT*", "FMT*", "RT-RRT*", "DQN", "Visibility graph (exact)", "Lattice (8 actions)"} <= set(summ["1"])
     assert {"CC-RRT*", "Robust-FMT*", "DQN"} <= set(summ["2"])
     assert {"DQN", "RT-RRT*", "CC-RRT* (re-plan)"} <= set(summ["3"])
     records = report["records"]
