@@ -195,9 +195,12 @@ def build_cases(
         Case("inference: onnxruntime IOBinding (runtime)", ort_runner.run),
         Case("inference: onnxruntime session.run", lambda: policy.q_values(batch)),
     ]
-    layers = folded_layers(model_path)
+    try:
+        layers = folded_layers(model_path)  # needs the onnx package (train extra)
+    except ImportError:
+        layers = None
     runners: dict[str, object] = {"onnxruntime (runtime)": ort_runner}
-    if torch:
+    if torch and layers is not None:
         import torch as th
 
         th.set_num_threads(1)
@@ -219,10 +222,11 @@ def build_cases(
         )
         dueling.state[:] = ort_runner.state
         cases.append(Case("inference: torch eager, training module", dueling.run))
-    numpy_runner = NumpyRunner(layers)
-    numpy_runner.state[:] = ort_runner.state
-    runners["numpy"] = numpy_runner
-    cases.append(Case("inference: numpy matmul", numpy_runner.run))
+    if layers is not None:
+        numpy_runner = NumpyRunner(layers)
+        numpy_runner.state[:] = ort_runner.state
+        runners["numpy"] = numpy_runner
+        cases.append(Case("inference: numpy matmul", numpy_runner.run))
 
     for label, runner in runners.items():
         guard = LoopGuard(1, np.asarray(meta.actions, dtype=np.float64), meta.b_px)

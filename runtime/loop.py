@@ -446,7 +446,8 @@ class StepPlanner:
             self.hold_reason = "budget"
             return x, y, -1
         if self.guard is not None:
-            sx, sy = runner.state[0:2].tolist()  # the position as the state holds it (float32), as in eval
+            state = runner.state
+            sx, sy = state.item(0), state.item(1)  # the position as the state holds it (float32), as in eval
             action = self.guard.choose_one(q, sx, sy)
         else:
             action = max(range(len(q)), key=q.__getitem__)
@@ -551,7 +552,10 @@ class Companion:
                 last_lpn = k
         fresh = False
         for k, (msg, rx_ns) in enumerate(batch):
-            fresh |= self._handle(msg, rx_ns)
+            try:
+                fresh |= self._handle(msg, rx_ns)
+            except Exception:  # a message no handler foresaw must never end the run
+                self.telemetry._count("message_handler_error")
             if k == last_lpn and fresh and self.engaged and self.outcome is None:
                 decoded_ns = time.perf_counter_ns()
                 self._check_end()
