@@ -86,3 +86,36 @@ def sent_setpoints(path: Path) -> list[tuple[float, object]]:
 
 def finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
+
+
+def planner_outcome(policy, scenario, limit: int = 300) -> str:
+    """What the deployed planner (loop-guarded ONNX policy) does on a scenario in the world itself.
+
+    The sim's episode (``SimEnvironment``: fixed start/goal/balls, timed goal changes) stepped directly, no
+    MAVLink: "goal", "collision" or "timeout". Tests use it to pick episodes the model under test solves,
+    so that they test the runtime, not the model's quality.
+    """
+    from qnav.runtime.loop_guard import GuardedPolicy
+    from qnav.sim import model
+    from qnav.sim.environment import SimEnvironment
+    from qnav.sim.model import Outcome
+
+    env = SimEnvironment(scenario, record=False)
+    guarded = GuardedPolicy(policy, 1, model.ACTIONS, model.B_GAIN)
+    for _ in range(limit):
+        action = int(guarded.act(env.world.obs)[0])
+        outcome = Outcome(int(env.step(model.B_GAIN * model.ACTIONS[action], False, 0).outcome[0]))
+        if outcome == Outcome.GOAL:
+            return "goal"
+        if outcome.is_collision:
+            return "collision"
+        env.apply_goal_changes(0.0)
+    return "timeout"
+
+
+def first_solved(policy, candidates, limit: int = 300):
+    """The first scenario of ``candidates`` that the planner brings to the goal (skip the test if none)."""
+    for scenario in candidates:
+        if planner_outcome(policy, scenario, limit) == "goal":
+            return scenario
+    pytest.skip("the model under test solves none of the candidate episodes")

@@ -6,11 +6,20 @@ a GCS, the `qnav run` CLI in its own process, and `qnav demo`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
 
 import pytest
-from _runtime_helpers import model_path, qnav, runtime_url, sent_setpoints, start_sim, tlog_messages
+from _runtime_helpers import (
+    first_solved,
+    model_path,
+    qnav,
+    runtime_url,
+    sent_setpoints,
+    start_sim,
+    tlog_messages,
+)
 from qnav.runtime.loop import RunOptions
 from qnav.runtime.run_cli import drive, load_onnx_policy
 from qnav.sim import protocol
@@ -18,16 +27,52 @@ from qnav.sim.protocol import mavlink
 from qnav.sim.scenario import GoalChange, Scenario
 from qnav.train import evaluate as ev
 
-#: An eval episode of the model (seed EVAL_SEED): static balls, sampled start and goal.
-EVAL_EPISODE = Scenario(seed=ev.EVAL_SEED, obstacles=4, kappa=0.0, max_steps=150)
-#: The default scenario's world (moving balls), another seed.
-MOVING = Scenario(seed=3, obstacles=4, kappa=5.0, max_steps=200)
 KEY = bytes(range(100, 132))
+#: (start, first goal, later goal) px on the default map for the dynamic-goal tests.
+GOAL_MOVES = [
+    ((60.0, 300.0), (540.0, 300.0), (300.0, 560.0)),
+    ((540.0, 300.0), (60.0, 300.0), (300.0, 40.0)),
+    ((300.0, 40.0), (300.0, 560.0), (560.0, 300.0)),
+    ((60.0, 60.0), (540.0, 540.0), (540.0, 60.0)),
+]
 
 
 @pytest.fixture(scope="module")
 def policy():
     return load_onnx_policy(str(model_path()))
+
+
+@pytest.fixture(scope="module")
+def episode(policy) -> Scenario:
+    """An eval episode (static balls, sampled start and goal, eval seeds) the model solves."""
+    return first_solved(
+        policy, [Scenario(seed=ev.EVAL_SEED + k, obstacles=4, kappa=0.0, max_steps=150) for k in range(10)]
+    )
+
+
+@pytest.fixture(scope="module")
+def moving(policy) -> Scenario:
+    """The default scenario's world (4 balls moving 5 px per step), a seed the model solves."""
+    return first_solved(policy, [Scenario(seed=s, obstacles=4, kappa=5.0, max_steps=200) for s in range(3, 13)])
+
+
+def goal_move(policy, step: int) -> tuple[Scenario, tuple[float, float]]:
+    """A fixed-start episode whose goal moves after ``step`` steps, solved by the model; and the new goal."""
+    candidates = [
+        Scenario(
+            map="default",
+            seed=5,
+            obstacles=4,
+            kappa=0.0,
+            start=a,
+            goal=b,
+            goal_changes=(GoalChange(c, step=step),),
+            max_steps=150,
+        )
+        for a, b, c in GOAL_MOVES
+    ]
+    scenario = first_solved(policy, candidates)
+    return scenario, scenario.goal_changes[0].goal
 
 
 def run_against(sim, policy, **options) -> dict:
@@ -40,14 +85,14 @@ def run_against(sim, policy, **options) -> dict:
         sim.stop()
 
 
-def test_lockstep_reaches_the_goal_on_the_eval_episode_path(policy):
+def test_lockstep_reaches_the_goal_on_the_eval_episode_path(policy, episode):
     records, _, _ = ev.run_episodes(
         ev.guarded(policy, 1).act,
-        EVAL_EPISODE.world_config().replace(max_steps=150),
+        episode.world_config().replace(max_steps=150),
         1,
-        seed=EVAL_EPISODE.seed,
+        seed=episode.seed,
     )
-    sim = start_sim(EVAL_EPISODE)
+    sim = start_sim(episode)
     summary = run_against(sim, policy)
     assert summary["outcome"] == "goal" and summary["lockstep"] is True
     assert sim.env.current.outcome == "goal"
@@ -63,8 +108,8 @@ def test_lockstep_reaches_the_goal_on_the_eval_episode_path(policy):
     assert summary["path"][0][4] >= 0  # an action, not a hold
 
 
-def test_real_time_reaches_the_goal_and_resends_setpoints(policy):
-    sim = start_sim(MOVING, lockstep=False, speedup=1.0)
+def test_real_time_reaches_the_goal_and_resends_setpoints(policy, moving):
+    sim = start_sim(moving, lockstep=False, speedup=1.0)
     summary = run_against(sim, policy, resend_hz=20.0)
     assert summary["outcome"] == "goal" and summary["lockstep"] is False
     assert sim.env.current.outcome == "goal"
@@ -73,8 +118,8 @@ def test_real_time_reaches_the_goal_and_resends_setpoints(policy):
 
 
 @pytest.mark.parametrize("lockstep", [True, False])
-def test_signed_link_reaches_the_goal(policy, lockstep, tmp_path):
-    sim = start_sim(EVAL_EPISODE, lockstep=lockstep, speedup=4.0, signing_key=KEY)
+def test_signed_link_reaches_the_goal(policy, episode, lockstep, tmp_path):
+    sim = start_sim(episode, lockstep=lockstep, speedup=4.0, signing_key=KEY)
     summary = run_against(sim, policy, key=KEY, tlog=tmp_path / "run.tlog")
     assert summary["outcome"] == "goal"
     assert summary["signing"]["accepted"] > 0
@@ -86,45 +131,34 @@ def test_signed_link_reaches_the_goal(policy, lockstep, tmp_path):
     assert all(m.get_msgbuf()[2] & 0x01 for _, m in sent_setpoints(tmp_path / "run.tlog"))  # signed flag
 
 
-def test_signed_runtime_does_not_talk_to_an_unsigned_vehicle(policy):
+def test_signed_runtime_does_not_talk_to_an_unsigned_vehicle(policy, episode):
     from qnav.runtime.loop import RunError
 
-    sim = start_sim(EVAL_EPISODE)
+    sim = start_sim(episode)
     with pytest.raises(RunError, match="no vehicle heartbeat"):
         run_against(sim, policy, key=KEY, connect_timeout_s=1.0)
     assert sim.vehicle.setpoints_accepted == 0
 
 
 def test_goal_moved_by_the_scenario_mid_run_is_reached(policy):
-    scenario = Scenario(
-        map="default",
-        seed=5,
-        obstacles=4,
-        kappa=0.0,
-        start=(60.0, 300.0),
-        goal=(540.0, 300.0),
-        goal_changes=(GoalChange((300.0, 560.0), step=4),),
-        max_steps=150,
-    )
+    scenario, (gx, gy) = goal_move(policy, step=4)
     sim = start_sim(scenario)
     summary = run_against(sim, policy)
     assert summary["outcome"] == "goal"
-    assert [g[1:] for g in summary["goals"]] == [[540.0, 300.0, "vehicle"], [300.0, 560.0, "vehicle"]]
+    assert [g[1:] for g in summary["goals"]] == [[*scenario.goal, "vehicle"], [gx, gy, "vehicle"]]
     assert summary["goals"][1][0] == 4  # taken for the step after the change
     final = summary["final_px"]
-    assert ((final[0] - 300.0) ** 2 + (final[1] - 560.0) ** 2) ** 0.5 <= 30.0
+    assert ((final[0] - gx) ** 2 + (final[1] - gy) ** 2) ** 0.5 <= 30.0
     assert sim.env.current.outcome == "goal"
 
 
 def test_goal_from_a_gcs_addressed_to_the_companion_is_reached(policy):
     """SET_POSITION_TARGET_LOCAL_NED to (sysid 1, compid 191), sent straight to the runtime's socket."""
-    scenario = Scenario(
-        map="default", seed=5, obstacles=4, kappa=0.0, start=(60.0, 300.0), goal=(540.0, 300.0), max_steps=150
-    )
-    sim = start_sim(scenario)
+    scenario, (gx, gy) = goal_move(policy, step=3)  # solvable when the goal moves after step 3
+    sim = start_sim(dataclasses.replace(scenario, goal_changes=()))
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    new_goal = sim.env.frame.to_ned([300.0, 560.0])
+    new_goal = sim.env.frame.to_ned([gx, gy])
 
     def at_step(p) -> None:
         if p.step == 3:
@@ -155,13 +189,13 @@ def test_goal_from_a_gcs_addressed_to_the_companion_is_reached(policy):
         sock.close()
     assert summary["outcome"] == "goal"
     assert summary["goals"][-1][3] == "gcs"
-    assert summary["goals"][-1][1:3] == pytest.approx([300.0, 560.0], abs=1e-3)
+    assert summary["goals"][-1][1:3] == pytest.approx([gx, gy], abs=1e-3)
     final = summary["final_px"]
-    assert ((final[0] - 300.0) ** 2 + (final[1] - 560.0) ** 2) ** 0.5 <= 30.0
+    assert ((final[0] - gx) ** 2 + (final[1] - gy) ** 2) ** 0.5 <= 30.0
 
 
-def test_qnav_run_cli_in_its_own_process(tmp_path):
-    sim = start_sim(EVAL_EPISODE)
+def test_qnav_run_cli_in_its_own_process(episode, tmp_path):
+    sim = start_sim(episode)
     try:
         r = qnav(
             "run",
@@ -246,7 +280,10 @@ def test_runtime_through_the_perception_component_beside_a_bare_vehicle(policy):
     """
     from qnav.sim.perception import PerceptionConfig, PerceptionSim
 
-    world = Scenario(map="default", seed=2, obstacles=4, kappa=0.0, start=(60.0, 300.0), goal=(300.0, 560.0))
+    world = first_solved(
+        policy,
+        [Scenario(map="default", seed=2, obstacles=4, kappa=0.0, start=a, goal=c) for a, _, c in GOAL_MOVES],
+    )
     vehicle = start_sim(world.with_overrides(obstacles=0), lockstep=False, speedup=2.0, publish_world=False)
     perception = PerceptionSim(
         PerceptionConfig(scenario=world, vehicle=runtime_url(vehicle), mavlink="udpin:127.0.0.1:0")
@@ -271,14 +308,14 @@ def _free_udp_port() -> int:
 
 
 @pytest.mark.parametrize("transport", ["tcp", "udpin"])
-def test_other_connection_kinds_reach_the_goal(policy, transport):
+def test_other_connection_kinds_reach_the_goal(policy, episode, transport):
     """tcp: the runtime connects to the sim's TCP server; udpin: the runtime listens, the sim sends to it."""
     if transport == "tcp":
-        sim = start_sim(EVAL_EPISODE, mavlink_url="tcpin:127.0.0.1:0")
+        sim = start_sim(episode, mavlink_url="tcpin:127.0.0.1:0")
         url = f"tcp:127.0.0.1:{sim.endpoint.rsplit(':', 1)[1]}"
     else:
         port = _free_udp_port()
-        sim = start_sim(EVAL_EPISODE, mavlink_url=f"udpout:127.0.0.1:{port}")
+        sim = start_sim(episode, mavlink_url=f"udpout:127.0.0.1:{port}")
         url = f"udpin:127.0.0.1:{port}"
     try:
         summary = drive(policy, url, RunOptions(connect_timeout_s=10.0))

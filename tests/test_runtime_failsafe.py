@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from _runtime_helpers import (
     finite,
+    first_solved,
     model_path,
     port_of,
     runtime_url,
@@ -35,16 +36,38 @@ from qnav.train import evaluate as ev
 
 os.environ.setdefault("MAVLINK20", "1")
 
-LONG = Scenario(
-    map="default", seed=11, obstacles=4, kappa=0.0, start=(40.0, 560.0), goal=(560.0, 40.0), max_steps=300
-)
 EVAL_EPISODE = Scenario(seed=ev.EVAL_SEED, obstacles=4, kappa=0.0, max_steps=150)
 LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
+#: Corner-to-corner episodes (≥ 18 steps): long enough to interfere with mid-run.
+CORNERS = [
+    ((40.0, 560.0), (560.0, 40.0)),
+    ((560.0, 560.0), (40.0, 40.0)),
+    ((40.0, 40.0), (560.0, 560.0)),
+    ((560.0, 40.0), (40.0, 560.0)),
+]
 
 
 @pytest.fixture(scope="module")
 def policy():
     return load_onnx_policy(str(model_path()))
+
+
+@pytest.fixture(scope="module")
+def long_episode(policy) -> Scenario:
+    """A corner-to-corner episode (static balls) the model solves."""
+    candidates = [
+        Scenario(map="default", seed=11, obstacles=4, kappa=0.0, start=a, goal=b, max_steps=300) for a, b in CORNERS
+    ]
+    return first_solved(policy, candidates)
+
+
+@pytest.fixture(scope="module")
+def episode(policy) -> Scenario:
+    """An eval episode the model solves."""
+    candidates = [Scenario(seed=ev.EVAL_SEED + k, obstacles=4, kappa=0.0, max_steps=150) for k in range(10)]
+    return first_solved(policy, candidates)
 
 
 def set_interval(client: SimClient, msg_id: int, interval_us: float) -> None:
@@ -63,9 +86,9 @@ def run(sim, policy, tlog, **options) -> dict:
         sim.stop()
 
 
-def test_telemetry_stopped_mid_run_holds_within_the_configured_age(policy, tmp_path):
+def test_telemetry_stopped_mid_run_holds_within_the_configured_age(policy, long_episode, tmp_path):
     timeout_s = 0.3
-    sim = start_sim(LONG, lockstep=False, speedup=1.0)
+    sim = start_sim(long_episode, lockstep=False, speedup=1.0)
     gcs = SimClient(port_of(sim))
     timers: list[threading.Timer] = []
 
@@ -101,8 +124,8 @@ def test_telemetry_stopped_mid_run_holds_within_the_configured_age(policy, tmp_p
     assert any("telemetry stale" in text for text in texts)
 
 
-def test_vehicle_switched_out_of_guided_gets_no_more_setpoints(policy, tmp_path):
-    sim = start_sim(LONG, lockstep=False, speedup=1.0)
+def test_vehicle_switched_out_of_guided_gets_no_more_setpoints(policy, long_episode, tmp_path):
+    sim = start_sim(long_episode, lockstep=False, speedup=1.0)
     gcs = SimClient(port_of(sim))
 
     def at_step(p) -> None:
@@ -152,8 +175,8 @@ def test_vehicle_switched_out_of_guided_gets_no_more_setpoints(policy, tmp_path)
     assert summary["steps"] >= 4
 
 
-def test_vehicle_gone_stops_the_run(policy, tmp_path):
-    sim = start_sim(LONG, lockstep=False, speedup=1.0)
+def test_vehicle_gone_stops_the_run(policy, long_episode, tmp_path):
+    sim = start_sim(long_episode, lockstep=False, speedup=1.0)
 
     def at_step(p) -> None:
         if p.step == 3:
@@ -219,12 +242,8 @@ def _hostile_datagrams(rng: random.Random, mav) -> list[bytes]:
         bytes([0xFE, 9, 0, 1, 1, 0]) + b"\x00" * 9 + b"\x00\x00",  # MAVLink 1 with a wrong CRC
         good,  # NaN position
         pack(mav.local_position_ned_encode(0, 1.0, inf, 0.0, 0.0, 0.0, 0.0)),
-        pack(
-            mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_LOCAL_NED, 77, nan, 3.0, 0.0, 0.0, 80.0)
-        ),
-        pack(
-            mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_LOCAL_NED, 78, -inf, inf, 0.0, 0.0, 80.0)
-        ),
+        pack(mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_LOCAL_NED, 77, nan, 3.0, 0.0, 0.0, 80.0)),
+        pack(mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_LOCAL_NED, 78, -inf, inf, 0.0, 0.0, 80.0)),
         pack(mav.obstacle_distance_3d_encode(0, 0, mavlink.MAV_FRAME_BODY_FRD, 79, 1.0, 1.0, 0.0, 0.0, 80.0)),
         pack(mav.debug_vect_encode(b"GOAL", 0, nan, 10.0, 3.0)),
         pack(mav.distance_sensor_encode(0, 0, 1500, 65535, 0, 9, 99, 255)),  # unknown orientation
@@ -239,8 +258,8 @@ def _hostile_datagrams(rng: random.Random, mav) -> list[bytes]:
     return [b"".join(out[:3]), *out[3:]]
 
 
-def test_malformed_mavlink_and_nan_sensors_never_crash_the_loop_or_make_a_nan_setpoint(policy, tmp_path):
-    sim = start_sim(EVAL_EPISODE)
+def test_malformed_mavlink_and_nan_sensors_never_crash_the_loop_or_make_a_nan_setpoint(policy, episode, tmp_path):
+    sim = start_sim(episode)
     forger = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)  # posing as the vehicle (no signing)
     rng = random.Random(7)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -285,9 +304,7 @@ def test_telemetry_values_are_sanitised_and_counted():
     tel.on_distance(mav.distance_sensor_encode(2000, 0, 5000, 4000, 0, 1, 1, 255))  # beyond d_max: capped
     tel.on_distance(mav.distance_sensor_encode(2000, 0, 1500, 330, 0, 2, 2, 255))
     assert tel.ranges[:3] == [150.0, 150.0, pytest.approx(33.0)]
-    tel.on_obstacle(
-        mav.obstacle_distance_3d_encode(2000, 0, mavlink.MAV_FRAME_LOCAL_NED, 3, 1e6, -1e6, 0, 0, 1)
-    )
+    tel.on_obstacle(mav.obstacle_distance_3d_encode(2000, 0, mavlink.MAV_FRAME_LOCAL_NED, 3, 1e6, -1e6, 0, 0, 1))
     assert tel.obstacles() == [(-600.0, -600.0)]  # clamped far outside, still an obstacle
     assert tel.sanitised == {
         "position_out_of_order": 1,

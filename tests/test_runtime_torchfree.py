@@ -10,7 +10,7 @@ import subprocess
 import sys
 import tomllib
 
-from _runtime_helpers import REPO, model_path, runtime_url, start_sim
+from _runtime_helpers import REPO, first_solved, model_path, runtime_url, start_sim
 from qnav.sim.scenario import Scenario
 from qnav.train import evaluate as ev
 
@@ -62,7 +62,10 @@ def test_runtime_imports_without_torch_and_only_the_base_dependencies():
 
 
 def test_qnav_run_drives_the_sim_without_torch():
-    sim = start_sim(Scenario(seed=ev.EVAL_SEED, obstacles=4, kappa=0.0, max_steps=150))
+    from qnav.runtime.run_cli import load_onnx_policy
+
+    candidates = [Scenario(seed=ev.EVAL_SEED + k, obstacles=4, kappa=0.0, max_steps=150) for k in range(10)]
+    sim = start_sim(first_solved(load_onnx_policy(str(model_path())), candidates))
     code = """
 from qnav.runtime.cli import main
 code = main(sys.argv[1:])
