@@ -5,8 +5,10 @@ Sequence (DESIGN.md §4–5, docs/runtime.md):
 1. **connect** — heartbeat as a companion computer (compid 191, MAV_TYPE_ONBOARD_CONTROLLER) and wait
    for the vehicle's HEARTBEAT (the first one whose autopilot is not MAV_AUTOPILOT_INVALID);
 2. **check** — ask the vehicle's system for qnav sim's parameters (SIM_SCALE, SIM_D_MAX,
-   SIM_GOAL_RADIUS, SIM_LOCKSTEP; a real autopilot simply does not answer) and refuse a model whose
-   metadata does not fit; nothing is commanded before this passed;
+   SIM_GOAL_RADIUS, SIM_LOCKSTEP; a real autopilot simply does not answer) and the vehicle for
+   AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE; qnav sim names its map in uid2,
+   :func:`qnav.sim.protocol.decode_map_uid2`), and refuse a model whose metadata does not fit; nothing
+   is armed, switched or set before this passed;
 3. **ready** — wait for a position, the 8 range sensors and a goal (``--goal`` or the vehicle's
    DEBUG_VECT "GOAL"); warm the ONNX session up;
 4. **engage** — ArduPilot: GUIDED, then arm (retried while the autopilot says it is not ready, e.g.
@@ -64,6 +66,7 @@ WANTED = frozenset(
         "PARAM_VALUE",
         "SET_POSITION_TARGET_LOCAL_NED",
         "EKF_STATUS_REPORT",
+        "AUTOPILOT_VERSION",
     )
 )
 #: PX4 custom modes (main mode in bits 16..23, sub mode in bits 24..31).
@@ -374,6 +377,10 @@ class VehicleState:
     heartbeat_wall: float = -math.inf
     heartbeats: int = 0
     ekf_flags: int | None = None
+    #: AUTOPILOT_VERSION received from the vehicle component.
+    version_seen: bool = False
+    #: Map content hash prefix (16 hex digits) from AUTOPILOT_VERSION.uid2 (qnav sim); None: not told.
+    map_hash: str | None = None
     texts: list[str] = field(default_factory=list)
     events: list[tuple[str, str]] = field(default_factory=list)
 
@@ -605,6 +612,9 @@ class Companion:
             self._on_goal_message(msg)
         elif mid == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
             v.ekf_flags = int(msg.flags)
+        elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION and msg.get_srcComponent() == v.component_id:
+            v.version_seen = True
+            v.map_hash = protocol.decode_map_uid2(msg.uid2)
         return False
 
     def _on_heartbeat(self, msg) -> None:
@@ -818,14 +828,59 @@ class Companion:
             self.runner, self.guard, self.moves, self.telemetry.fast, self._packer, self.budget_ns
         )
 
+    def _request_autopilot_version(self) -> None:
+        """MAV_CMD_REQUEST_MESSAGE AUTOPILOT_VERSION to the vehicle (its ack and reply come via _poll)."""
+        v = self.vehicle
+        self._pending_acks.pop(mavlink.MAV_CMD_REQUEST_MESSAGE, None)
+        self.link.send(
+            self.link.mav.command_long_encode(
+                v.system_id,
+                v.component_id,
+                mavlink.MAV_CMD_REQUEST_MESSAGE,
+                0,
+                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
+
+    def _version_pending(self) -> bool:
+        """True while AUTOPILOT_VERSION may still come (not received, request not refused)."""
+        ack = self._pending_acks.get(mavlink.MAV_CMD_REQUEST_MESSAGE)
+        return not self.vehicle.version_seen and (ack is None or ack == mavlink.MAV_RESULT_ACCEPTED)
+
+    def _check_vehicle_map(self) -> None:
+        """Refuse a model trained for another map than the one the vehicle names (qnav sim's uid2 tag)."""
+        theirs = self.vehicle.map_hash
+        if theirs is None:
+            return
+        self.meta.check_fits(map_hash=theirs, source=str(self.policy.path), map_name=_builtin_map_name(theirs))
+
     def _query_vehicle(self) -> None:
-        """Read qnav sim's parameters if the vehicle has them and refuse a model that does not fit."""
+        """Read qnav sim's parameters and map tag if the vehicle has them; refuse a model that does not fit."""
         v = self.vehicle
         for name in SIM_PARAMS:
             self.link.send(self.link.mav.param_request_read_encode(v.system_id, 0, name.encode(), -1))
+        self._request_autopilot_version()
+        retried = False
         deadline = time.monotonic() + self.options.param_timeout_s
-        while time.monotonic() < deadline and not all(n in self.vehicle_params for n in SIM_PARAMS):
+        while True:
+            if all(n in self.vehicle_params for n in SIM_PARAMS) and not self._version_pending():
+                break
+            if time.monotonic() >= deadline:
+                # qnav sim (it has SIM_LOCKSTEP) always answers: one lost reply gets one more request.
+                if retried or "SIM_LOCKSTEP" not in self.vehicle_params or not self._version_pending():
+                    break
+                retried = True
+                self._request_autopilot_version()
+                deadline = time.monotonic() + self.options.param_timeout_s
             self._poll(min(0.05, max(0.0, deadline - time.monotonic())))
+        self._pending_acks.pop(mavlink.MAV_CMD_REQUEST_MESSAGE, None)
+        self._check_vehicle_map()
         params = self.vehicle_params
         meta = self.meta
         scale = params.get("SIM_SCALE")
@@ -1031,6 +1086,7 @@ class Companion:
                 "autopilot": v.autopilot,
                 "type": v.mav_type,
                 "heartbeats": v.heartbeats,
+                "map_hash": v.map_hash,
                 "params": self.vehicle_params,
             },
             "lockstep": self.lockstep,
@@ -1063,6 +1119,19 @@ class Companion:
             "started_unix": round(self.started_wall, 3),
             "duration_s": round(time.time() - self.started_wall, 3),
         }
+
+
+def _builtin_map_name(hash_prefix: str) -> str | None:
+    """Name of the built-in map whose content hash starts with ``hash_prefix`` (None: none does)."""
+    from qnav.sim.maps import builtin_map_names, load_map
+
+    try:
+        for name in builtin_map_names():
+            if load_map(name).hash.startswith(hash_prefix):
+                return name
+    except (QnavError, OSError):
+        return None
+    return None
 
 
 def _result_name(result: int | None) -> str:

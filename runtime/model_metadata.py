@@ -95,13 +95,24 @@ class ModelMetadata:
         if len(self.actions) != 8:
             raise ModelMetadataError(f"{source}: model must have 8 actions, has {len(self.actions)}")
 
-    def check_fits(self, map_hash: str | None = None, px_to_m: float | None = None, source: str = "model") -> None:
-        """Refuse a model trained for another map or frame scale."""
+    def check_fits(
+        self,
+        map_hash: str | None = None,
+        px_to_m: float | None = None,
+        source: str = "model",
+        map_name: str | None = None,
+    ) -> None:
+        """Refuse a model trained for another map or frame scale.
+
+        ``map_hash`` is the vehicle's map content hash or a prefix of it; ``map_name`` (optional) only
+        labels it in the error.
+        """
         if map_hash is not None and not (map_hash == self.map_hash or self.map_hash.startswith(map_hash)
                                          or map_hash.startswith(self.map_hash)):
+            theirs = f"{map_name!r} ({map_hash[:16]})" if map_name else map_hash[:16]
             raise ModelMetadataError(
                 f"{source}: model was trained on map {self.map_name!r} ({self.map_hash[:16]}), "
-                f"the vehicle's map is {map_hash[:16]}"
+                f"the vehicle's map is {theirs}"
             )
         if px_to_m is not None and abs(px_to_m - self.px_to_m) > 1e-12:
             raise ModelMetadataError(f"{source}: model uses {self.px_to_m} m/px, the vehicle {px_to_m} m/px")

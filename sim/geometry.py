@@ -15,7 +15,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-
 from qnav.sim.maps import Map
 
 #: Absolute slack (px) in the clip interval test, so that an exact vertex or edge graze counts as contact

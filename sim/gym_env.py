@@ -13,13 +13,12 @@ vector env seeds sub-env i with ``s + i``, and a single env seeded ``s + i`` rep
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
-
 from qnav.runtime import state as state_layout
 from qnav.sim import model
 from qnav.sim.maps import load_map
@@ -65,7 +64,7 @@ def observation_space(config: WorldConfig) -> spaces.Box:
 class PathPlanningEnv(gym.Env):
     """The paper's path-planning MDP for one robot. Info carries ``outcome`` (a :class:`Outcome` name)."""
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(self, **options: Any):
         self.config = make_config(**options)
@@ -94,7 +93,7 @@ class PathPlanningEnv(gym.Env):
 class PathPlanningVectorEnv(VectorEnv):
     """N episodes in one :class:`BatchWorld`, same-step autoreset (``infos['final_obs']``)."""
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int = 1, **options: Any):
         self.config = make_config(**options)

@@ -11,7 +11,6 @@ import heapq
 from dataclasses import dataclass
 
 import numpy as np
-
 from qnav.sim import geometry, model
 
 

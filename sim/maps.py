@@ -21,7 +21,6 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-
 from qnav.runtime.errors import QnavError
 
 MAP_FORMAT_VERSION = 1

@@ -320,6 +320,41 @@ CAPABILITIES = (
 )
 
 
+#: AUTOPILOT_VERSION.uid2 of qnav sim: this ASCII tag, then the first 8 bytes of the map's sha256 content
+#: hash (:attr:`qnav.sim.maps.Map.hash`), zero padded to 18 bytes. A vehicle without the tag (a real
+#: autopilot: uid2 is zeros or the board's id) says nothing about its map.
+MAP_UID2_TAG = b"QNAVMAP1"
+MAP_UID2_HASH_BYTES = 8
+UID2_LEN = 18
+
+
+def encode_map_uid2(map_hash_hex: str) -> bytes:
+    """AUTOPILOT_VERSION.uid2 (18 bytes) naming a map: ``QNAVMAP1`` + 8 hash bytes + zeros.
+
+    ``map_hash_hex`` is the map's sha256 hex digest (at least its first 16 hex digits).
+    """
+    text = str(map_hash_hex).strip().lower()
+    digits = MAP_UID2_HASH_BYTES * 2
+    if len(text) < digits or any(ch not in "0123456789abcdef" for ch in text):
+        raise ValueError(f"map hash must be at least {digits} hex digits, got {map_hash_hex!r}")
+    body = MAP_UID2_TAG + bytes.fromhex(text[:digits])
+    return body + bytes(UID2_LEN - len(body))
+
+
+def decode_map_uid2(uid2: bytes | bytearray | Sequence[int] | None) -> str | None:
+    """The map hash prefix (16 lower-case hex digits) a tagged uid2 carries; None without the tag."""
+    if uid2 is None:
+        return None
+    try:
+        raw = bytes(uid2)
+    except (TypeError, ValueError):
+        return None
+    if len(raw) != UID2_LEN or not raw.startswith(MAP_UID2_TAG):
+        return None
+    start = len(MAP_UID2_TAG)
+    return raw[start : start + MAP_UID2_HASH_BYTES].hex()
+
+
 def targets_us(msg, system_id: int, component_id: int) -> bool:
     """True when a message is addressed to (system_id, component_id) or broadcast (0)."""
     ts = getattr(msg, "target_system", 0)

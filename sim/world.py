@@ -25,7 +25,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from qnav.runtime import state as state_layout
 from qnav.runtime.errors import QnavError
 from qnav.sim import geometry, model, rng

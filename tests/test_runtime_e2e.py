@@ -96,6 +96,7 @@ def test_lockstep_reaches_the_goal_on_the_eval_episode_path(policy, episode):
     summary = run_against(sim, policy)
     assert summary["outcome"] == "goal" and summary["lockstep"] is True
     assert sim.env.current.outcome == "goal"
+    assert summary["vehicle"]["map_hash"] == sim.env.map.hash[:16]  # the sim named its map, the model fits
     assert records[0].outcome == "GOAL" and summary["steps"] == records[0].steps
     # One setpoint per step, each accepted, none re-sent (re-sends would step a lockstep sim).
     assert sim.setpoints_received == summary["steps"] == sim.vehicle.setpoints_accepted
@@ -297,6 +298,7 @@ def test_runtime_through_the_perception_component_beside_a_bare_vehicle(policy):
         vehicle.stop()
     assert summary["outcome"] == "goal"
     assert summary["vehicle"]["component_id"] == 1  # the autopilot, not the perception component
+    assert summary["vehicle"]["map_hash"] is None  # a bare autopilot names no map (the world is the component's)
     assert summary["lockstep"] is False
     assert perception.env.current.outcome == "goal"
 

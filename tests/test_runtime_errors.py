@@ -10,8 +10,11 @@ import json
 import socket
 
 import pytest
-from _runtime_helpers import model_path, qnav, runtime_url, start_sim
+from _runtime_helpers import RUNTIME_COMPONENT, model_path, qnav, runtime_url, start_sim, tlog_messages
 from qnav.runtime.cli import main
+from qnav.runtime.policy import OnnxPolicy
+from qnav.sim.maps import builtin_map_names, load_map
+from qnav.sim.protocol import mavlink
 from qnav.sim.scenario import Scenario
 
 SCENARIO = Scenario(seed=1, obstacles=4, kappa=0.0)
@@ -36,6 +39,23 @@ def modified_model(tmp_path, **changes) -> str:
     path = tmp_path / "changed.onnx"
     onnx.save(m, str(path))
     return str(path)
+
+
+def runtime_frames(sim) -> list:
+    """What the runtime (component 191) sent to a stopped sim, from the sim's own tlog."""
+    (tlog,) = sim.log_dir.glob("*.tlog")
+    return [m for _, m in tlog_messages(tlog) if m.get_srcComponent() == RUNTIME_COMPONENT]
+
+
+def assert_nothing_commanded(sim) -> None:
+    """Only questions reached the vehicle: no setpoint, no arming or mode command; it is as it was."""
+    sent = runtime_frames(sim)
+    kinds = {m.get_type() for m in sent}
+    assert "SET_POSITION_TARGET_LOCAL_NED" not in kinds and "SET_MODE" not in kinds
+    commands = {int(m.command) for m in sent if m.get_type() in ("COMMAND_LONG", "COMMAND_INT")}
+    assert commands <= {mavlink.MAV_CMD_REQUEST_MESSAGE}
+    snap = sim.snapshot()
+    assert sim.setpoints_received == 0 and not snap["armed"] and snap["mode"] == 4
 
 
 def free_udp_port() -> int:
@@ -92,15 +112,31 @@ def test_model_for_another_map_is_refused_before_connecting(capsys):
 )
 def test_model_that_does_not_fit_the_vehicle_commands_nothing(capsys, tmp_path, change, words):
     path = modified_model(tmp_path, **change)
-    sim = start_sim(SCENARIO)
+    sim = start_sim(SCENARIO, log_dir=tmp_path / "sim")
     try:
         err = one_line_error(capsys, ["run", "--model", path, "--connect", runtime_url(sim), "--quiet"])
     finally:
         sim.stop()
     assert words in err
-    snap = sim.snapshot()
-    assert sim.commands_acked == 0 and sim.setpoints_received == 0
-    assert not snap["armed"] and snap["mode"] == 4
+    assert_nothing_commanded(sim)
+
+
+def test_model_for_another_map_than_the_vehicle_names_is_refused(capsys, tmp_path):
+    """No --map: the sim names its map in AUTOPILOT_VERSION.uid2 and the runtime refuses before engaging."""
+    model = model_path()
+    trained_on = OnnxPolicy(model).metadata
+    other = "corridor" if load_map("corridor").hash != trained_on.map_hash else "empty"
+    assert other in builtin_map_names() and load_map(other).hash != trained_on.map_hash
+    sim = start_sim(Scenario(map=other, seed=1, obstacles=0, kappa=0.0), log_dir=tmp_path / "sim")
+    try:
+        err = one_line_error(capsys, ["run", "--model", str(model), "--connect", runtime_url(sim), "--quiet"])
+    finally:
+        sim.stop()
+    assert f"trained on map {trained_on.map_name!r}" in err
+    assert f"the vehicle's map is {other!r} ({load_map(other).hash[:16]})" in err
+    assert_nothing_commanded(sim)
+    asked = [m for m in runtime_frames(sim) if m.get_type() == "COMMAND_LONG"]
+    assert asked and all(m.param1 == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION for m in asked)
 
 
 def test_unreachable_udp_vehicle(capsys):

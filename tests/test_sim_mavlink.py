@@ -142,6 +142,37 @@ def test_every_command_long_and_command_int_is_acknowledged_exactly_once(make_si
     assert sim.snapshot()["armed"] is False
 
 
+@pytest.mark.parametrize("map_name", ["empty", "corridor"])
+def test_autopilot_version_names_the_map_in_uid2(make_sim, map_name):
+    _sim, c, _first = make_sim(Scenario(map=map_name, obstacles=0, kappa=0.0))
+    digest = load_map(map_name).hash
+    for command, param in (
+        (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+        (mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1),
+    ):
+        assert c.command(command, param).result == ACCEPTED
+        av = c.wait(lambda m: m.get_type() == "AUTOPILOT_VERSION")
+        assert bytes(av.uid2) == b"QNAVMAP1" + bytes.fromhex(digest[:16]) + b"\0\0"
+        assert protocol.decode_map_uid2(av.uid2) == digest[:16]
+        assert av.uid == 0x514E4156  # "QNAV", as before
+
+
+def test_a_vehicle_without_the_world_does_not_name_a_map():
+    """``--no-world`` stands in for a real autopilot beside a perception component: uid2 stays zeros."""
+    sim = VehicleSim(
+        SimConfig(scenario=OPEN, mavlink="udpin:127.0.0.1:0", lockstep=True, publish_world=False)
+    ).start()
+    c = SimClient(port_of(sim))
+    try:
+        c.heartbeat()
+        assert c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == ACCEPTED
+        av = c.wait(lambda m: m.get_type() == "AUTOPILOT_VERSION")
+    finally:
+        c.close()
+        sim.stop()
+    assert list(av.uid2) == [0] * 18 and protocol.decode_map_uid2(av.uid2) is None
+
+
 def test_requested_identity_messages_look_like_an_ardupilot_rover(make_sim):
     _sim, c, _first = make_sim()
     c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)

@@ -158,3 +158,19 @@ def test_targets_us_accepts_broadcast_and_own_ids_only():
     assert protocol.targets_us(mav.command_long_encode(0, 0, 400, 0, 1, 0, 0, 0, 0, 0, 0), 1, 1)
     assert not protocol.targets_us(mav.command_long_encode(2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0), 1, 1)
     assert not protocol.targets_us(mav.command_long_encode(1, 100, 400, 0, 1, 0, 0, 0, 0, 0, 0), 1, 1)
+
+
+def test_map_uid2_round_trips_and_ignores_untagged_ids():
+    digest = "28a601f6ae0d306093c57e3fa2cf8c409810deb4388eeda35254d6a55e3b8efc"
+    uid2 = protocol.encode_map_uid2(digest)
+    assert len(uid2) == 18 and uid2[:8] == b"QNAVMAP1" and uid2[8:16].hex() == digest[:16]
+    assert uid2[16:] == b"\0\0"
+    assert protocol.encode_map_uid2(digest[:16].upper()) == uid2  # a prefix is enough
+    assert protocol.decode_map_uid2(uid2) == digest[:16]
+    assert protocol.decode_map_uid2(list(uid2)) == digest[:16]  # pymavlink decodes uint8_t[18] as a list
+    # A real autopilot: zeros, or the board's unique id; malformed values are not a map either.
+    for other in ([0] * 18, bytes(range(18)), b"QNAVMAP1", uid2[:17], [256] * 18, "QNAVMAP1", None):
+        assert protocol.decode_map_uid2(other) is None
+    for bad in ("", "28a601f6", "zz" * 8):
+        with pytest.raises(ValueError, match="hex digits"):
+            protocol.encode_map_uid2(bad)
