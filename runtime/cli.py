@@ -8,12 +8,12 @@ import os
 # numpy work is small-matrix, so one BLAS thread is fastest. Must happen before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
-from importlib import metadata  # noqa: E402
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from importlib import metadata
 
-from qnav.runtime.errors import QnavError  # noqa: E402
+from qnav.runtime.errors import QnavError
 
 
 class _Parser(argparse.ArgumentParser):
