@@ -22,8 +22,6 @@ the machine and its load: the table says which machine, and ratios are measured 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -362,19 +360,9 @@ def add_ratios(rows: list[dict]) -> None:
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = ""
-    if hasattr(os, "getloadavg"):
-        load = ", load avg " + " ".join(f"{v:.2f}" for v in os.getloadavg())
-    system = f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
-    return f"{cpu}, {os.cpu_count()} cores, {system}{load}"
+    from qnav.runtime.fileio import machine_description
+
+    return machine_description(load=True)
 
 
 def format_table(rows: list[dict], label: str) -> str:

@@ -631,14 +631,9 @@ def summarise(records: list[dict], bounds: list[dict], cfg: TablesConfig, dqn_la
 
 def machine_info() -> dict:
     """What the numbers were measured on."""
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from qnav.runtime.fileio import cpu_model
+
+    cpu = cpu_model()
     import numpy as np
 
     info = {

@@ -8,7 +8,6 @@ no test asserts a time. Times are CPU seconds of this process (``time.process_ti
 from __future__ import annotations
 
 import os
-import platform
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -34,17 +33,9 @@ SAMPLES = 2000
 
 
 def machine() -> str:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            lines = f.read().splitlines()
-        for line in lines:
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu} ({os.cpu_count()} logical CPUs, {platform.node()})"
+    from qnav.runtime.fileio import machine_description
+
+    return machine_description(load=True)
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,6 @@ asserted — timings are not test outcomes.
 from __future__ import annotations
 
 import os
-import platform
 import re
 import socket
 import subprocess
@@ -42,13 +41,9 @@ SCENARIO = Scenario(map="default", obstacles=4, kappa=5.0, noise=True, seed=1)
 
 
 def machine() -> str:
-    cpu = platform.machine()
-    try:
-        with open("/proc/cpuinfo") as info:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    from qnav.runtime.fileio import machine_description
+
+    return machine_description(load=True)
 
 
 def world_steps_per_s(steps: int = 300) -> float:

@@ -56,14 +56,24 @@ def atomic_write_json(path: str | Path, obj: object, indent: int | None = 1) -> 
     atomic_write_bytes(path, (json.dumps(obj, indent=indent, allow_nan=False, default=str) + "\n").encode())
 
 
-def machine_description() -> str:
-    """CPU model, core count and OS: the label every benchmark figure and model card carries."""
-    cpu = platform.processor() or platform.machine()
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo where there is one)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+    return platform.processor() or platform.machine()
+
+
+def machine_description(load: bool = False) -> str:
+    """CPU model, core count, OS and Python: the label every benchmark figure and model card carries.
+
+    ``load`` appends the load average (benchmarks on a shared machine should say how shared it was).
+    """
+    text = f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, " \
+           f"Python {platform.python_version()}"
+    if load and hasattr(os, "getloadavg"):
+        text += ", load avg " + " ".join(f"{v:.2f}" for v in os.getloadavg())
+    return text
