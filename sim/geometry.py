@@ -12,6 +12,7 @@ lower end is the first contact (0 when ``p`` is inside).
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,6 +83,20 @@ class PolygonSet:
         centres = 0.5 * (self.starts.min(axis=1) + self.starts.max(axis=1))
         radii = np.linalg.norm(self.starts - centres[:, None, :], axis=-1).max(axis=1)
         return centres, radii
+
+    @functools.cached_property
+    def scalar_rows(self) -> tuple[tuple[float, float, float, tuple[tuple[float, float, float], ...]], ...]:
+        """Per polygon, as Python floats: its bounding-circle centre x, y, radius + cull slack, and its
+        faces (n_x, n_y, c), padding included (for :func:`segment_polygon_contact_one`)."""
+        centres, radii = self.bounding_circles
+        rows = []
+        for p in range(self.n_polygons):
+            faces = tuple(
+                (float(self.normals[p, f, 0]), float(self.normals[p, f, 1]), float(self.offsets[p, f]))
+                for f in range(self.normals.shape[1])
+            )
+            rows.append((float(centres[p, 0]), float(centres[p, 1]), float(radii[p] + _CULL_SLACK), faces))
+        return tuple(rows)
 
 
 def _clip(num: np.ndarray, den: np.ndarray, t_max: float) -> np.ndarray:
@@ -317,8 +332,107 @@ class RayCaster:
         """Distances (N, R) from origins (N, 2) along each direction to the first obstacle, capped at d_max.
 
         discs: (N, K, 2) disc centres per origin (or None). An origin inside an obstacle reads 0.
-        Internally arrays are (R, N): numpy's inner loops then run over the long batch axis.
+        Internally arrays are (R, N): numpy's inner loops then run over the long batch axis. One float64
+        origin is cast by :meth:`cast_one` (the same numbers, without numpy's per-call overhead).
         """
+        p = np.asarray(origins, dtype=np.float64)
+        if p.shape == (1, 2) and self.dtype is np.float64:
+            c = None if discs is None else np.asarray(discs, dtype=np.float64)
+            if c is None or (c.ndim == 3 and c.shape[0] == 1 and c.shape[2] == 2):
+                centres = [] if c is None else c[0].tolist()
+                return np.array([self.cast_one(float(p[0, 0]), float(p[0, 1]), centres, radius)])
+        return self.cast_batch(p, discs, radius)
+
+    @functools.cached_property
+    def _one_tables(self) -> tuple[list[tuple[float, float]], list[tuple[float, float, float, float, list]]]:
+        """Python-float tables for :meth:`cast_one`: per ray (u_x, u_y); per polygon its bounding circle
+        (x, y, reach², circle²) and per ray the faces' (inverse in, inverse out, offset out, parallel)
+        with the face planes (n_x, n_y, c)."""
+        rays = [(float(u[0]), float(u[1])) for u in self.directions]
+        polys = []
+        n_faces = self._nx.shape[0]
+        for p in range(self.polys.n_polygons):
+            planes = [(float(self._nx[f, p]), float(self._ny[f, p]), float(self._off[f, p])) for f in range(n_faces)]
+            per_ray = []
+            for r in range(self._n_rays):
+                col = p * self._n_rays + r
+                per_ray.append(
+                    [
+                        (
+                            float(self._inv_in[f, col]),
+                            float(self._inv_out[f, col]),
+                            float(self._off_out[f, col]),
+                            bool(self._parallel[f, col]),
+                        )
+                        for f in range(n_faces)
+                    ]
+                )
+            circle = (float(self._cx[p]), float(self._cy[p]), float(self._reach2[p]), float(self._circle2[p]))
+            polys.append((*circle, planes, per_ray))
+        return rays, polys
+
+    def cast_one(self, px: float, py: float, discs: list, radius: float = 0.0) -> list[float]:
+        """:meth:`cast_batch` of the one origin (px, py) with disc centres ``discs`` [(x, y), …], in Python
+        floats: the same operations in the same order, so the same readings bit for bit."""
+        rays, polys = self._one_tables
+        d_max = self.d_max
+        width, height = self.width, self.height
+        best = []
+        for ux, uy in rays:
+            b = math.inf
+            if ux != 0:
+                b = _mn(b, ((width if ux > 0 else 0.0) - px) * (1.0 / ux))
+            if uy != 0:
+                b = _mn(b, ((height if uy > 0 else 0.0) - py) * (1.0 / uy))
+            best.append(_mx(b, 0.0))
+        if polys:
+            per_ray = [math.inf] * len(rays)
+            for cx, cy, reach2, circle2, planes, faces_by_ray in polys:
+                qx, qy = px - cx, py - cy
+                qd2 = qx * qx + qy * qy
+                if not qd2 <= reach2:
+                    continue
+                room = [off - (nx * px + ny * py) for nx, ny, off in planes]
+                for r, (ux, uy) in enumerate(rays):
+                    ahead = -(ux * qx + uy * qy)
+                    if not (qd2 <= circle2 or (ahead >= 0 and qd2 - ahead * ahead <= circle2)):
+                        continue
+                    t_lo = t_hi = None
+                    blocked = False
+                    for (inv_in, inv_out, off_out, parallel), rm in zip(faces_by_ray[r], room, strict=True):
+                        lo = inv_in * rm
+                        hi = inv_out * rm + off_out
+                        t_lo = lo if t_lo is None else _mx(t_lo, lo)
+                        t_hi = hi if t_hi is None else _mn(t_hi, hi)
+                        blocked = blocked or (parallel and rm < 0)
+                    t_lo = _mx(t_lo, 0.0)
+                    t_hi = _mn(t_hi, d_max) + CONTACT_TOL
+                    per_ray[r] = _mn(per_ray[r], t_lo if (t_lo <= t_hi and not blocked) else math.inf)
+            best = [_mn(b, t) for b, t in zip(best, per_ray, strict=True)]
+        if discs:
+            reach = d_max + radius + _CULL_SLACK
+            reach_sq = reach * reach
+            cc_r = radius * radius
+            per_ray = [math.inf] * len(rays)
+            for cx, cy in discs:
+                rx, ry = cx - px, cy - py
+                d2 = rx * rx + ry * ry
+                if not d2 <= reach_sq:
+                    continue
+                cc = d2 - cc_r
+                for r, (ux, uy) in enumerate(rays):
+                    if cc <= 0:
+                        t = 0.0
+                    else:
+                        b = ux * rx + uy * ry
+                        disc = b * b - cc
+                        t = b - math.sqrt(disc) if (disc >= 0 and b >= 0) else math.inf
+                    per_ray[r] = _mn(per_ray[r], t)
+            best = [_mn(b, t) for b, t in zip(best, per_ray, strict=True)]
+        return [_mn(b, d_max) for b in best]
+
+    def cast_batch(self, origins: np.ndarray, discs: np.ndarray | None = None, radius: float = 0.0) -> np.ndarray:
+        """:meth:`cast` with numpy for any batch size (the reference the one-origin path is tested against)."""
         p = np.asarray(origins, dtype=np.float64)
         px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
         best = self._walls(px, py)
@@ -702,3 +816,99 @@ def circle_circle_crossings(c0: np.ndarray, r0: float, centres: np.ndarray, r1: 
     mid = c0 + along[:, None] * unit
     perp = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
     return np.stack([mid + half[:, None] * perp, mid - half[:, None] * perp], axis=1)
+
+
+# ------------------------------------------------------------ one query in pure Python (the n = 1 fast path)
+# The functions below answer one segment / one origin with Python floats (IEEE doubles), performing the
+# very operations of the vectorised code above in the same order, so the answers are equal bit for bit
+# (tests/test_fast_single.py). numpy's maximum/minimum (element-wise and as axis reductions) return the
+# second operand unless the first is strictly larger/smaller; _mx/_mn do the same, which fixes the sign
+# of a zero on ties. No NaN reaches them: every branch numpy masks with ``where`` is a branch here.
+
+
+def _mx(a: float, b: float) -> float:
+    """``np.maximum(a, b)`` for non-NaN floats (ties, i.e. ±0, give b)."""
+    return a if a > b else b
+
+
+def _mn(a: float, b: float) -> float:
+    """``np.minimum(a, b)`` for non-NaN floats (ties, i.e. ±0, give b)."""
+    return a if a < b else b
+
+
+def segment_polygon_contact_one(px: float, py: float, qx: float, qy: float, polys: PolygonSet) -> float:
+    """The ``t`` of :func:`segment_polygon_contact` for the one segment (px, py)→(qx, qy) (inf when free)."""
+    dx, dy = qx - px, qy - py
+    seg_len = math.sqrt(dx * dx + dy * dy)
+    best = math.inf
+    for cx, cy, rad, faces in polys.scalar_rows:
+        ox, oy = px - cx, py - cy
+        reach = seg_len + rad
+        if not ox * ox + oy * oy <= reach * reach:
+            continue
+        t_lo = t_hi = None
+        blocked = False
+        for nx, ny, off in faces:
+            num = off - (nx * px + ny * py)
+            den = nx * dx + ny * dy
+            if den < 0:
+                lo, hi = num / den, math.inf
+            elif den > 0:
+                lo, hi = 0.0, num / den
+            else:
+                lo, hi = 0.0, math.inf
+                blocked = blocked or num < 0
+            t_lo = lo if t_lo is None else _mx(t_lo, lo)
+            t_hi = hi if t_hi is None else _mn(t_hi, hi)
+        t_lo = _mx(t_lo, 0.0)
+        t_hi = _mn(t_hi, 1.0)
+        t = t_lo if (t_lo <= t_hi + CONTACT_TOL and not blocked) else math.inf
+        best = _mn(best, t)
+    return best
+
+
+def segment_wall_contact_one(px: float, py: float, qx: float, qy: float, width: float, height: float) -> float:
+    """:func:`segment_wall_contact` for the one segment (px, py)→(qx, qy)."""
+    per_axis = []
+    for p, q, size in ((px, qx, width), (py, qy, height)):
+        d = q - p
+        t_low = -p / d if d < 0 else math.inf
+        t_high = (size - p) / d if d > 0 else math.inf
+        per_axis.append(_mn(t_low, t_high))
+    t = _mn(per_axis[0], per_axis[1])
+    if px <= 0 or px >= width or py <= 0 or py >= height:
+        t = 0.0
+    return t if t <= 1.0 else math.inf
+
+
+def moving_disc_contact_one(
+    px: float,
+    py: float,
+    qx: float,
+    qy: float,
+    c0: list[tuple[float, float]],
+    c1: list[tuple[float, float]],
+    radius: float,
+) -> float:
+    """The ``t`` of :func:`moving_disc_contact` for one point moving (px, py)→(qx, qy) and discs c0→c1."""
+    dpx, dpy = qx - px, qy - py
+    r2 = radius * radius
+    best = math.inf
+    for (cx, cy), (ex, ey) in zip(c0, c1, strict=True):
+        rx, ry = px - cx, py - cy
+        vx = dpx - (ex - cx)
+        vy = dpy - (ey - cy)
+        a = vx * vx + vy * vy
+        b = rx * vx + ry * vy
+        cc = (rx * rx + ry * ry) - r2
+        if cc <= 0:
+            t = 0.0
+        else:
+            disc = b * b - a * cc
+            t = math.inf
+            if a > 0 and disc >= 0:
+                t_enter = (-b - math.sqrt(_mx(disc, 0.0))) / a
+                if t_enter >= 0 and t_enter <= 1.0:
+                    t = t_enter
+        best = _mn(best, t)
+    return best

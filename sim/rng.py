@@ -56,3 +56,27 @@ def normal(keys: np.ndarray, n: int) -> np.ndarray:
     r = np.sqrt(-2.0 * np.log1p(-u[:, :m]))  # 1 − u ∈ (0, 1]: never log(0)
     ang = 2.0 * np.pi * u[:, m:]
     return np.concatenate([r * np.cos(ang), r * np.sin(ang)], axis=1)[:, :n]
+
+
+# The same functions for one key, on Python ints (exact modular arithmetic: equal to the numpy versions).
+_MASK = (1 << 64) - 1
+_GOLDEN_INT, _M1_INT, _M2_INT = int(_GOLDEN), int(_M1), int(_M2)
+
+
+def _mix_int(z: int) -> int:
+    z = ((z ^ (z >> 30)) * _M1_INT) & _MASK
+    z = ((z ^ (z >> 27)) * _M2_INT) & _MASK
+    return z ^ (z >> 31)
+
+
+def derive_one(key: int, *parts: int) -> int:
+    """:func:`derive` of one key with non-negative int counters, as a Python int."""
+    h = key
+    for part in parts:
+        h = _mix_int((h + _GOLDEN_INT + part) & _MASK)
+    return h
+
+
+def uniform_one(key: int, n: int) -> list[float]:
+    """:func:`uniform` of one key: n floats in [0, 1) (a 53-bit integer times 2⁻⁵³ is exact)."""
+    return [(_mix_int((key + _GOLDEN_INT * j) & _MASK) >> 11) * _TO_UNIT for j in range(1, n + 1)]

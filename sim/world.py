@@ -129,13 +129,22 @@ class StepResult:
     info: dict = field(default_factory=dict)
 
 
+#: The ball step directions as Python floats (for :meth:`BatchWorld._step_one`).
+_BALL_DIRECTIONS = [tuple(row) for row in model.BALL_DIRECTIONS.tolist()]
+
+
 class BatchWorld:
     """N episodes of the paper's world, stepped together.
 
     ``seeds`` (N ints) fixes every env's stream; ``seed`` alone gives env i the seed ``seed + i`` (the
     Gymnasium vector convention). With ``autoreset`` a finished env starts its next episode in the same
-    step and its final observation is returned in :attr:`StepResult.final_obs`.
+    step and its final observation is returned in :attr:`StepResult.final_obs`. A one-env world steps
+    by :meth:`_step_one` (pure-Python floats, bit-identical to the vectorised path) unless
+    :attr:`fast_single` is False.
     """
+
+    #: Step a one-env world by the pure-Python path (False: always the vectorised one, for tests).
+    fast_single: bool = True
 
     def __init__(
         self,
@@ -434,6 +443,8 @@ class BatchWorld:
         d = np.asarray(moves, dtype=np.float64)
         if d.shape != (self.n, 2) or not np.all(np.isfinite(d)):
             raise ValueError(f"moves must be a finite float array of shape ({self.n}, 2)")
+        if self.n == 1 and self.fast_single:
+            return self._step_one(d)
         step_keys = rng.derive(self.keys, self.episode, self.steps)
         p0 = self.pos
         p1 = p0 + np.clip(d, -model.B_GAIN, model.B_GAIN)
@@ -505,6 +516,119 @@ class BatchWorld:
             moved=moved,
             final_obs=final_obs,
         )
+
+    def _step_one(self, d: np.ndarray) -> StepResult:
+        """:meth:`step_moves` of a one-env world in Python floats: the vectorised path's operations in the
+        same order (the clips stay numpy calls on the same arrays, Box–Muller stays numpy), so every
+        result is equal bit for bit (tests/test_fast_single.py) at a fraction of the numpy overhead."""
+        cfg = self.config
+        step_key = rng.derive_one(int(self.keys[0]), int(self.episode[0]), int(self.steps[0]))
+        p0 = self.pos
+        p1 = p0 + np.clip(d, -model.B_GAIN, model.B_GAIN)
+        if self.noise[0]:
+            w = model.NOISE_STD * rng.normal(np.array([rng.derive_one(step_key, rng.STREAM_NOISE)], np.uint64), 2)
+            p1 = p1 + w
+        px, py = p0[0].tolist()
+        qx, qy = p1[0].tolist()
+        c0 = self.balls
+        k = cfg.n_balls
+        if k == 0 or not self.kappa[0]:
+            c1 = c0
+            balls0 = balls1 = c0[0].tolist()
+        else:
+            balls0 = c0[0].tolist()
+            kappa = float(self.kappa[0])
+            u = rng.uniform_one(rng.derive_one(step_key, rng.STREAM_BALLS), k)
+            lo = cfg.ball_radius
+            hi_x, hi_y = (self.size - cfg.ball_radius).tolist()
+            balls1 = []
+            for (bx, by), uj in zip(balls0, u, strict=True):
+                ux, uy = _BALL_DIRECTIONS[min(int(uj * model.N_ACTIONS), model.N_ACTIONS - 1)]
+                bx, by = bx + kappa * ux, by + kappa * uy
+                bx = 2 * lo - bx if bx < lo else bx
+                by = 2 * lo - by if by < lo else by
+                bx = 2 * hi_x - bx if bx > hi_x else bx
+                by = 2 * hi_y - by if by > hi_y else by
+                balls1.append([bx, by])
+            c1 = np.array([balls1]).reshape(1, k, 2)
+
+        width, height = float(self.map.width), float(self.map.height)
+        t_poly = geometry.segment_polygon_contact_one(px, py, qx, qy, self.polys) if self.polys.n_polygons else math.inf
+        t_wall = geometry.segment_wall_contact_one(px, py, qx, qy, width, height)
+        t_ball = geometry.moving_disc_contact_one(px, py, qx, qy, balls0, balls1, cfg.ball_radius)
+        t_hit = geometry._mn(geometry._mn(t_poly, t_wall), t_ball)
+        hit = t_hit != math.inf
+        outcome = Outcome.RUNNING
+        if hit:
+            if t_ball == t_hit:
+                outcome = Outcome.BALL
+            elif t_poly == t_hit:
+                outcome = Outcome.POLYGON if cfg.polygon_terminal else Outcome.POLYGON_CONTINUE
+            elif t_wall == t_hit:
+                outcome = Outcome.WALL
+        t_stop = t_hit if hit else 1.0
+        if outcome == Outcome.POLYGON_CONTINUE:
+            new_pos = p0.copy()
+        else:
+            new_pos = np.array([[px + t_stop * (qx - px), py + t_stop * (qy - py)]])
+        np.clip(new_pos, 0.0, self.size, out=new_pos)
+        nx, ny = new_pos[0].tolist()
+        gx, gy = nx - float(self.goal[0, 0]), ny - float(self.goal[0, 1])
+        reached = (not hit) and math.sqrt(gx * gx + gy * gy) <= cfg.goal_radius
+        if reached:
+            outcome = Outcome.GOAL
+
+        self.steps += 1
+        term = Outcome.GOAL <= outcome <= Outcome.WALL
+        trunc = (not term) and int(self.steps[0]) >= cfg.max_steps
+        if trunc:
+            outcome = Outcome.TIMEOUT
+        reward = model.REWARD_GOAL if reached else (model.REWARD_COLLISION if hit else model.REWARD_STEP)
+        mx, my = nx - px, ny - py
+        moved = math.sqrt(mx * mx + my * my)
+        self.pos = new_pos
+        self.balls = c1
+        final_obs = None
+        if (term or trunc) and self.autoreset:
+            # Rare (once per episode): the vectorised reset and two-row observation, exactly as in step_moves.
+            done = np.zeros(1, dtype=np.int64)
+            last_pos, last_balls, last_goal = new_pos[done], c1[done], self.goal[done]
+            self.balls = c1.copy()
+            self.reset_envs(done, observe=False)
+            obs = self._observe(
+                np.concatenate([self.pos, last_pos]),
+                np.concatenate([self.balls, last_balls]),
+                np.concatenate([self.goal, last_goal]),
+            )
+            self.obs = obs[:1]
+            final_obs = np.full_like(self.obs, np.nan)
+            final_obs[done] = obs[1:]
+        else:
+            self.obs = self._observe_one(nx, ny, balls1, self.goal)
+        return StepResult(
+            obs=self.obs,
+            reward=np.array([reward]),
+            terminated=np.array([term]),
+            truncated=np.array([trunc]),
+            outcome=np.array([outcome], dtype=np.int8),
+            moved=np.array([moved]),
+            final_obs=final_obs,
+        )
+
+    def _observe_one(self, x: float, y: float, balls: list, goal: np.ndarray) -> np.ndarray:
+        """:meth:`_observe` of one env from Python floats: :meth:`RayCaster.cast_one` and the state of
+        :func:`state_layout.build_states` (balls ordered by distance, stable; float32 rounding as there)."""
+        ranges = self.caster.cast_one(x, y, balls, self.config.ball_radius)
+        dist2 = []
+        for bx, by in balls:
+            dx, dy = bx - x, by - y
+            dist2.append(dx * dx + dy * dy)
+        order = sorted(range(len(balls)), key=dist2.__getitem__)[: state_layout.N_OBSTACLE_SLOTS]
+        slots: list[float] = []
+        for j in order:
+            slots += balls[j] if math.isfinite(dist2[j]) else state_layout.PAD_POINT
+        slots += state_layout.PAD_POINT * (state_layout.N_OBSTACLE_SLOTS - len(order))
+        return np.array([[x, y, *ranges, *slots, *goal[0].tolist()]], dtype=np.float32)
 
     def set_episode(
         self,
