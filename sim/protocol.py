@@ -34,6 +34,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.runtime.frames import MapFrame
 from qnav.sim import model
+from qnav.sim.fastpack import MessagePacker
 
 # ------------------------------------------------------------------------------------------- identities
 #: The simulated vehicle: system 1, autopilot component 1 (ArduPilot Rover look).
@@ -144,6 +145,13 @@ class WorldSample:
     goal_radius_px: float
 
 
+#: Pre-built packers of the per-step telemetry (byte-identical to pymavlink's ``*_encode(...).pack``).
+DISTANCE_SENSOR_PACKER = MessagePacker(mavlink.MAVLink_distance_sensor_message)
+OBSTACLE_DISTANCE_3D_PACKER = MessagePacker(mavlink.MAVLink_obstacle_distance_3d_message)
+DEBUG_VECT_PACKER = MessagePacker(mavlink.MAVLink_debug_vect_message)
+LOCAL_POSITION_NED_PACKER = MessagePacker(mavlink.MAVLink_local_position_ned_message)
+
+
 def encode_world_set(
     mav: mavlink.MAVLink,
     sample: WorldSample,
@@ -154,7 +162,9 @@ def encode_world_set(
 ) -> list:
     """The world set of one step: 8 DISTANCE_SENSOR, OBSTACLE_DISTANCE_3D per ball, DEBUG_VECT GOAL.
 
-    ``streams`` limits the set to those message ids (None: all three).
+    ``streams`` limits the set to those message ids (None: all three). The messages are
+    :class:`~qnav.sim.fastpack.Packed` stand-ins, packed by pre-built packers (``mav`` is not used to
+    build them; the link's encoder packs them).
     """
     out: list = []
     t = int(sample.time_boot_ms)
@@ -163,7 +173,7 @@ def encode_world_set(
         readings = np.minimum(px_to_cm(sample.ranges_px, frame), max_cm)
         for i, cm in enumerate(readings):
             out.append(
-                mav.distance_sensor_encode(
+                DISTANCE_SENSOR_PACKER.encode(
                     t,
                     0,
                     max_cm,
@@ -179,7 +189,7 @@ def encode_world_set(
         max_m = float(arena_diagonal_px * frame.scale)
         for j, (north, east) in enumerate(ne):
             out.append(
-                mav.obstacle_distance_3d_encode(
+                OBSTACLE_DISTANCE_3D_PACKER.encode(
                     t,
                     OBSTACLE_SENSOR_TYPE,
                     mavlink.MAV_FRAME_LOCAL_NED,
@@ -194,7 +204,7 @@ def encode_world_set(
     if streams is None or mavlink.MAVLINK_MSG_ID_DEBUG_VECT in streams:
         g = frame.to_ned(sample.goal_px)
         out.append(
-            mav.debug_vect_encode(
+            DEBUG_VECT_PACKER.encode(
                 GOAL_DEBUG_VECT_NAME.encode(),
                 t * 1000,
                 float(g[0]),

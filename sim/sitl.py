@@ -351,7 +351,7 @@ class VehicleSim(SimService):
     def _local_position(self):
         ne = self.env.frame.to_ned(self.env.pos)
         vel = getattr(self, "_velocity_ne", np.zeros(2))
-        return self.mav.local_position_ned_encode(
+        return protocol.LOCAL_POSITION_NED_PACKER.encode(
             self.clock.time_boot_ms,
             float(ne[0]),
             float(ne[1]),

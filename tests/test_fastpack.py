@@ -1,0 +1,90 @@
+"""The sim's pre-built telemetry packers (sim/fastpack.py) make pymavlink's frames byte for byte."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from qnav.sim import protocol
+from qnav.sim.fastpack import MessagePacker, x25_crc
+from qnav.sim.protocol import mavlink
+
+
+def random_args(g: np.random.Generator, name: str) -> tuple:
+    """Constructor arguments for one message: random, with zeros often (trailing-zero truncation)."""
+    def f() -> float:
+        return 0.0 if g.random() < 0.3 else float(np.float32(g.normal(0.0, 100.0)))
+
+    def u(bits: int) -> int:
+        return 0 if g.random() < 0.3 else int(g.integers(0, 2**bits, dtype=np.uint64))
+
+    if name == "DISTANCE_SENSOR":
+        quat = tuple(f() for _ in range(4)) if g.random() < 0.5 else (0, 0, 0, 0)
+        return (u(32), u(16), u(16), u(16), u(8), u(8), u(8), u(8), f(), f(), quat, u(8))[: int(g.integers(8, 13))]
+    if name == "OBSTACLE_DISTANCE_3D":
+        return (u(32), u(8), u(8), u(16), f(), f(), f(), f(), f())
+    if name == "DEBUG_VECT":
+        return (bytes(g.choice([b"GOAL", b"", b"0123456789"])), u(64), f(), f(), f())
+    return (u(32), f(), f(), f(), f(), f(), f())
+
+
+PACKERS = [
+    protocol.DISTANCE_SENSOR_PACKER,
+    protocol.OBSTACLE_DISTANCE_3D_PACKER,
+    protocol.DEBUG_VECT_PACKER,
+    protocol.LOCAL_POSITION_NED_PACKER,
+]
+
+
+@pytest.mark.parametrize("packer", PACKERS, ids=lambda p: p.cls.msgname)
+def test_frames_equal_pymavlink(packer: MessagePacker) -> None:
+    g = np.random.default_rng(packer.msg_id)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    decoder = mavlink.MAVLink(None)
+    for i in range(600):
+        mav.seq = int(g.integers(0, 256))
+        mav.srcSystem, mav.srcComponent = int(g.integers(0, 256)), int(g.integers(0, 256))
+        args = random_args(g, packer.cls.msgname)
+        ref = packer.cls(*args).pack(mav)
+        got = packer.encode(*args).pack(mav)
+        assert got == ref, (i, args)
+        assert decoder.decode(bytearray(got)).get_type() == packer.cls.msgname
+
+
+def test_world_set_frames_and_sequence_through_the_link() -> None:
+    """encode_world_set's stand-ins interleave with pymavlink messages in one sequence, as before."""
+    from qnav.runtime.frames import MapFrame
+
+    frame = MapFrame.for_map(600.0)
+    sample = protocol.WorldSample(1234, np.linspace(0.0, 150.0, 8), np.array([[10.0, 20.0], [300.0, 0.0]]),
+                                  np.array([500.0, 40.0]), 15.0)
+    fast_mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    ref_mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    msgs = protocol.encode_world_set(fast_mav, sample, frame, 150.0, 848.5)
+    assert [m.get_type() for m in msgs] == ["DISTANCE_SENSOR"] * 8 + ["OBSTACLE_DISTANCE_3D"] * 2 + ["DEBUG_VECT"]
+    assert msgs[3].current_distance == msgs[3].message().current_distance
+    for m in msgs:
+        ref = m.message().pack(ref_mav)
+        assert m.pack(fast_mav) == ref
+        fast_mav.seq = ref_mav.seq = (fast_mav.seq + 1) % 256
+
+
+def test_signed_links_fall_back_to_pymavlink() -> None:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    ref = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for m in (mav, ref):
+        m.signing.secret_key = bytes(range(32))
+        m.signing.link_id = 3
+        m.signing.timestamp = 1000
+        m.signing.sign_outgoing = True
+    args = (5, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
+    assert protocol.LOCAL_POSITION_NED_PACKER.encode(*args).pack(mav) == (
+        mavlink.MAVLink_local_position_ned_message(*args).pack(ref)
+    )
+    assert mav.signing.timestamp == ref.signing.timestamp == 1001
+
+
+def test_x25_crc_equals_pymavlink() -> None:
+    g = np.random.default_rng(0)
+    for n in (0, 1, 7, 64, 280):
+        data = g.integers(0, 256, size=n, dtype=np.uint8).tobytes()
+        assert x25_crc(data) == mavlink.x25crc(data).crc
