@@ -168,16 +168,18 @@ def encode_world_set(
     """
     out: list = []
     t = int(sample.time_boot_ms)
+    # Python floats, the operations of MapFrame.to_ned and px_to_cm (round() is np.rint's half-to-even).
+    scale = frame.scale
+    origin_x, origin_y = frame.origin_px
     if streams is None or mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR in streams:
         max_cm = int(px_to_cm(d_max_px, frame))
-        readings = np.minimum(px_to_cm(sample.ranges_px, frame), max_cm)
-        for i, cm in enumerate(readings):
+        for i, r in enumerate(np.asarray(sample.ranges_px, dtype=np.float64).tolist()):
             out.append(
                 DISTANCE_SENSOR_PACKER.encode(
                     t,
                     0,
                     max_cm,
-                    int(cm),
+                    min(round(r * scale * 100.0), max_cm),
                     DISTANCE_SENSOR_TYPE,
                     i,
                     SENSOR_ORIENTATIONS[i],
@@ -185,31 +187,32 @@ def encode_world_set(
                 )
             )
     if streams is None or mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D in streams:
-        ne = frame.to_ned(sample.balls_px)
-        max_m = float(arena_diagonal_px * frame.scale)
-        for j, (north, east) in enumerate(ne):
+        max_m = float(arena_diagonal_px * scale)
+        down = float(frame.down_m)
+        balls = np.asarray(sample.balls_px, dtype=np.float64).reshape(-1, 2).tolist()
+        for j, (x, y) in enumerate(balls):
             out.append(
                 OBSTACLE_DISTANCE_3D_PACKER.encode(
                     t,
                     OBSTACLE_SENSOR_TYPE,
                     mavlink.MAV_FRAME_LOCAL_NED,
                     j,
-                    float(north),
-                    float(east),
-                    float(frame.down_m),
+                    (origin_y - y) * scale,
+                    (x - origin_x) * scale,
+                    down,
                     0.0,
                     max_m,
                 )
             )
     if streams is None or mavlink.MAVLINK_MSG_ID_DEBUG_VECT in streams:
-        g = frame.to_ned(sample.goal_px)
+        gx, gy = np.asarray(sample.goal_px, dtype=np.float64).tolist()
         out.append(
             DEBUG_VECT_PACKER.encode(
                 GOAL_DEBUG_VECT_NAME.encode(),
                 t * 1000,
-                float(g[0]),
-                float(g[1]),
-                float(sample.goal_radius_px * frame.scale),
+                (origin_y - gy) * scale,
+                (gx - origin_x) * scale,
+                float(sample.goal_radius_px * scale),
             )
         )
     return out

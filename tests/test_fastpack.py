@@ -88,3 +88,40 @@ def test_x25_crc_equals_pymavlink() -> None:
     for n in (0, 1, 7, 64, 280):
         data = g.integers(0, 256, size=n, dtype=np.uint8).tobytes()
         assert x25_crc(data) == mavlink.x25crc(data).crc
+
+
+def reference_world_set(mav: mavlink.MAVLink, sample: protocol.WorldSample, frame, d_max: float, diag: float) -> list:
+    """The world set as numpy and pymavlink built it before the fast path (MapFrame.to_ned, px_to_cm)."""
+    t = int(sample.time_boot_ms)
+    max_cm = int(protocol.px_to_cm(d_max, frame))
+    out = [
+        mav.distance_sensor_encode(t, 0, max_cm, int(cm), protocol.DISTANCE_SENSOR_TYPE, i,
+                                   protocol.SENSOR_ORIENTATIONS[i], protocol.DISTANCE_COVARIANCE_UNKNOWN)
+        for i, cm in enumerate(np.minimum(protocol.px_to_cm(sample.ranges_px, frame), max_cm))
+    ]
+    for j, (north, east) in enumerate(frame.to_ned(sample.balls_px)):
+        out.append(mav.obstacle_distance_3d_encode(t, protocol.OBSTACLE_SENSOR_TYPE, mavlink.MAV_FRAME_LOCAL_NED, j,
+                                                   float(north), float(east), float(frame.down_m), 0.0,
+                                                   float(diag * frame.scale)))
+    g = frame.to_ned(sample.goal_px)
+    out.append(mav.debug_vect_encode(protocol.GOAL_DEBUG_VECT_NAME.encode(), t * 1000, float(g[0]), float(g[1]),
+                                     float(sample.goal_radius_px * frame.scale)))
+    return out
+
+
+def test_world_set_equals_the_numpy_reference() -> None:
+    """Random samples (half-cm ties in the ranges, offset frames): the same frames as the old encoder."""
+    from qnav.runtime.frames import MapFrame
+
+    g = np.random.default_rng(4)
+    for i in range(400):
+        frame = MapFrame.for_map(600.0, offset_ne=tuple(g.uniform(-50.0, 50.0, size=2)) if i % 2 else (0.0, 0.0))
+        ranges = g.uniform(0.0, 160.0, size=8).astype(np.float32).astype(np.float64)
+        ranges[: i % 4] = np.round(ranges[: i % 4] * 2.0) / 2.0 + 0.05  # 0.5 cm ties at scale 0.1
+        k = int(g.integers(0, 7))
+        sample = protocol.WorldSample(int(g.integers(0, 2**31)), ranges, g.uniform(0.0, 600.0, size=(k, 2)),
+                                      g.uniform(0.0, 600.0, size=2), 15.0)
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        ref = [m.pack(mav) for m in reference_world_set(mav, sample, frame, 150.0, 848.5)]
+        got = [m.pack(mav) for m in protocol.encode_world_set(mav, sample, frame, 150.0, 848.5)]
+        assert got == ref, i
