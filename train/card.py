@@ -28,7 +28,8 @@ def add_card_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="models", help="folder of the shipped model")
     p.add_argument("--name", default="qnav-default", help="file stem of the shipped model")
     p.add_argument("--episodes", type=int, default=1000, help="episodes per evaluation")
-    p.add_argument("--checkpoint", default="best.pt", help="which checkpoint of the run to ship")
+    p.add_argument("--checkpoint", default="checkpoint.pt",
+                   help="checkpoint of the run to ship (default: the final one; best.pt: the best periodic eval)")
 
 
 def cmd_card(args: argparse.Namespace) -> int:
@@ -55,7 +56,7 @@ def cmd_card(args: argparse.Namespace) -> int:
                                  with_lattice=name == "static")
         plain, _ = ev.evaluate(policy.act, wc, args.episodes, seed=ev.EVAL_SEED, with_lattice=name == "static")
         summary["without_loop_guard"] = {k: plain[k] for k in ("success", "collision", "timeout",
-                                                               "mean_cost_over_lattice")}
+                                                               "mean_cost_over_lattice", "cost_ratio_of_means")}
         results[name] = summary
         print(f"{name:13s} success {summary['success']:.3f} collision {summary['collision']:.3f} "
               f"timeout {summary['timeout']:.3f} cost/lattice {summary['mean_cost_over_lattice']}")
@@ -65,7 +66,8 @@ def cmd_card(args: argparse.Namespace) -> int:
     wall = float(counters.get("wall_time", 0.0))
     card = {
         "name": args.name,
-        "produced_by": f"qnav train --config <run>/config.toml --out {run}  (then: qnav card {run})",
+        "produced_by": (f"make model: qnav train --config train/configs/fast.toml --out {run}; "
+                        f"qnav card {run} --checkpoint {args.checkpoint}"),
         "config": cfg,
         "config_hash": ck.get("config_hash"),
         "world_fingerprint": ck.get("world_fingerprint"),
@@ -104,10 +106,11 @@ def render_markdown(card: dict) -> str:
     def row(name: str, label: str) -> str:
         s = e[name]
         lat = s.get("mean_cost_over_lattice")
+        rom = s.get("cost_ratio_of_means")
         return (f"| {label} | {100 * s['success']:.1f} % | {100 * s['collision']:.1f} % "
                 f"(ball {100 * s['collision_ball']:.1f}, polygon {100 * s['collision_polygon']:.1f}, "
                 f"wall {100 * s['collision_wall']:.1f}) | {100 * s['timeout']:.1f} % | {s['mean_steps']:.1f} | "
-                f"{'-' if lat is None else f'{lat:.4f}'} |")
+                f"{'-' if lat is None else f'{lat:.4f} / {rom:.4f}'} |")
 
     t95 = card.get("time_to_95_static_success_s")
     lines = [
@@ -121,14 +124,14 @@ def render_markdown(card: dict) -> str:
         f"{card['wall_time_s']:.0f} s wall time ({card['updates_per_s']} updates/s)",
         f"- time to 95 % static success (periodic eval, 500 held-out episodes): "
         f"{'not reached' if t95 is None else f'{t95:.0f} s'}",
-        f"- machine: {card['machine']}; Python {card['python']}, torch {card['torch']}",
+        f"- machine: {card['machine']}; torch {card['torch']}",
         f"- ONNX: `{card['onnx']['file']}`, max |ΔQ| vs torch {card['onnx']['max_abs_dq']:.1e} over "
         f"{card['onnx']['verified_states']:,} states, {card['onnx']['argmax_mismatches']} argmax mismatches",
         "",
         f"Evaluation: `qnav eval`, {e['episodes']} episodes each, seeds {e['seed']} + i (disjoint from training), "
         "full map (no λ bound).",
         "",
-        "| scenario | success | collision | timeout | mean steps | cost / lattice optimum |",
+        "| scenario | success | collision | timeout | mean steps | cost / lattice (mean ratio / ratio of means) |",
         "|---|---|---|---|---|---|",
         row("static", "static, no noise"),
         row("noise", "static, noise P_w = 5 I"),

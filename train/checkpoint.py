@@ -54,6 +54,7 @@ def save_checkpoint(path: str | Path, payload: dict) -> None:
         data[key] = value if key in ("model", "target", "optimizer") else _to_torch(value)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o644)
         with os.fdopen(fd, "wb") as fh:
             torch.save(data, fh)
             fh.flush()

@@ -124,7 +124,8 @@ def format_summary(s: dict) -> str:
         ("mean path cost (success)",
          "-" if s["mean_path_cost_success"] is None else f"{s['mean_path_cost_success']:.1f} px"),
         ("cost / lattice optimum", "-" if s["mean_cost_over_lattice"] is None
-         else f"{s['mean_cost_over_lattice']:.4f} (over {s['lattice_compared']} episodes)"),
+         else f"{s['mean_cost_over_lattice']:.4f} mean of ratios, {s['cost_ratio_of_means']:.4f} ratio of means "
+              f"(over {s['lattice_compared']} episodes)"),
     ]
     width = max(len(k) for k, _ in rows)
     head = (f"qnav eval  model={s.get('model')}  map={s.get('map')}  noise={s.get('noise')}  kappa={s.get('kappa')}"

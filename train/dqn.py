@@ -410,7 +410,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
             if next_eval is not None and trainer.c.env_steps >= next_eval:
                 next_eval += cfg.eval_every_steps
                 summary = do_eval()
-                if summary["success"] > trainer.c.best_success:
+                if summary["success"] >= trainer.c.best_success:  # ties: the later, more trained model
                     trainer.c.best_success = summary["success"]
                     trainer.c.wall_time = elapsed()
                     save_checkpoint(best_path, trainer.state_payload(False))

@@ -82,7 +82,8 @@ def summarize(records: list[EpisodeRecord]) -> dict:
     n = len(records)
     count = {o.name: sum(r.outcome == o.name for r in records) for o in Outcome}
     success = [r for r in records if r.outcome == "GOAL"]
-    ratios = [r.cost / r.lattice_cost for r in success if r.lattice_cost and math.isfinite(r.lattice_cost)]
+    compared = [r for r in success if r.lattice_cost and math.isfinite(r.lattice_cost)]
+    ratios = [r.cost / r.lattice_cost for r in compared]
     return {
         "episodes": n,
         "success": count["GOAL"] / n,
@@ -95,6 +96,10 @@ def summarize(records: list[EpisodeRecord]) -> dict:
         "mean_steps_success": float(np.mean([r.steps for r in success])) if success else None,
         "mean_path_cost_success": float(np.mean([r.cost for r in success])) if success else None,
         "mean_cost_over_lattice": float(np.mean(ratios)) if ratios else None,
+        # mean path cost / mean lattice optimum over the same episodes (the literal "mean path cost ≤ k ×
+        # the lattice optimum"); the line above is the stricter mean of per-episode ratios.
+        "cost_ratio_of_means": (float(np.mean([r.cost for r in compared]) / np.mean([r.lattice_cost for r in compared]))
+                                if compared else None),
         "lattice_compared": len(ratios),
     }
 
