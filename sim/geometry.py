@@ -344,11 +344,20 @@ class RayCaster:
         return self.cast_batch(p, discs, radius)
 
     @functools.cached_property
-    def _one_tables(self) -> tuple[list[tuple[float, float]], list[tuple[float, float, float, float, list]]]:
-        """Python-float tables for :meth:`cast_one`: per ray (u_x, u_y); per polygon its bounding circle
-        (x, y, reach², circle²) and per ray the faces' (inverse in, inverse out, offset out, parallel)
-        with the face planes (n_x, n_y, c)."""
-        rays = [(float(u[0]), float(u[1])) for u in self.directions]
+    def _one_tables(self) -> tuple[list[tuple[float, float, float, float]], list[tuple]]:
+        """Python-float tables for :meth:`cast_one`. Per ray: (u_x, u_y, wall term x, wall term y), the
+        wall terms ``(ahead, 1/u)`` of t = (ahead − p)·(1/u) per axis, None where 1/u is not finite. Per polygon: its
+        bounding circle (x, y, reach², circle²), face planes (n_x, n_y, c) and per ray the entering faces
+        (f, 1/n·u), the exiting faces (f, 1/n·u) and the parallel faces (f,)."""
+        rays = []
+        for r, (ux, uy) in enumerate(self.directions.tolist()):
+            walls = tuple(
+                (float(self._wall_ahead[r, k]), float(self._wall_inv[r, k]))
+                if np.isfinite(self._wall_inv[r, k])
+                else None
+                for k in range(2)
+            )
+            rays.append((ux, uy, *walls))
         polys = []
         n_faces = self._nx.shape[0]
         for p in range(self.polys.n_polygons):
@@ -356,34 +365,31 @@ class RayCaster:
             per_ray = []
             for r in range(self._n_rays):
                 col = p * self._n_rays + r
-                per_ray.append(
-                    [
-                        (
-                            float(self._inv_in[f, col]),
-                            float(self._inv_out[f, col]),
-                            float(self._off_out[f, col]),
-                            bool(self._parallel[f, col]),
-                        )
-                        for f in range(n_faces)
-                    ]
-                )
+                entering = tuple((f, float(self._inv_in[f, col])) for f in range(n_faces) if self._inv_in[f, col] != 0)
+                exiting = tuple((f, float(self._inv_out[f, col])) for f in range(n_faces) if self._inv_out[f, col] != 0)
+                parallel = tuple(f for f in range(n_faces) if self._parallel[f, col])
+                per_ray.append((entering, exiting, parallel))
             circle = (float(self._cx[p]), float(self._cy[p]), float(self._reach2[p]), float(self._circle2[p]))
             polys.append((*circle, planes, per_ray))
         return rays, polys
 
     def cast_one(self, px: float, py: float, discs: list, radius: float = 0.0) -> list[float]:
         """:meth:`cast_batch` of the one origin (px, py) with disc centres ``discs`` [(x, y), …], in Python
-        floats: the same operations in the same order, so the same readings bit for bit."""
+        floats, equal bit for bit.
+
+        Walls and discs repeat the vectorised operations in order. For polygons the clip's result is
+        ``max(0, max_f lo_f)`` and ``min(d_max, min_f hi_f)``, whose values do not depend on the order and
+        (after the clamp at +0) carry no zero sign, so only the faces that can bound are visited: faces
+        with 1/n·u = 0 give lo = ±0 (no effect after the clamp) and hi = +inf (no effect)."""
         rays, polys = self._one_tables
         d_max = self.d_max
-        width, height = self.width, self.height
         best = []
-        for ux, uy in rays:
+        for _, _, wx, wy in rays:
             b = math.inf
-            if ux != 0:
-                b = _mn(b, ((width if ux > 0 else 0.0) - px) * (1.0 / ux))
-            if uy != 0:
-                b = _mn(b, ((height if uy > 0 else 0.0) - py) * (1.0 / uy))
+            if wx is not None:
+                b = _mn(b, (wx[0] - px) * wx[1])
+            if wy is not None:
+                b = _mn(b, (wy[0] - py) * wy[1])
             best.append(_mx(b, 0.0))
         if polys:
             per_ray = [math.inf] * len(rays)
@@ -393,21 +399,25 @@ class RayCaster:
                 if not qd2 <= reach2:
                     continue
                 room = [off - (nx * px + ny * py) for nx, ny, off in planes]
-                for r, (ux, uy) in enumerate(rays):
+                for r, (ux, uy, _, _) in enumerate(rays):
                     ahead = -(ux * qx + uy * qy)
                     if not (qd2 <= circle2 or (ahead >= 0 and qd2 - ahead * ahead <= circle2)):
                         continue
-                    t_lo = t_hi = None
-                    blocked = False
-                    for (inv_in, inv_out, off_out, parallel), rm in zip(faces_by_ray[r], room, strict=True):
-                        lo = inv_in * rm
-                        hi = inv_out * rm + off_out
-                        t_lo = lo if t_lo is None else _mx(t_lo, lo)
-                        t_hi = hi if t_hi is None else _mn(t_hi, hi)
-                        blocked = blocked or (parallel and rm < 0)
-                    t_lo = _mx(t_lo, 0.0)
-                    t_hi = _mn(t_hi, d_max) + CONTACT_TOL
-                    per_ray[r] = _mn(per_ray[r], t_lo if (t_lo <= t_hi and not blocked) else math.inf)
+                    entering, exiting, parallel = faces_by_ray[r]
+                    if any(room[f] < 0 for f in parallel):
+                        continue
+                    t_lo = 0.0
+                    for f, inv in entering:
+                        lo = inv * room[f]
+                        if lo > t_lo:
+                            t_lo = lo
+                    t_hi = d_max
+                    for f, inv in exiting:
+                        hi = inv * room[f] + 0.0
+                        if hi < t_hi:
+                            t_hi = hi
+                    if t_lo <= t_hi + CONTACT_TOL and t_lo < per_ray[r]:
+                        per_ray[r] = t_lo
             best = [_mn(b, t) for b, t in zip(best, per_ray, strict=True)]
         if discs:
             reach = d_max + radius + _CULL_SLACK
@@ -420,7 +430,7 @@ class RayCaster:
                 if not d2 <= reach_sq:
                     continue
                 cc = d2 - cc_r
-                for r, (ux, uy) in enumerate(rays):
+                for r, (ux, uy, _, _) in enumerate(rays):
                     if cc <= 0:
                         t = 0.0
                     else:
