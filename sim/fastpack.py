@@ -17,7 +17,6 @@ import inspect
 import re
 import struct
 import sys
-from operator import itemgetter
 from typing import Any
 
 #: The MAVLink 2 header: magic, length, incompat flags, compat flags, seq, sysid, compid, msgid (24 bits).
@@ -54,9 +53,11 @@ class MessagePacker:
             (names.index(name), int(count) if count and code != "s" else 0)
             for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True)
         )
-        self._scalar_order = (
-            itemgetter(*(i for i, _ in self._plan)) if not any(n for _, n in self._plan) else None
-        )
+        # The wire-order value tuple as one generated expression (indices only): no per-field Python loop.
+        items = []
+        for i, count in self._plan:
+            items += [f"a[{i}][{j}]" for j in range(count)] if count else [f"a[{i}]"]
+        self._values = eval(f"lambda a: ({', '.join(items)},)")
         self._wire_v2 = float(getattr(sys.modules[cls.__module__], "WIRE_PROTOCOL_VERSION", "1.0")) == 2.0
 
     def encode(self, *args: Any) -> Packed:
@@ -67,16 +68,7 @@ class MessagePacker:
 
     def payload(self, args: tuple) -> bytes:
         """The full (untruncated) payload of a message with constructor arguments ``args``."""
-        if self._scalar_order is not None:
-            values = self._scalar_order(args)
-            return self._unpacker.pack(*values) if isinstance(values, tuple) else self._unpacker.pack(values)
-        values: list = []
-        for i, count in self._plan:
-            if count:
-                values.extend(args[i][:count])
-            else:
-                values.append(args[i])
-        return self._unpacker.pack(*values)
+        return self._unpacker.pack(*self._values(args))
 
     def pack(self, mav: Any, args: tuple) -> bytes:
         """The frame ``cls(*args).pack(mav)`` makes (does not advance ``mav.seq``, like pymavlink)."""
