@@ -52,7 +52,11 @@ def uniform(keys: np.ndarray, n: int) -> np.ndarray:
 def normal(keys: np.ndarray, n: int) -> np.ndarray:
     """Standard normal floats, shape (N, n), by Box–Muller on two uniforms per pair."""
     m = (n + 1) // 2
-    u = uniform(keys, 2 * m)
+    return _box_muller(uniform(keys, 2 * m), m, n)
+
+
+def _box_muller(u: np.ndarray, m: int, n: int) -> np.ndarray:
+    """n normals per row from the 2·m uniforms per row of ``u`` (numpy's sqrt, log1p, cos, sin)."""
     r = np.sqrt(-2.0 * np.log1p(-u[:, :m]))  # 1 − u ∈ (0, 1]: never log(0)
     ang = 2.0 * np.pi * u[:, m:]
     return np.concatenate([r * np.cos(ang), r * np.sin(ang)], axis=1)[:, :n]
@@ -80,3 +84,10 @@ def derive_one(key: int, *parts: int) -> int:
 def uniform_one(key: int, n: int) -> list[float]:
     """:func:`uniform` of one key: n floats in [0, 1) (a 53-bit integer times 2⁻⁵³ is exact)."""
     return [(_mix_int((key + _GOLDEN_INT * j) & _MASK) >> 11) * _TO_UNIT for j in range(1, n + 1)]
+
+
+def normal_one(key: int, n: int) -> np.ndarray:
+    """:func:`normal` of one key, shape (1, n): the uniforms from :func:`uniform_one` (equal to numpy's),
+    the transcendental functions still numpy's on the same (1, 2·m) array, so the draws are identical."""
+    m = (n + 1) // 2
+    return _box_muller(np.array([uniform_one(key, 2 * m)]), m, n)

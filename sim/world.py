@@ -519,17 +519,19 @@ class BatchWorld:
 
     def _step_one(self, d: np.ndarray) -> StepResult:
         """:meth:`step_moves` of a one-env world in Python floats: the vectorised path's operations in the
-        same order (the clips stay numpy calls on the same arrays, Box–Muller stays numpy), so every
+        same order (the arena clip stays a numpy call on the same array, Box–Muller stays numpy), so every
         result is equal bit for bit (tests/test_fast_single.py) at a fraction of the numpy overhead."""
         cfg = self.config
         step_key = rng.derive_one(int(self.keys[0]), int(self.episode[0]), int(self.steps[0]))
         p0 = self.pos
-        p1 = p0 + np.clip(d, -model.B_GAIN, model.B_GAIN)
-        if self.noise[0]:
-            w = model.NOISE_STD * rng.normal(np.array([rng.derive_one(step_key, rng.STREAM_NOISE)], np.uint64), 2)
-            p1 = p1 + w
         px, py = p0[0].tolist()
-        qx, qy = p1[0].tolist()
+        # np.clip to ±B in floats: a tie is x = ±B itself (no zero), so the sign is never in question.
+        b = model.B_GAIN
+        mx, my = (-b if v < -b else (b if v > b else v) for v in d[0].tolist())
+        qx, qy = px + mx, py + my
+        if self.noise[0]:
+            wx, wy = rng.normal_one(rng.derive_one(step_key, rng.STREAM_NOISE), 2)[0].tolist()
+            qx, qy = qx + model.NOISE_STD * wx, qy + model.NOISE_STD * wy
         c0 = self.balls
         k = cfg.n_balls
         if k == 0 or not self.kappa[0]:

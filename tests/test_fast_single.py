@@ -166,3 +166,11 @@ def test_rng_one_equals_numpy() -> None:
         ref = rng.derive(np.array([key], dtype=np.uint64), *parts)
         assert int(ref[0]) == rng.derive_one(key, *parts)
         assert same(np.array(rng.uniform_one(key, 9)), rng.uniform(np.array([key], dtype=np.uint64), 9)[0])
+
+
+def test_normal_one_equals_numpy() -> None:
+    g = np.random.default_rng(4)
+    for _ in range(500):
+        key = int(g.integers(0, 2**64, dtype=np.uint64))
+        for n in (1, 2, 5):
+            assert same(rng.normal_one(key, n), rng.normal(np.array([key], dtype=np.uint64), n))
