@@ -149,6 +149,8 @@ def export_checkpoint(
     out = Path(out)
     if out.suffix != ".onnx":
         raise ExportError(f"output must end in .onnx: {out}")
+    if not out.parent.is_dir():
+        raise ExportError(f"cannot write {out}: folder {out.parent} does not exist")
     ckpt = load_checkpoint(checkpoint)
     net = network_from_checkpoint(ckpt, str(checkpoint))
     cfg = ckpt.get("config", {})
