@@ -84,6 +84,19 @@ def world_config(cfg: TrainConfig, noise: bool | None = None, kappa: float | Non
     )
 
 
+def mix_training_envs(world: BatchWorld, cfg: TrainConfig) -> None:
+    """Mixed training: a noise_fraction of the envs get noise, the last moving_fraction get κ_moving.
+
+    Noisy envs are spread evenly over the batch, so the moving block gets its share of noise.
+    """
+    i = np.arange(cfg.n_envs)
+    frac = 1.0 if cfg.noise else cfg.noise_fraction
+    world.noise[:] = np.floor((i + 1) * frac) > np.floor(i * frac)
+    n_moving = round(cfg.moving_fraction * cfg.n_envs)
+    if n_moving:
+        world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
+
+
 def world_fingerprint(cfg: TrainConfig, episodes: int = 3, steps: int = 20) -> str:
     """Hash of the training worlds' first episodes and steps (starts, goals, balls, a fixed action sequence).
 
@@ -95,12 +108,8 @@ def world_fingerprint(cfg: TrainConfig, episodes: int = 3, steps: int = 20) -> s
     wc = world_config(cfg).replace(lam=cfg.lambda_start)
     world = BatchWorld(cfg.n_envs, wc, seeds=[cfg.seed * TRAIN_SEED_STRIDE + i for i in range(cfg.n_envs)],
                        autoreset=True)
+    mix_training_envs(world, cfg)
     i = np.arange(cfg.n_envs)
-    frac = 1.0 if cfg.noise else cfg.noise_fraction
-    world.noise[:] = np.floor((i + 1) * frac) > np.floor(i * frac)
-    n_moving = round(cfg.moving_fraction * cfg.n_envs)
-    if n_moving:
-        world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
     h = hashlib.sha256()
     for e in range(episodes):
         h.update(np.round(world.obs.astype(np.float64), 3).tobytes())
@@ -173,14 +182,7 @@ class Trainer:
         wc = world_config(cfg)
         seeds = [cfg.seed * TRAIN_SEED_STRIDE + i for i in range(cfg.n_envs)]
         self.world = BatchWorld(cfg.n_envs, wc, seeds=seeds, autoreset=True)
-        # Mixed training: a noise_fraction of the envs get noise, the last moving_fraction get κ.
-        # Noisy envs are spread evenly over the batch (so the moving block gets its share of noise).
-        i = np.arange(cfg.n_envs)
-        frac = 1.0 if cfg.noise else cfg.noise_fraction
-        self.world.noise[:] = np.floor((i + 1) * frac) > np.floor(i * frac)
-        n_moving = round(cfg.moving_fraction * cfg.n_envs)
-        if n_moving:
-            self.world.kappa[cfg.n_envs - n_moving :] = cfg.kappa_moving
+        mix_training_envs(self.world, cfg)
         self.diagonal = float(np.hypot(*self.world.size))
         m = self.world.map
         self.net = DuelingQNet(cfg.hidden, m.width, m.height, wc.d_max, cfg.relative_features)
