@@ -14,8 +14,6 @@ import math
 import platform
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
-
 SCENARIOS = {
     "static": {"noise": False, "kappa": 0.0},
     "noise": {"noise": True, "kappa": 0.0},
@@ -145,8 +143,3 @@ def _write(path: Path, text: str) -> None:
     from qnav.runtime.fileio import atomic_write_text
 
     atomic_write_text(path, text)
-
-
-def _require(path: Path) -> None:
-    if not path.exists():
-        raise QnavError(f"not found: {path}")

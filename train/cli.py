@@ -60,13 +60,16 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes-json", help="write per-episode records as JSON to this file")
 
 
-def model_world_defaults(path: str) -> dict:
-    """Map and obstacle count a model was trained with (from ONNX metadata or the checkpoint)."""
+def model_world_defaults(path: str, policy=None) -> dict:
+    """Map and obstacle count a model was trained with (from ONNX metadata or the checkpoint).
+
+    ``policy``: the already loaded model of ``path``, if any (an ONNX file is then not opened again).
+    """
     p = Path(path)
     if p.suffix == ".onnx":
         from qnav.runtime.policy import OnnxPolicy
 
-        meta = OnnxPolicy(p).metadata
+        meta = (policy if isinstance(policy, OnnxPolicy) else OnnxPolicy(p)).metadata
         from qnav.sim.maps import builtin_map_names, load_map
 
         name = meta.map_name if meta.map_name in builtin_map_names() else "default"
@@ -87,7 +90,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise QnavError("--episodes must be ≥ 1")
     policy = load_policy(args.model)
-    defaults = model_world_defaults(args.model)
+    defaults = model_world_defaults(args.model, policy)
     wc = WorldConfig(
         map=args.map or defaults["map"],
         n_balls=defaults["n_balls"] if args.obstacles is None else args.obstacles,

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from qnav.train.cli import model_world_defaults
 
     policy = load_policy(args.model)
-    defaults = model_world_defaults(args.model)
+    defaults = model_world_defaults(args.model, policy)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.plot == "policy":
