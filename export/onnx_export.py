@@ -214,3 +214,20 @@ def quantize_int8(fp32_path: Path, states: np.ndarray, q_fp32: np.ndarray, log=p
     atomic_write_bytes(out, data)
     log(f"int8: argmax agreement with float32 {agree:.4f} on {len(states)} states -> {out}")
     return {"path": str(out), "argmax_agreement": agree}
+
+
+def save_optimized(model_path: str | Path, out: str | Path) -> None:
+    """Save onnxruntime's fully optimised graph of ``model_path`` to ``out`` (atomically)."""
+    import onnxruntime as ort
+    from qnav.runtime.policy import session_options
+
+    out = Path(out)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_out = Path(tmp) / out.name
+        ort.InferenceSession(str(model_path), session_options(optimized_path=str(tmp_out)),
+                             providers=["CPUExecutionProvider"])
+        try:
+            atomic_write_bytes(out, tmp_out.read_bytes())
+        except FileWriteError as exc:
+            raise ExportError(str(exc)) from None
+

@@ -150,6 +150,8 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 model")
     p.add_argument("--verify-states", type=int, default=100_000, help="states to verify ORT against torch on")
     p.add_argument("--card", help="model card JSON whose eval results go into the metadata")
+    p.add_argument("--save-optimized", metavar="FILE",
+                   help="also save onnxruntime's optimised graph (full optimisation, this machine's CPU)")
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -165,4 +167,9 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise QnavError(f"cannot read model card {args.card}: {exc}") from None
     rep = export_checkpoint(args.checkpoint, args.out, args.opset, args.int8, args.verify_states, card_eval)
     print(f"wrote {rep.out} (map {rep.metadata.map_name} {rep.metadata.map_hash[:16]}, opset {args.opset})")
+    if args.save_optimized:
+        from qnav.export.onnx_export import save_optimized
+
+        save_optimized(rep.out, args.save_optimized)
+        print(f"wrote {args.save_optimized} (onnxruntime-optimised graph)")
     return 0
