@@ -185,3 +185,11 @@ def test_onnx_and_torch_give_the_same_episode_outcomes(noise, kappa):
     # Q-values are within float32 rounding of each other (a step later or earlier, at most 1 % of episodes).
     assert [r.outcome for r in a] == [r.outcome for r in b]
     assert sum(ra.steps != rb.steps for ra, rb in zip(a, b, strict=True)) <= 10
+
+
+def test_saved_optimised_graph_gives_the_same_q(exported, tmp_path):
+    path, _ = exported
+    opt = tmp_path / "m.opt.onnx"
+    ox.save_optimized(path, opt)
+    x = (np.random.default_rng(1).random((64, 24)) * 600).astype(np.float32)
+    np.testing.assert_array_equal(OnnxPolicy(opt).q_values(x), OnnxPolicy(path).q_values(x))
