@@ -36,7 +36,7 @@ from qnav.sim.mavlink_frontend import Incoming, MavlinkLink
 from qnav.sim.model import Outcome
 from qnav.sim.protocol import EventKind, mavlink
 from qnav.sim.scenario import Scenario, load_scenario
-from qnav.sim.service import Param, ParamTable, SimService
+from qnav.sim.service import Param, ParamTable, SimService, world_params
 
 #: Re-ask the vehicle for LOCAL_POSITION_NED this often (wall s) until it reports.
 STREAM_REQUEST_PERIOD_S = 1.0
@@ -132,23 +132,8 @@ class PerceptionSim(SimService):
             }
 
     def _param_list(self) -> list[Param]:
-        env, sc = self.env, self.env.scenario
-
-        def set_kappa(v: float) -> str | None:
-            if v < 0:
-                return "must be ≥ 0"
-            env.set_kappa(v)
-            return None
-
-        return [
-            Param("SIM_SEED", lambda: float(sc.seed)),
-            Param("SIM_OBSTACLES", lambda: float(sc.obstacles)),
-            Param("SIM_KAPPA", lambda: env.kappa, set_kappa),
-            Param("SIM_BALL_RADIUS", lambda: env.world.config.ball_radius),
-            Param("SIM_GOAL_RADIUS", lambda: env.goal_radius),
-            Param("SIM_D_MAX", lambda: env.world.config.d_max),
-            Param("SIM_SCALE", lambda: env.frame.scale),
-        ]
+        head, tail = world_params(self.env)
+        return head + tail
 
     # -------------------------------------------------------------------------------- timers
     def _next_wakeup(self, now: float) -> float:

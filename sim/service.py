@@ -34,6 +34,34 @@ class Param:
     doc: str = ""
 
 
+def world_params(env) -> tuple[list[Param], list[Param]]:
+    """The world's PARAM entries shared by the SITL vehicle and the perception component.
+
+    Returns ``(head, tail)``: the seed, ball count and κ (writable, ≥ 0) come first in both tables and
+    the read-only world constants last, so each component keeps its parameter indices.
+    """
+    sc = env.scenario
+
+    def set_kappa(v: float) -> str | None:
+        if v < 0:
+            return "must be ≥ 0"
+        env.set_kappa(v)
+        return None
+
+    head = [
+        Param("SIM_SEED", lambda: float(sc.seed), doc="world seed (read-only)"),
+        Param("SIM_OBSTACLES", lambda: float(sc.obstacles), doc="dynamic balls (read-only)"),
+        Param("SIM_KAPPA", lambda: env.kappa, set_kappa, "ball step length, px per step"),
+    ]
+    tail = [
+        Param("SIM_BALL_RADIUS", lambda: env.world.config.ball_radius, doc="ball radius px (read-only)"),
+        Param("SIM_GOAL_RADIUS", lambda: env.goal_radius, doc="goal radius px (read-only)"),
+        Param("SIM_D_MAX", lambda: env.world.config.d_max, doc="range sensor maximum px (read-only)"),
+        Param("SIM_SCALE", lambda: env.frame.scale, doc="metres per px (read-only)"),
+    ]
+    return head, tail
+
+
 class ParamTable:
     """The PARAM protocol over a fixed list of :class:`Param` (all MAV_PARAM_TYPE_REAL32, C-cast)."""
 

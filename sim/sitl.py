@@ -32,7 +32,7 @@ from qnav.sim.environment import SimEnvironment
 from qnav.sim.mavlink_frontend import Incoming, MavlinkLink
 from qnav.sim.protocol import EventKind, RoverMode, mavlink
 from qnav.sim.scenario import Scenario, load_scenario
-from qnav.sim.service import Param, ParamTable, SimService, finite_number
+from qnav.sim.service import Param, ParamTable, SimService, finite_number, world_params
 from qnav.sim.vehicle import Event, PointVehicle
 
 _ID = mavlink  # message-id constants: mavlink.MAVLINK_MSG_ID_*
@@ -159,13 +159,8 @@ class VehicleSim(SimService):
 
     # ---------------------------------------------------------------------------------- params
     def _param_list(self) -> list[Param]:
-        env, sc = self.env, self.env.scenario
-
-        def set_kappa(v: float) -> str | None:
-            if v < 0:
-                return "must be ≥ 0"
-            env.set_kappa(v)
-            return None
+        env = self.env
+        world_head, world_tail = world_params(env)
 
         def set_noise(v: float) -> str | None:
             if v not in (0.0, 1.0):
@@ -198,9 +193,7 @@ class VehicleSim(SimService):
             return setter
 
         return [
-            Param("SIM_SEED", lambda: float(sc.seed), doc="world seed (read-only)"),
-            Param("SIM_OBSTACLES", lambda: float(sc.obstacles), doc="dynamic balls (read-only)"),
-            Param("SIM_KAPPA", lambda: env.kappa, set_kappa, "ball step length, px per step"),
+            *world_head,
             Param(
                 "SIM_NOISE",
                 lambda: float(env.noise_enabled),
@@ -224,10 +217,7 @@ class VehicleSim(SimService):
                 set_nonneg(self.vehicle, "failsafe_timeout_s"),
                 "offboard-loss failsafe, sim s (0 off)",
             ),
-            Param("SIM_BALL_RADIUS", lambda: env.world.config.ball_radius, doc="ball radius px (read-only)"),
-            Param("SIM_GOAL_RADIUS", lambda: env.goal_radius, doc="goal radius px (read-only)"),
-            Param("SIM_D_MAX", lambda: env.world.config.d_max, doc="range sensor maximum px (read-only)"),
-            Param("SIM_SCALE", lambda: env.frame.scale, doc="metres per px (read-only)"),
+            *world_tail,
             Param(
                 "SIM_MAX_STEPS", lambda: float(self.max_steps), doc="episode step limit, 0 none (read-only)"
             ),
