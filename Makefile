@@ -29,7 +29,7 @@ lint: setup
 model: setup          ## regenerate the shipped model from the committed config and seed (~30-40 min on 2 cores)
 	rm -rf runs/default
 	$(QNAV) train --config train/configs/fast.toml --out runs/default
-	$(QNAV) card runs/default --out models --name qnav-default --checkpoint checkpoint.pt
+	$(QNAV) card runs/default --out models --name qnav-default --checkpoint best.pt
 
 tables: setup         ## the paper's comparison tables, full run
 	$(QNAV) bench tables

@@ -167,7 +167,19 @@ class Counters:
     update_budget: float = 0.0
     wall_time: float = 0.0
     best_success: float = -1.0
+    best_cost: float | None = None
     time_to_95: float | None = None
+
+
+def is_better_eval(summary: dict, best_success: float, best_cost: float | None) -> bool:
+    """Whether a periodic evaluation beats the best so far: higher success, or the same success with a
+    lower (or equal: the later, more trained model) mean path cost of the successful episodes. The
+    periodic evaluation always uses the same held-out episodes, so equal success compares like with like
+    up to which episodes succeeded."""
+    if summary["success"] != best_success:
+        return summary["success"] > best_success
+    cost = summary.get("mean_path_cost_success")
+    return best_cost is None or cost is None or cost <= best_cost
 
 
 class Trainer:
@@ -374,6 +386,14 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
         atomic_write_text(out / "eval.json", json.dumps(trainer.evals, indent=1))
         return summary
 
+    def keep_if_best(summary: dict) -> None:
+        """best.pt: the highest eval success; among equal success the shortest paths (ties: the later)."""
+        if is_better_eval(summary, trainer.c.best_success, trainer.c.best_cost):
+            trainer.c.best_success = summary["success"]
+            trainer.c.best_cost = summary.get("mean_path_cost_success")
+            trainer.c.wall_time = elapsed()
+            save_checkpoint(best_path, trainer.state_payload(False))
+
     def do_checkpoint() -> None:
         trainer.c.wall_time = elapsed()
         save_checkpoint(ckpt_path, trainer.state_payload(cfg.save_replay))
@@ -411,19 +431,11 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
                 bar.update(cfg.n_envs)
             if next_eval is not None and trainer.c.env_steps >= next_eval:
                 next_eval += cfg.eval_every_steps
-                summary = do_eval()
-                if summary["success"] >= trainer.c.best_success:  # ties: the later, more trained model
-                    trainer.c.best_success = summary["success"]
-                    trainer.c.wall_time = elapsed()
-                    save_checkpoint(best_path, trainer.state_payload(False))
+                keep_if_best(do_eval())
             if cfg.checkpoint_every_s and now - last_ckpt >= cfg.checkpoint_every_s:
                 last_ckpt = now
                 do_checkpoint()
-        summary = do_eval()
-        if summary["success"] > trainer.c.best_success:
-            trainer.c.best_success = summary["success"]
-            trainer.c.wall_time = elapsed()
-            save_checkpoint(best_path, trainer.state_payload(False))
+        keep_if_best(do_eval())
         do_checkpoint()
     finally:
         if bar is not None:
