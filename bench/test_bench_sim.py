@@ -30,6 +30,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
+from qnav.sim.protocol import WORLD_SET_IDS
 from qnav.sim.scenario import Scenario
 from qnav.sim.sitl import SimConfig, VehicleSim
 from qnav.sim.world import BatchWorld
@@ -89,16 +90,22 @@ def udp_round_trips_per_s(n: int = 2000) -> float:
 class LockstepClient:
     """A pymavlink (mavutil) client that arms, enters GUIDED and steps the sim."""
 
-    def __init__(self, port: int):
+    def __init__(self, port: int, telemetry: str = "full"):
         self.conn = mavutil.mavlink_connection(
             f"udpout:127.0.0.1:{port}", source_system=255, source_component=190
         )
         self.conn.mav.heartbeat_send(6, 8, 0, 0, 0)
         self.lpn = self.conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10)
         assert self.lpn is not None, "no telemetry from the sim"
-        for cmd, p1, p2 in ((400, 1, 0), (176, 1, 15)):
+        commands = [(400, 1, 0), (176, 1, 15)]
+        if telemetry == "position":
+            # What a client that reads only positions asks any autopilot for: the sensor streams off
+            # (MAV_CMD_SET_MESSAGE_INTERVAL, interval −1).
+            commands += [(511, msg_id, -1) for msg_id in sorted(WORLD_SET_IDS)]
+        for cmd, p1, p2 in commands:
             self.conn.mav.command_long_send(1, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0)
-            assert self.conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10) is not None
+            ack = self.conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack is not None and ack.result == 0, f"command {cmd} not accepted"
         self.home = (self.lpn.x, self.lpn.y)
 
     def steps(self, n: int) -> float:
@@ -160,11 +167,14 @@ def _inprocess_sim():
     return int(sim.endpoint.rsplit(":", 1)[1]), sim.stop
 
 
+@pytest.mark.parametrize("telemetry", ["full", "position"])
 @pytest.mark.parametrize("placement", ["subprocess", "in-process"])
-def test_lockstep_steps_per_second(benchmark, placement: str, capsys: pytest.CaptureFixture[str]) -> None:
+def test_lockstep_steps_per_second(
+    benchmark, placement: str, telemetry: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     world_before = world_steps_per_s()
     port, stop = (_subprocess_sim if placement == "subprocess" else _inprocess_sim)()
-    client = LockstepClient(port)
+    client = LockstepClient(port, telemetry)
     try:
         client.steps(50)  # warm-up
         times: list[float] = []
@@ -182,6 +192,7 @@ def test_lockstep_steps_per_second(benchmark, placement: str, capsys: pytest.Cap
     info = {
         "machine": machine(),
         "placement": placement,
+        "telemetry": telemetry,
         "lockstep_steps_per_s": round(rate, 1),
         "world_step_moves_per_s": round(world_rate, 1),
         "udp_round_trips_per_s": round(udp_rate, 1),
@@ -192,7 +203,7 @@ def test_lockstep_steps_per_second(benchmark, placement: str, capsys: pytest.Cap
     benchmark.extra_info.update(info)
     with capsys.disabled():
         print(
-            f"\n[sim lockstep, {placement}] {rate:.0f} steps/s (target {TARGET_STEPS_PER_S}); "
+            f"\n[sim lockstep, {placement}, {telemetry} telemetry] {rate:.0f} steps/s (target {TARGET_STEPS_PER_S}); "
             f"world step_moves alone {world_rate:.0f}/s (ratio {rate / world_rate:.2f}); "
             f"UDP ping-pong {udp_rate:.0f}/s (ratio {rate / udp_rate:.3f}); {machine()}"
         )

@@ -27,6 +27,8 @@ class LoopGuard:
         self._move_list = self.moves.tolist()  # for choose_one
         self.history = np.full((n, horizon, 2), np.nan)
         self.head = 0
+        self._mirror: list[tuple[float, float] | None] = []  # choose_one's copy of history[0] (None: empty)
+        self._mirror_head = -1  # the head the mirror was made at (−1: rebuild)
 
     def reset(self, envs: np.ndarray | None = None) -> None:
         """Forget the history of the given envs (all by default): a new episode starts there."""
@@ -34,6 +36,7 @@ class LoopGuard:
             self.history[:] = np.nan
         else:
             self.history[envs] = np.nan
+        self._mirror_head = -1
 
     def choose(self, q: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """Actions (N,) from Q-values (N, 8) and current positions (N, 2); records the positions."""
@@ -56,13 +59,17 @@ class LoopGuard:
         ``q`` holds the 8 finite Q-values, (x, y) is the position. Same action and the same history
         update as ``choose(q[None], [[x, y]])`` (a test proves it): actions are tried best Q first (ties
         by index, like argmax), the first whose nominal next position is not tabu wins, all tabu → the
-        plain argmax; distances in the same float64 arithmetic as the vectorised version.
+        plain argmax; distances in the same float64 arithmetic as the vectorised version. The history is
+        mirrored slot by slot in a Python list (rebuilt from :attr:`history` whenever :meth:`choose` or
+        :meth:`reset` ran in between), so the step reads no numpy array.
         """
         if self.n != 1:
             raise ValueError("choose_one needs a guard of one episode (n = 1)")
-        slots = self.history[0]
-        history = [(hx, hy) for hx, hy in slots.tolist() if hx == hx]  # NaN: empty slot
-        best = max(range(len(q)), key=q.__getitem__)  # the first of equal maxima, like argmax
+        if self._mirror_head != self.head:
+            self._mirror = [(hx, hy) if hx == hx else None for hx, hy in self.history[0].tolist()]  # NaN: empty
+            self._mirror_head = self.head
+        history = [p for p in self._mirror if p is not None]
+        best = q.index(max(q))  # the first of equal maxima, like argmax
         choice = best
         if history and self._tabu(best, x, y, history):
             for a in sorted(range(len(q)), key=q.__getitem__, reverse=True)[1:]:  # stable on ties
@@ -70,9 +77,12 @@ class LoopGuard:
                     choice = a
                     break
         k = self.head % self.horizon
+        slots = self.history[0]
         slots[k, 0] = x
         slots[k, 1] = y
+        self._mirror[k] = (x, y)
         self.head += 1
+        self._mirror_head = self.head
         return choice
 
     def _tabu(self, action: int, x: float, y: float, history: list[tuple[float, float]]) -> bool:

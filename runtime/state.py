@@ -53,25 +53,29 @@ def build_states(
     out[:, ROBOT] = robot
     out[:, RANGES] = ranges
     out[:, GOAL] = goal
-    slots = out[:, OBSTACLES].reshape(n, N_OBSTACLE_SLOTS, 2)
-    slots[:] = PAD_POINT
+    m = min(k, N_OBSTACLE_SLOTS)
+    if m < N_OBSTACLE_SLOTS:
+        out[:, OBSTACLES.start + 2 * m : OBSTACLES.stop] = _PAD_ROW[2 * m :]
     if k == 0:
-        out[:, OBSTACLES] = slots.reshape(n, -1)
         return out
-    # Component-wise and with flat takes: numpy's short-axis sums and take_along_axis are slow here.
+    # Component-wise and with flat takes: numpy's short-axis sums, take_along_axis and broadcasts of a
+    # tuple into strided float32 views are slow here.
     dx = obstacles[:, :, 0] - robot[:, 0:1]
     dy = obstacles[:, :, 1] - robot[:, 1:2]
     dist2 = dx * dx + dy * dy
     if valid is not None:
         dist2 = np.where(valid, dist2, np.inf)
-    order = np.argsort(dist2, axis=1, kind="stable")[:, :N_OBSTACLE_SLOTS]
-    m = order.shape[1]
+    order = np.argsort(dist2, axis=1, kind="stable")[:, :m]
     flat = (np.arange(n)[:, None] * k + order).reshape(-1)
-    chosen = obstacles.reshape(-1, 2).take(flat, axis=0).reshape(n, m, 2)
-    real = np.isfinite(dist2.reshape(-1).take(flat)).reshape(n, m)
-    slots[:, :m] = np.where(real[..., None], chosen, PAD_POINT)
-    out[:, OBSTACLES] = slots.reshape(n, -1)
+    chosen = obstacles.reshape(-1, 2).take(flat, axis=0)  # (n·m, 2), a new array
+    if not np.isfinite(dist2).all():
+        chosen[~np.isfinite(dist2.reshape(-1).take(flat))] = PAD_POINT
+    out[:, OBSTACLES.start : OBSTACLES.start + 2 * m] = chosen.reshape(n, 2 * m)
     return out
+
+
+#: The obstacle part of a state with every slot empty, float32 (a row to broadcast).
+_PAD_ROW = np.array(PAD_POINT * N_OBSTACLE_SLOTS, dtype=np.float32)
 
 
 def build_state(

@@ -87,6 +87,36 @@ def test_choose_one_equals_choose(steps):
     assert vec.head == one.head
 
 
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.lists(st.floats(-5.0, 5.0, width=32), min_size=8, max_size=8),
+            st.tuples(st.integers(0, 6), st.integers(0, 6)),
+            st.sampled_from(["one", "vectorised", "reset"]),
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_choose_one_mixed_with_choose_and_reset(steps):
+    """choose_one's history mirror stays exact when choose and reset run in between."""
+    ref = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    mixed = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    for q, (i, j), how in steps:
+        if how == "reset":
+            ref.reset()
+            mixed.reset(np.array([0]))
+        qa = np.array([q], dtype=np.float32)
+        x, y = 30.0 * i, 30.0 * j
+        expected = int(ref.choose(qa, np.array([[x, y]]))[0])
+        if how == "vectorised":
+            got = int(mixed.choose(qa, np.array([[x, y]]))[0])
+        else:
+            got = mixed.choose_one(qa[0].tolist(), x, y)
+        assert got == expected
+    np.testing.assert_array_equal(ref.history, mixed.history)
+
+
 def test_choose_one_needs_a_single_episode():
     with pytest.raises(ValueError):
         LoopGuard(2, model.ACTIONS, model.B_GAIN).choose_one([0.0] * 8, 0.0, 0.0)
