@@ -146,6 +146,11 @@ def add_tables_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--risk-budget", type=float, help="per-step risk budget of the chance-constrained planners")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse the environments a run with the same options already finished (OUT/partial/)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> TablesConfig:
@@ -195,7 +200,12 @@ def run_tables(args: argparse.Namespace) -> int:
         )
     out = Path(args.out)
     # numpy is already imported by the CLI, so its thread limit only applies in fresh worker processes.
-    report = measure(cfg, progress=lambda msg: print(msg, file=sys.stderr, flush=True), isolate=True)
+    report = measure(
+        cfg,
+        progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+        isolate=True,
+        partial=PartialResults(out / "partial", cfg, resume=args.resume),
+    )
     written = write_outputs(report, out, cfg)
     print(report["markdown"])
     print(f"wrote {', '.join(str(p) for p in written)}", file=sys.stderr)
@@ -468,15 +478,98 @@ def run_environment(cfg: TablesConfig, env: dict, want_paths: bool = False) -> d
 def _run_env_job(payload: tuple[dict, dict, bool]) -> dict:
     cfg_dict, env, want_paths = payload
     limit_threads()
-    return run_environment(TablesConfig(**cfg_dict), env, want_paths)
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = run_environment(TablesConfig(**cfg_dict), env, want_paths)
+    res["env_index"] = env["env"]
+    res["env_wall_s"] = time.perf_counter() - t0
+    res["env_cpu_s"] = time.process_time() - c0
+    return res
+
+
+class PartialResults:
+    """Each finished environment's results, saved atomically as ``DIR/env-NNNN.json``, so that a long run
+    stopped at any point (a session's end, Ctrl-C, a crash) continues with ``--resume`` where it stopped.
+
+    ``DIR/run.json`` records what defines the results (every option but ``--jobs`` and ``--no-figures``,
+    and the model file's SHA-256); resuming with other options or another model is refused, and a run
+    without ``--resume`` starts afresh.
+    """
+
+    def __init__(self, folder: Path, cfg: TablesConfig, resume: bool):
+        self.folder, self.cfg = Path(folder), cfg
+        self.identity = _json_safe(
+            {k: v for k, v in asdict(cfg).items() if k not in ("jobs", "figures")} | {"model_sha256": _model_hash(cfg)}
+        )
+        run_file = self.folder / "run.json"
+        if resume and run_file.is_file():
+            try:
+                recorded = json.loads(run_file.read_text())
+            except (OSError, ValueError) as exc:
+                raise TablesError(f"cannot resume: unreadable {run_file} ({exc})") from None
+            if recorded != self.identity:
+                keys = set(recorded) | set(self.identity)
+                changed = sorted(k for k in keys if recorded.get(k) != self.identity.get(k))
+                raise TablesError(
+                    f"cannot resume {self.folder}: it holds a run with other options ({', '.join(changed)}); "
+                    "drop --resume to start afresh"
+                )
+        else:
+            if self.folder.is_dir():
+                for old in self.folder.glob("env-*.json"):
+                    old.unlink()
+            _atomic_write(run_file, json.dumps(self.identity, indent=1).encode())
+
+    def _path(self, env: int) -> Path:
+        return self.folder / f"env-{env:04d}.json"
+
+    def load(self, env: int) -> dict | None:
+        path = self._path(env)
+        if not path.is_file():
+            return None
+        try:
+            res = json.loads(path.read_text())  # Infinity and NaN round-trip (allow_nan)
+        except (OSError, ValueError):
+            return None  # a damaged file is run again
+        return res if res.get("env_index") == env else None
+
+    def save(self, res: dict) -> None:
+        _atomic_write(self._path(int(res["env_index"])), json.dumps(_json_lossless(res)).encode())
+
+
+def _model_hash(cfg: TablesConfig) -> str | None:
+    import hashlib
+
+    if cfg.oracle:
+        return None
+    try:
+        return hashlib.sha256(Path(cfg.model).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _json_lossless(obj: object) -> object:
+    """Like :func:`_json_safe` but keeps ±inf and NaN (JSON's Infinity / NaN), for data read back."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _json_lossless(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_lossless(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_lossless(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
 
 
 # ---------------------------------------------------------------------- whole run
-def measure(cfg: TablesConfig, progress=None, isolate: bool = False) -> dict:
+def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: PartialResults | None = None) -> dict:
     """Run every environment (in ``cfg.jobs`` processes) and build the report (tables, ratios, JSON).
 
     With ``isolate`` even a single job runs in a fresh worker process, so the one-thread limits of
-    :func:`limit_threads` hold for libraries that the calling process had already imported.
+    :func:`limit_threads` hold for libraries that the calling process had already imported. With
+    ``partial`` every finished environment is saved at once, and environments it already holds are not
+    run again.
     """
     import numpy as np
 
@@ -484,27 +577,47 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False) -> dict:
     _, _, dqn_label = make_act(cfg)  # fail early on a bad model, before any worker starts
     envs = sample_environments(cfg)
     t_start = time.perf_counter()
-    results: list[dict] = []
     # The figure shows the environment with the longest start–goal distance (the most to look at).
     fig_env = max(envs, key=lambda env: float(np.hypot(*(env["goal"] - env["start"]))))["env"]
-    payloads = [(asdict(cfg), env, env["env"] == fig_env) for env in envs]
+    done: dict[int, dict] = {}
+    if partial is not None:
+        for env in envs:
+            res = partial.load(env["env"])
+            if res is not None and (env["env"] != fig_env or "paths" in res):
+                done[env["env"]] = res
+        if done and progress is not None:
+            progress(f"resuming: {len(done)} of {len(envs)} environments already done")
+    payloads = [(asdict(cfg), env, env["env"] == fig_env) for env in envs if env["env"] not in done]
+    finished = len(done)
+
+    def collect(res: dict) -> None:
+        nonlocal finished
+        if partial is not None:
+            partial.save(res)
+        done[int(res["env_index"])] = res
+        finished += 1
+        _progress(progress, finished, len(envs), t_start)
+
     if cfg.jobs == 1 and not isolate:
-        for i, p in enumerate(payloads):
-            results.append(_run_env_job(p))
-            _progress(progress, i + 1, len(payloads), t_start)
-    else:
+        for p in payloads:
+            collect(_run_env_job(p))
+    elif payloads:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=mp.get_context("spawn")) as pool:
-            for i, res in enumerate(pool.map(_run_env_job, payloads)):
-                results.append(res)
-                _progress(progress, i + 1, len(payloads), t_start)
+            for res in pool.map(_run_env_job, payloads):
+                collect(res)
+    results = [done[env["env"]] for env in envs]
     wall = time.perf_counter() - t_start
     records = [r for res in results for r in res["records"]]
     bounds = [res["bounds"] for res in results]
     report = summarise(records, bounds, cfg, dqn_label)
     report["wall_time_s"] = wall
+    # Summed over the environments (a resumed run's chunks included): what the whole run cost.
+    report["env_wall_s_total"] = float(sum(res.get("env_wall_s", 0.0) for res in results))
+    report["env_cpu_s_total"] = float(sum(res.get("env_cpu_s", 0.0) for res in results))
+    report["resumed_envs"] = len(envs) - len(payloads)
     report["machine"] = machine_info()
     report["config"] = asdict(cfg)
     report["figure_env"] = next((res for res in results if "paths" in res), None)
@@ -680,6 +793,11 @@ def render_markdown(report: dict, cfg: TablesConfig) -> str:
         f"'{cfg.map}'{' (quick run)' if cfg.quick else ''}. Cells: mean ± SD [min, max]; path cost in px "
         "until the goal ball is entered, over successful trials; compute in ms of CPU time."
     )
+    if report.get("env_cpu_s_total"):
+        resumed = report.get("resumed_envs")
+        head += f" The run took {report['env_cpu_s_total'] / 3600:.2f} CPU-hours over its environments" + (
+            f" ({resumed} of them from earlier, resumed chunks)." if resumed else "."
+        )
     lines = ["# qnav planner comparison", "", head, ""]
     label = lambda name: dqn if name == "DQN" else name  # noqa: E731
 

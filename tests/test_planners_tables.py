@@ -144,3 +144,39 @@ def test_quick_config_is_small_and_full_config_is_the_papers():
     assert (full.envs, full.trials) == (100, 50)
     assert quick.envs * quick.trials <= 10 and quick.quick
     assert full.fmt_samples == 5000
+
+
+def test_a_stopped_run_resumes_where_it_stopped(tmp_path, monkeypatch):
+    cfg = tiny_config(envs=2)
+    folder = tmp_path / "partial"
+    first = tables.measure(cfg, partial=tables.PartialResults(folder, cfg, resume=False))
+    assert sorted(p.name for p in folder.glob("env-*.json")) == ["env-0000.json", "env-0001.json"]
+    # Lose environment 1 (as if the run had stopped after environment 0): only it runs again.
+    (folder / "env-0001.json").unlink()
+    ran = []
+    real = tables.run_environment
+
+    def counting(c, env, want_paths=False):
+        ran.append(env["env"])
+        return real(c, env, want_paths)
+
+    monkeypatch.setattr(tables, "run_environment", counting)
+    second = tables.measure(cfg, partial=tables.PartialResults(folder, cfg, resume=True))
+    assert ran == [1]
+    assert second["resumed_envs"] == 1
+    key = lambda r: (r["table"], r["planner"], r["env"], r["trial"])  # noqa: E731
+    a = {key(r): r for r in first["records"]}
+    b = {key(r): r for r in second["records"]}
+    assert a.keys() == b.keys()
+    for k, r in a.items():  # env 0 read back from its file, bit for bit; env 1 re-run, same outcome
+        assert r["solved"] == b[k]["solved"] and r["valid"] == b[k]["valid"]
+        if k[2] == 0:
+            assert r == b[k] or all(
+                (x == y) or (isinstance(x, float) and math.isnan(x) and math.isnan(y)) for x, y in
+                zip(r.values(), b[k].values(), strict=True)
+            )
+    # Resuming with other options is refused with a one-line error; without --resume it starts afresh.
+    with pytest.raises(tables.TablesError, match=r"other options.*trials"):
+        tables.PartialResults(folder, dataclasses.replace(cfg, trials=2), resume=True)
+    tables.PartialResults(folder, dataclasses.replace(cfg, trials=2), resume=False)
+    assert not list(folder.glob("env-*.json"))
