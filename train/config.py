@@ -89,6 +89,11 @@ class TrainConfig:
     """Extra training cost per step of −length_cost·(‖Δq‖/B − 1): a diagonal step costs more than an axis
     step, so that among paths with equal step counts the Euclidean-shorter one is preferred (the paper's
     −0.01 per step is indifferent between them, while its tables score Euclidean path length)."""
+    distance_cost: float = 0.0
+    """Extra training cost per step of −distance_cost·‖Δq‖/B (the nominal move's Euclidean length in steps
+    of B): it makes every px of path cost the same amount, so the Q-value gaps between a shortest path and
+    one a step or a diagonal longer are larger than the learner's approximation error (with only the
+    discount and −0.01 a needless diagonal is worth ≈ 0.04 against Q-values ≈ 10)."""
 
     # --- replay ----------------------------------------------------------------------------------
     buffer_size: int = 500_000
@@ -140,7 +145,10 @@ class TrainConfig:
             (self.lambda_step >= 0, "lambda_step must be ≥ 0"),
             (self.hidden >= 1, "hidden must be ≥ 1"),
             (self.lr > 0 and self.lr_final >= 0, "lr must be > 0 and lr_final ≥ 0"),
-            (self.length_cost >= 0 and self.shaping >= 0, "shaping and length_cost must be ≥ 0"),
+            (
+                self.length_cost >= 0 and self.shaping >= 0 and self.distance_cost >= 0,
+                "shaping, length_cost and distance_cost must be ≥ 0",
+            ),
             (0 < self.gamma <= 1, "gamma must be in (0, 1]"),
             (self.n_step >= 1, "n_step must be ≥ 1"),
             (self.batch_size >= 1, "batch_size must be ≥ 1"),

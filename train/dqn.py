@@ -222,9 +222,9 @@ class Trainer:
         done = r.terminated | r.truncated
         next_obs = r.obs if r.final_obs is None else np.where(done[:, None], r.final_obs, r.obs)
         reward = r.reward.astype(np.float64)
-        if cfg.length_cost:
+        if cfg.length_cost or cfg.distance_cost:
             nominal = np.linalg.norm(model.ACTIONS[actions], axis=1)  # 1 (axis) or √2 (diagonal)
-            reward = reward - cfg.length_cost * (nominal - 1.0)
+            reward = reward - cfg.length_cost * (nominal - 1.0) - cfg.distance_cost * nominal
         if cfg.shaping:
             phi_next = np.where(r.terminated, 0.0, potential(next_obs, cfg.shaping))
             reward = reward + cfg.gamma * phi_next - potential(self.obs, cfg.shaping)
