@@ -611,6 +611,11 @@ def clear_of_static(
     return ok
 
 
+#: From this many points on, :meth:`ClearanceGrid.clear_exact` culls (point, polygon) pairs first (fewer
+#: elements, more numpy calls: a gain only for large batches).
+_CULL_POINTS = 256
+
+
 class ClearanceGrid:
     """Exact "is this point at least ``margin`` from every polygon and wall?" at the cost of a lookup.
 
@@ -644,6 +649,9 @@ class ClearanceGrid:
             self._inv_ab2 = np.where(ab2 > 0, 1.0 / ab2, 0.0)  # padding edges: the vertex itself
         self._fnx, self._fny = polys.normals[:, :, 0].reshape(-1), polys.normals[:, :, 1].reshape(-1)
         self._foff = polys.offsets.reshape(-1)
+        self._edges_by_polygon = tuple(
+            v.reshape(polys.offsets.shape) for v in (self._ax, self._ay, self._abx, self._aby, self._inv_ab2)
+        )
         # Table statuses are exact for sampled points only if no cell pokes out of the arena.
         self._exact_cover = self.nx * self.cell == self.width and self.ny * self.cell == self.height
 
@@ -728,6 +736,8 @@ class ClearanceGrid:
         ok = wall[:, 0] >= margin
         if self.polys.n_polygons == 0 or len(x) == 0 or margin <= 0:
             return ok  # polygon distances are ≥ 0: only walls can fail a margin ≤ 0
+        if len(x) >= _CULL_POINTS:
+            return self._clear_exact_culled(x, px, py, ok, margin)
         dx, dy = px - self._ax, py - self._ay
         s = (dx * self._abx + dy * self._aby) * self._inv_ab2
         np.maximum(s, 0.0, out=s)
@@ -738,6 +748,39 @@ class ClearanceGrid:
         inside = self._fnx * px + self._fny * py <= self._foff
         inside = inside.reshape(len(x), *self.polys.offsets.shape).all(axis=2).any(axis=1)
         return ok & ~close & ~inside
+
+    def _clear_exact_culled(
+        self, x: np.ndarray, px: np.ndarray, py: np.ndarray, ok: np.ndarray, margin: float
+    ) -> np.ndarray:
+        """:meth:`clear_exact` for many points: edge distances only for (point, polygon) pairs that a face
+        does not already separate by more than the margin (a convex polygon is at least as far as any of
+        its face lines), so a point near one polygon is tested against its edges only. The same
+        expressions on the remaining pairs, so the same answers; the slack keeps pairs whose face
+        distance is within rounding of the margin."""
+        n_poly, n_faces = self.polys.offsets.shape
+        side = self._fnx * px
+        side += self._fny * py
+        side -= self._foff  # sign of n·x − c: the sign of the comparison n·x ≤ c
+        per_face = side.reshape(len(x), n_poly, n_faces)
+        worst = per_face[:, :, 0].copy()
+        for f in range(1, n_faces):
+            np.maximum(worst, per_face[:, :, f], out=worst)
+        ok &= (worst > 0).all(axis=1)  # inside a polygon: every face's n·x ≤ c
+        near = worst < margin + 1e-6 * (1.0 + margin)
+        near &= ok[:, None]
+        i, p = np.nonzero(near)
+        if i.size:
+            ax, ay, abx, aby, inv = self._edges_by_polygon
+            abx, aby = abx.take(p, axis=0), aby.take(p, axis=0)
+            dx = x[:, 0].take(i)[:, None] - ax.take(p, axis=0)
+            dy = x[:, 1].take(i)[:, None] - ay.take(p, axis=0)
+            s = (dx * abx + dy * aby) * inv.take(p, axis=0)
+            np.maximum(s, 0.0, out=s)
+            np.minimum(s, 1.0, out=s)
+            ex = dx - s * abx
+            ey = dy - s * aby
+            ok[i[(ex * ex + ey * ey < margin * margin).any(axis=1)]] = False
+        return ok
 
     def clear(self, points: np.ndarray, margin: float) -> np.ndarray:
         x = np.asarray(points, dtype=np.float64)

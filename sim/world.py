@@ -43,6 +43,20 @@ STAGE_ATTEMPTS = 25
 EPISODE_TRIES = 8
 #: Counter tag of episode redraws (distinct from the stage tags 100+j, 200 and 300).
 _TAG_REDRAW = 1000
+#: Outcome values as plain ints for the vectorised step: numpy converts an IntEnum member slowly (≈ 9 µs
+#: per use, a few % of a 1024-env step).
+_RUNNING, _GOAL, _BALL, _POLYGON, _WALL, _TIMEOUT, _POLYGON_CONTINUE = (
+    int(o)
+    for o in (
+        Outcome.RUNNING,
+        Outcome.GOAL,
+        Outcome.BALL,
+        Outcome.POLYGON,
+        Outcome.WALL,
+        Outcome.TIMEOUT,
+        Outcome.POLYGON_CONTINUE,
+    )
+)
 
 
 def _all_far(centres: np.ndarray, points: np.ndarray, min_dist: float) -> np.ndarray:
@@ -459,14 +473,14 @@ class BatchWorld:
         t_ball, _ = geometry.moving_disc_contact(p0, p1, c0, c1, cfg.ball_radius)
         t_hit = np.minimum(np.minimum(t_poly, t_wall), t_ball)
         hit = np.isfinite(t_hit)
-        outcome = np.full(self.n, Outcome.RUNNING, dtype=np.int8)
+        outcome = np.full(self.n, _RUNNING, dtype=np.int8)
         # Earliest contact decides; ties prefer ball, then polygon, then wall.
-        outcome[hit & (t_wall == t_hit)] = Outcome.WALL
-        outcome[hit & (t_poly == t_hit)] = Outcome.POLYGON
-        outcome[hit & (t_ball == t_hit)] = Outcome.BALL
+        outcome[hit & (t_wall == t_hit)] = _WALL
+        outcome[hit & (t_poly == t_hit)] = _POLYGON
+        outcome[hit & (t_ball == t_hit)] = _BALL
         if not cfg.polygon_terminal:
-            outcome[outcome == Outcome.POLYGON] = Outcome.POLYGON_CONTINUE
-        blocked = outcome == Outcome.POLYGON_CONTINUE
+            outcome[outcome == _POLYGON] = _POLYGON_CONTINUE
+        blocked = outcome == _POLYGON_CONTINUE
         t_stop = np.where(hit, t_hit, 1.0)
         new_pos = p0 + t_stop[:, None] * (p1 - p0)
         new_pos[blocked] = p0[blocked]
@@ -475,13 +489,13 @@ class BatchWorld:
         np.clip(new_pos, 0.0, self.size, out=new_pos)
         gx, gy = new_pos[:, 0] - self.goal[:, 0], new_pos[:, 1] - self.goal[:, 1]
         reached = (~hit) & (np.sqrt(gx * gx + gy * gy) <= cfg.goal_radius)
-        outcome[reached] = Outcome.GOAL
+        outcome[reached] = _GOAL
 
         self.steps += 1
         # GOAL, BALL, POLYGON and WALL (1..4) end the episode; RUNNING and POLYGON_CONTINUE do not.
-        terminated = (outcome >= Outcome.GOAL) & (outcome <= Outcome.WALL)
+        terminated = (outcome >= _GOAL) & (outcome <= _WALL)
         truncated = (~terminated) & (self.steps >= cfg.max_steps)
-        outcome[truncated] = Outcome.TIMEOUT
+        outcome[truncated] = _TIMEOUT
         reward = np.full(self.n, model.REWARD_STEP)
         reward[hit] = model.REWARD_COLLISION
         reward[reached] = model.REWARD_GOAL

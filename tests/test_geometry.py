@@ -396,6 +396,29 @@ def test_clearance_queries_agree(margin: float) -> None:
         assert np.array_equal(got[decided], want[decided])
 
 
+@pytest.mark.parametrize("map_name", ["default", "corridor"])
+def test_clear_exact_culled_path_equals_the_plain_one(map_name: str, monkeypatch) -> None:
+    """The large-batch path of ClearanceGrid.clear_exact (pairs culled by face distance) gives the same
+    answers bit for bit as the plain one, also for points within rounding of the margin."""
+    world_map = load_map(map_name)
+    polys = geometry.PolygonSet.from_map(world_map)
+    grid = geometry.ClearanceGrid(polys, 600, 600)
+    rng = np.random.default_rng(3)
+    verts = polys.starts.reshape(-1, 2)
+    mid = 0.5 * (polys.starts + polys.ends).reshape(-1, 2)
+    nrm = polys.normals.reshape(-1, 2)
+    pts = [rng.uniform(-5, 605, (5000, 2))]
+    pts += [verts[rng.integers(0, len(verts), 2000)] + rng.normal(0, s, (2000, 2)) for s in (1e-9, 1e-3, 1, 20)]
+    for margin in (5.0, 22.0, 60.0):
+        pts += [mid + (margin + e) * nrm for e in (0.0, 1e-12, -1e-12, 1e-9, -1e-9)]
+    pts = np.concatenate(pts)
+    for margin in (0.5, 5.0, 22.0, 60.0, 300.0):
+        monkeypatch.setattr(geometry, "_CULL_POINTS", 10**9)
+        plain = grid.clear_exact(pts, margin)
+        monkeypatch.setattr(geometry, "_CULL_POINTS", 1)
+        assert np.array_equal(grid.clear_exact(pts, margin), plain)
+
+
 @pytest.mark.parametrize("margin", [5.0, 20.0, 60.0])
 def test_clearance_is_closed_at_exact_distances(margin: float) -> None:
     """Axis-aligned corridor walls and 3-4-5 offsets from a corner give exactly representable distances:
