@@ -31,8 +31,8 @@ model: setup          ## regenerate the shipped model from the committed config 
 	$(QNAV) train --config train/configs/fast.toml --out runs/default
 	$(QNAV) card runs/default --out models --name qnav-default --checkpoint best.pt
 
-tables: setup         ## the paper's comparison tables, full run
-	$(QNAV) bench tables
+tables: setup         ## the paper's comparison tables, full run (resumable: run again to continue)
+	$(QNAV) bench tables --resume --out runs/tables-full
 
 clean:
 	rm -rf runs/demo .pytest_cache .benchmarks
