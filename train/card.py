@@ -120,7 +120,7 @@ def render_markdown(card: dict) -> str:
         f"- config hash `{card['config_hash']}`, seed {card['seed']}, checkpoint `{card['checkpoint']}`",
         f"- {card['env_steps']:,} env steps, {card['updates']:,} updates, {card['episodes']:,} episodes, "
         f"{card['wall_time_s']:.0f} s wall time ({card['updates_per_s']} updates/s)",
-        f"- time to 95 % static success (periodic eval, 500 held-out episodes): "
+        f"- time to 95 % static success (periodic eval, {card['config'].get('eval_episodes', 500)} held-out episodes): "
         f"{'not reached' if t95 is None else f'{t95:.0f} s'}",
         f"- machine: {card['machine']}; torch {card['torch']}",
         f"- ONNX: `{card['onnx']['file']}`, max |ΔQ| vs torch {card['onnx']['max_abs_dq']:.1e} over "
