@@ -327,6 +327,11 @@ class RayCaster:
         self._wall_ahead = np.where(u > 0, 1.0, 0.0) * np.array([self.width, self.height])
         # Rays that meet the walls of axis k (u_k ≠ 0).
         self._wall_rays = [np.flatnonzero(np.isfinite(self._wall_inv[:, k])) for k in range(2)]
+        # Per axis k: (rays that can meet a wall of that axis, their wall coordinate, 1/direction), columns.
+        self._wall_cols = [
+            (rays, self._wall_ahead[rays, k][:, None], self._wall_inv[rays, k][:, None])
+            for k, rays in enumerate(self._wall_rays)
+        ]
 
     def cast(self, origins: np.ndarray, discs: np.ndarray | None = None, radius: float = 0.0) -> np.ndarray:
         """Distances (N, R) from origins (N, 2) along each direction to the first obstacle, capped at d_max.
@@ -455,9 +460,8 @@ class RayCaster:
 
     def _walls(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
         best = np.full((self._n_rays, len(px)), np.inf, dtype=self.dtype)
-        for k, coord in enumerate((px, py)):
-            rays = self._wall_rays[k]
-            t = (self._wall_ahead[rays, k][:, None] - coord) * self._wall_inv[rays, k][:, None]
+        for (rays, ahead, inv), coord in zip(self._wall_cols, (px, py), strict=True):
+            t = (ahead - coord) * inv
             best[rays] = np.minimum(best[rays], t)
         return np.maximum(best, 0.0, out=best)
 

@@ -445,7 +445,7 @@ class BatchWorld:
             raise ValueError(f"actions must be an int array of shape ({self.n},)")
         if np.any((a < 0) | (a >= model.N_ACTIONS)):
             raise ValueError("actions must be in 0..7")
-        return self.step_moves(model.B_GAIN * model.ACTIONS[a])
+        return self._advance(model.B_GAIN * model.ACTIONS[a])  # finite (N, 2) by construction
 
     def step_moves(self, moves: np.ndarray) -> StepResult:
         """Advance every env by a commanded displacement (N, 2) px, clipped per axis to ±B.
@@ -453,10 +453,14 @@ class BatchWorld:
         This is eq. 1 with a continuous action ``a ∈ [−1, 1]²``: the SITL vehicle steps towards its
         position setpoint with it, and ``moves = B·ACTIONS[a]`` reproduces the discrete actions exactly.
         """
-        cfg = self.config
         d = np.asarray(moves, dtype=np.float64)
         if d.shape != (self.n, 2) or not np.all(np.isfinite(d)):
             raise ValueError(f"moves must be a finite float array of shape ({self.n}, 2)")
+        return self._advance(d)
+
+    def _advance(self, d: np.ndarray) -> StepResult:
+        """:meth:`step_moves` of validated moves (finite float64, shape (N, 2))."""
+        cfg = self.config
         if self.n == 1 and self.fast_single:
             return self._step_one(d)
         step_keys = rng.derive(self.keys, self.episode, self.steps)
