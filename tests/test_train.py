@@ -266,3 +266,38 @@ def test_cli_errors_are_one_line(tmp_path):
         assert proc.returncode != 0
         assert "Traceback" not in proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_training_reward_terms_by_hand():
+    """World reward + length/distance costs of the nominal move + γΦ(s') − Φ(s) (Φ = 0 when terminal)."""
+    from qnav.runtime import state as S
+    from qnav.sim import model
+
+    cfg = TrainConfig(length_cost=0.1, distance_cost=0.2, shaping=1.0, gamma=0.99)
+    obs = np.zeros((2, S.STATE_DIM), dtype=np.float32)
+    nxt = np.zeros((2, S.STATE_DIM), dtype=np.float32)
+    obs[:, S.GOAL] = [[300.0, 0.0], [300.0, 300.0]]  # octile distances 300 and 300·√2 (in px)
+    nxt[:, S.GOAL] = [[270.0, 0.0], [270.0, 270.0]]
+    axis = int(np.flatnonzero(np.abs(model.ACTIONS).sum(axis=1) == 1)[0])
+    diagonal = int(np.flatnonzero(np.abs(model.ACTIONS).sum(axis=1) == 2)[0])
+    got = dqn.training_reward(
+        cfg, np.array([-0.01, 10.0]), np.array([axis, diagonal]), obs, nxt, np.array([False, True])
+    )
+    b, r2 = model.B_GAIN, math.sqrt(2.0)
+    want_axis = -0.01 - 0.2 * 1.0 + 0.99 * (-270.0 / b) - (-300.0 / b)
+    want_diag = 10.0 - 0.1 * (r2 - 1.0) - 0.2 * r2 + 0.0 - (-300.0 * r2 / b)
+    np.testing.assert_allclose(got, [want_axis, want_diag], rtol=1e-12)
+    plain = dqn.training_reward(TrainConfig(), np.array([-0.01]), np.array([diagonal]), obs[:1], nxt[:1],
+                                np.array([False]))
+    assert plain.tolist() == [-0.01]  # the paper preset: the world's reward unchanged
+
+
+def test_best_checkpoint_rule():
+    """best.pt: higher eval success wins; at equal success the shorter mean path; equal both: the later."""
+    better = dqn.is_better_eval
+    assert better({"success": 0.99, "mean_path_cost_success": 500.0}, 0.98, 300.0)
+    assert not better({"success": 0.97, "mean_path_cost_success": 100.0}, 0.98, 300.0)
+    assert better({"success": 0.98, "mean_path_cost_success": 299.0}, 0.98, 300.0)
+    assert better({"success": 0.98, "mean_path_cost_success": 300.0}, 0.98, 300.0)
+    assert not better({"success": 0.98, "mean_path_cost_success": 301.0}, 0.98, 300.0)
+    assert better({"success": 0.5, "mean_path_cost_success": None}, -1.0, None)  # the first evaluation

@@ -76,6 +76,27 @@ def potential(obs: np.ndarray, weight: float) -> np.ndarray:
     return -weight * octile / model.B_GAIN
 
 
+def training_reward(
+    cfg: TrainConfig,
+    env_reward: np.ndarray,
+    actions: np.ndarray,
+    obs: np.ndarray,
+    next_obs: np.ndarray,
+    terminated: np.ndarray,
+) -> np.ndarray:
+    """The reward the learner sees: the world's (DESIGN.md) plus the preset's training-only terms — the
+    length and distance costs of the nominal move, and the potential-based shaping γΦ(s') − Φ(s) with
+    Φ = 0 at terminal states."""
+    reward = np.asarray(env_reward, dtype=np.float64)
+    if cfg.length_cost or cfg.distance_cost:
+        nominal = np.linalg.norm(model.ACTIONS[actions], axis=1)  # 1 (axis) or √2 (diagonal)
+        reward = reward - cfg.length_cost * (nominal - 1.0) - cfg.distance_cost * nominal
+    if cfg.shaping:
+        phi_next = np.where(terminated, 0.0, potential(next_obs, cfg.shaping))
+        reward = reward + cfg.gamma * phi_next - potential(obs, cfg.shaping)
+    return reward
+
+
 def world_config(cfg: TrainConfig, noise: bool | None = None, kappa: float | None = None) -> WorldConfig:
     return WorldConfig(
         map=cfg.map, n_balls=cfg.n_balls, kappa=cfg.kappa if kappa is None else kappa,
@@ -221,13 +242,7 @@ class Trainer:
         r = self.world.step(actions)
         done = r.terminated | r.truncated
         next_obs = r.obs if r.final_obs is None else np.where(done[:, None], r.final_obs, r.obs)
-        reward = r.reward.astype(np.float64)
-        if cfg.length_cost or cfg.distance_cost:
-            nominal = np.linalg.norm(model.ACTIONS[actions], axis=1)  # 1 (axis) or √2 (diagonal)
-            reward = reward - cfg.length_cost * (nominal - 1.0) - cfg.distance_cost * nominal
-        if cfg.shaping:
-            phi_next = np.where(r.terminated, 0.0, potential(next_obs, cfg.shaping))
-            reward = reward + cfg.gamma * phi_next - potential(self.obs, cfg.shaping)
+        reward = training_reward(cfg, r.reward, actions, self.obs, next_obs, r.terminated)
         tr = self.nstep.push(self.obs, actions, reward, next_obs, r.terminated, r.truncated)
         if tr is not None:
             self.replay.add(*tr)
