@@ -603,11 +603,12 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: Pa
             collect(_run_env_job(p))
     elif payloads:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=mp.get_context("spawn")) as pool:
-            for res in pool.map(_run_env_job, payloads):
-                collect(res)
+            # Saved as each finishes (not in order), so that a stop loses only the environments in flight.
+            for future in as_completed([pool.submit(_run_env_job, p) for p in payloads]):
+                collect(future.result())
     results = [done[env["env"]] for env in envs]
     wall = time.perf_counter() - t_start
     records = [r for res in results for r in res["records"]]
