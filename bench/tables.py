@@ -24,12 +24,12 @@ import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from qnav.runtime.errors import QnavError
+from qnav.runtime.fileio import atomic_write_bytes
 
 DEFAULT_MODEL = "models/qnav-default.onnx"
 #: The paper's run: 100 environments × 50 trials.
@@ -533,7 +533,7 @@ class PartialResults:
         return res if res.get("env_index") == env else None
 
     def save(self, res: dict) -> None:
-        _atomic_write(self._path(int(res["env_index"])), json.dumps(_json_lossless(res)).encode())
+        _atomic_write(self._path(int(res["env_index"])), json.dumps(_json_safe(res, lossless=True)).encode())
 
 
 def _model_hash(cfg: TablesConfig) -> str | None:
@@ -545,21 +545,6 @@ def _model_hash(cfg: TablesConfig) -> str | None:
         return hashlib.sha256(Path(cfg.model).read_bytes()).hexdigest()
     except OSError:
         return None
-
-
-def _json_lossless(obj: object) -> object:
-    """Like :func:`_json_safe` but keeps ±inf and NaN (JSON's Infinity / NaN), for data read back."""
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _json_lossless(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_lossless(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_lossless(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 # ---------------------------------------------------------------------- whole run
@@ -889,30 +874,28 @@ def render_markdown(report: dict, cfg: TablesConfig) -> str:
 
 # ---------------------------------------------------------------------- files
 def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    """The runtime's atomic write (temp file, fsync, rename), creating the output folder first."""
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise TablesError(f"cannot create {path.parent}: {exc.strerror or exc}") from None
+    atomic_write_bytes(path, data)
 
 
-def _json_safe(obj: object) -> object:
+def _json_safe(obj: object, lossless: bool = False) -> object:
+    """Plain JSON types; ±inf and NaN become null, or stay (JSON's Infinity / NaN) with ``lossless`` for
+    data that is read back."""
     import numpy as np
 
     if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
+        return {str(k): _json_safe(v, lossless) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
+        return [_json_safe(v, lossless) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
+        return _json_safe(obj.tolist(), lossless)
     if isinstance(obj, np.generic):
-        return _json_safe(obj.item())
-    if isinstance(obj, float) and not math.isfinite(obj):
+        return _json_safe(obj.item(), lossless)
+    if isinstance(obj, float) and not math.isfinite(obj) and not lossless:
         return None
     return obj
 
