@@ -491,14 +491,16 @@ class PartialResults:
     stopped at any point (a session's end, Ctrl-C, a crash) continues with ``--resume`` where it stopped.
 
     ``DIR/run.json`` records what defines the results (every option but ``--jobs`` and ``--no-figures``,
-    and the model file's SHA-256); resuming with other options or another model is refused, and a run
-    without ``--resume`` starts afresh.
+    the model file's SHA-256 and the SHA-256 of the code that computes them: the world, planners, runtime
+    and this module); resuming with other options, another model or changed code is refused (tables must
+    not mix two versions), and a run without ``--resume`` starts afresh.
     """
 
     def __init__(self, folder: Path, cfg: TablesConfig, resume: bool):
         self.folder, self.cfg = Path(folder), cfg
         self.identity = _json_safe(
-            {k: v for k, v in asdict(cfg).items() if k not in ("jobs", "figures")} | {"model_sha256": _model_hash(cfg)}
+            {k: v for k, v in asdict(cfg).items() if k not in ("jobs", "figures")}
+            | {"model_sha256": _model_hash(cfg), "code_sha256": code_hash()}
         )
         run_file = self.folder / "run.json"
         if resume and run_file.is_file():
@@ -534,6 +536,26 @@ class PartialResults:
 
     def save(self, res: dict) -> None:
         _atomic_write(self._path(int(res["env_index"])), json.dumps(_json_safe(res, lossless=True)).encode())
+
+
+def code_hash() -> str:
+    """SHA-256 over the source of the packages a tables run executes (qnav.sim, qnav.planners,
+    qnav.runtime) and of this module, file names included."""
+    import hashlib
+
+    import qnav.planners
+    import qnav.runtime
+    import qnav.sim
+
+    h = hashlib.sha256()
+    files = [Path(__file__)]
+    for pkg in (qnav.sim, qnav.planners, qnav.runtime):
+        for root in pkg.__path__:
+            files += sorted(Path(root).rglob("*.py"))
+    for f in files:
+        h.update(f"{f.parent.name}/{f.name}\0".encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def _model_hash(cfg: TablesConfig) -> str | None:

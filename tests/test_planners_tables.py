@@ -178,5 +178,8 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path, monkeypatch):
     # Resuming with other options is refused with a one-line error; without --resume it starts afresh.
     with pytest.raises(tables.TablesError, match=r"other options.*trials"):
         tables.PartialResults(folder, dataclasses.replace(cfg, trials=2), resume=True)
+    monkeypatch.setattr(tables, "code_hash", lambda: "0" * 64)  # the planners' code changed since
+    with pytest.raises(tables.TablesError, match=r"other options.*code_sha256"):
+        tables.PartialResults(folder, cfg, resume=True)
     tables.PartialResults(folder, dataclasses.replace(cfg, trials=2), resume=False)
     assert not list(folder.glob("env-*.json"))
