@@ -481,6 +481,7 @@ def _run_env_job(payload: tuple[dict, dict, bool]) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_environment(TablesConfig(**cfg_dict), env, want_paths)
     res["env_index"] = env["env"]
+    res["code"] = loaded_code()
     res["env_wall_s"] = time.perf_counter() - t0
     res["env_cpu_s"] = time.process_time() - c0
     return res
@@ -491,16 +492,17 @@ class PartialResults:
     stopped at any point (a session's end, Ctrl-C, a crash) continues with ``--resume`` where it stopped.
 
     ``DIR/run.json`` records what defines the results (every option but ``--jobs`` and ``--no-figures``,
-    the model file's SHA-256 and the SHA-256 of the code that computes them: the world, planners, runtime
-    and this module); resuming with other options, another model or changed code is refused (tables must
-    not mix two versions), and a run without ``--resume`` starts afresh.
+    and the model file's SHA-256); resuming with other options or another model is refused, and a run
+    without ``--resume`` starts afresh. Each environment's file also records the qnav modules that computed
+    it and a SHA-256 of their source: an environment whose code has changed since is run again, so the
+    tables never mix two versions of a planner.
     """
 
     def __init__(self, folder: Path, cfg: TablesConfig, resume: bool):
         self.folder, self.cfg = Path(folder), cfg
         self.identity = _json_safe(
             {k: v for k, v in asdict(cfg).items() if k not in ("jobs", "figures")}
-            | {"model_sha256": _model_hash(cfg), "code_sha256": code_hash()}
+            | {"model_sha256": _model_hash(cfg)}
         )
         run_file = self.folder / "run.json"
         if resume and run_file.is_file():
@@ -532,29 +534,38 @@ class PartialResults:
             res = json.loads(path.read_text())  # Infinity and NaN round-trip (allow_nan)
         except (OSError, ValueError):
             return None  # a damaged file is run again
-        return res if res.get("env_index") == env else None
+        if res.get("env_index") != env:
+            return None
+        code = res.get("code") or {}
+        if code.get("sha256") is None or code_digest(code.get("modules", [])) != code["sha256"]:
+            return None  # computed by code that has changed since: run it again
+        return res
 
     def save(self, res: dict) -> None:
         _atomic_write(self._path(int(res["env_index"])), json.dumps(_json_safe(res, lossless=True)).encode())
 
 
-def code_hash() -> str:
-    """SHA-256 over the source of the packages a tables run executes (qnav.sim, qnav.planners,
-    qnav.runtime) and of this module, file names included."""
-    import hashlib
+def loaded_code() -> dict:
+    """The qnav modules loaded in this process and a SHA-256 of their source (what computed a result)."""
+    names = sorted(m for m, mod in sys.modules.items() if m.startswith("qnav.") and getattr(mod, "__file__", None))
+    return {"modules": names, "sha256": code_digest(names)}
 
-    import qnav.planners
-    import qnav.runtime
-    import qnav.sim
+
+def code_digest(modules: list[str]) -> str | None:
+    """SHA-256 over the current source of the named modules (None if one cannot be found)."""
+    import hashlib
+    import importlib.util
 
     h = hashlib.sha256()
-    files = [Path(__file__)]
-    for pkg in (qnav.sim, qnav.planners, qnav.runtime):
-        for root in pkg.__path__:
-            files += sorted(Path(root).rglob("*.py"))
-    for f in files:
-        h.update(f"{f.parent.name}/{f.name}\0".encode())
-        h.update(f.read_bytes())
+    for name in modules:
+        try:
+            spec = importlib.util.find_spec(name)
+            source = Path(spec.origin).read_bytes() if spec and spec.origin else None
+        except (ImportError, OSError, ValueError):
+            source = None
+        if source is None:
+            return None
+        h.update(name.encode() + b"\0" + source)
     return h.hexdigest()
 
 

@@ -178,8 +178,12 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path, monkeypatch):
     # Resuming with other options is refused with a one-line error; without --resume it starts afresh.
     with pytest.raises(tables.TablesError, match=r"other options.*trials"):
         tables.PartialResults(folder, dataclasses.replace(cfg, trials=2), resume=True)
-    monkeypatch.setattr(tables, "code_hash", lambda: "0" * 64)  # the planners' code changed since
-    with pytest.raises(tables.TablesError, match=r"other options.*code_sha256"):
-        tables.PartialResults(folder, cfg, resume=True)
+    # An environment computed by code that has changed since is run again, not mixed in.
+    saved = json.loads((folder / "env-0000.json").read_text())
+    assert "qnav.planners.rrtstar" in saved["code"]["modules"]
+    saved["code"]["sha256"] = "0" * 64
+    (folder / "env-0000.json").write_text(json.dumps(saved))
+    assert tables.PartialResults(folder, cfg, resume=True).load(0) is None
+    assert tables.PartialResults(folder, cfg, resume=True).load(1) is not None
     tables.PartialResults(folder, dataclasses.replace(cfg, trials=2), resume=False)
     assert not list(folder.glob("env-*.json"))
