@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import io
 import math
 from pathlib import Path
 
 import numpy as np
 from qnav.runtime.errors import QnavError
+from qnav.runtime.fileio import atomic_write_bytes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -61,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
     from qnav.train import evaluate as ev
     from qnav.train.cli import model_world_defaults
 
+    if args.plot == "episodes" and not 1 <= args.episodes <= 64:
+        raise QnavError(f"--episodes must be in 1..64, got {args.episodes}")
     policy = load_policy(args.model)
     defaults = model_world_defaults(args.model, policy)
     out = Path(args.out)
@@ -98,18 +102,34 @@ def run(args: argparse.Namespace) -> int:
         seed = ev.EVAL_SEED if args.seed is None else args.seed
         records, paths, world = ev.run_episodes(ev.guarded(policy, args.episodes).act, wc, args.episodes, seed,
                                                 record_paths=True)
-        fig, ax = plt.subplots(figsize=(7.5, 7.5))
-        draw_map(ax, world.map)
+        # One panel per episode: its own balls (drawn where they were at t = 0) and goal ball.
+        cols = min(4, len(records))
+        rows = math.ceil(len(records) / cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.4 * rows), squeeze=False)
         colors = {"GOAL": "tab:green", "TIMEOUT": "tab:purple"}
-        for rec, path in zip(records, paths, strict=True):
+        from matplotlib.patches import Circle
+
+        for i, ax in enumerate(axes.flat):
+            if i >= len(records):
+                ax.axis("off")
+                continue
+            rec, path = records[i], paths[i]
             c = colors.get(rec.outcome, "tab:red")
-            ax.plot(path[:, 0], path[:, 1], "-", color=c, lw=1.4, zorder=4)
-            ax.plot(*rec.start, "o", color=c, ms=4, zorder=5)
-            ax.plot(*rec.goal, "*", color=c, ms=10, zorder=5)
+            draw_map(ax, world.map, world.balls[i], world.config.ball_radius)
+            ax.add_patch(Circle(rec.goal, world.config.goal_radius, fill=False, color=c, lw=1.0, zorder=4))
+            ax.plot(path[:, 0], path[:, 1], "-", color=c, lw=1.4, zorder=5)
+            ax.plot(*rec.start, "o", color=c, ms=4, zorder=6)
+            ax.plot(*rec.goal, "*", color=c, ms=8, zorder=6)
+            ax.set_title(f"seed +{rec.seed - seed}: {rec.outcome.lower()}, {rec.steps} steps", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
         ok = sum(r.outcome == "GOAL" for r in records)
-        ax.set_title(f"{Path(args.model).name}: {ok}/{len(records)} reached (noise={args.noise}, κ={args.kappa:g})")
+        fig.suptitle(f"{Path(args.model).name}: {ok}/{len(records)} reached (noise={args.noise}, κ={args.kappa:g}; "
+                     "balls at t = 0)")
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
+    atomic_write_bytes(out, buf.getvalue())
     print(f"wrote {out}")
     return 0
