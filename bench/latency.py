@@ -10,6 +10,8 @@ Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one
 * **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.loop.StepPlanner`: state,
   inference, loop guard, setpoint → LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED encode; no network) with
   each inference back end plugged in; the torch-eager step is the baseline of the ratios;
+* **cadence** — the runtime step and the torch-eager step again, timed at the live loop's 10 Hz (the
+  thread sleeps between calls as the runtime does between steps): what a step costs with cold caches;
 * **decode** — one step's telemetry datagram (8 DISTANCE_SENSOR, 4 OBSTACLE_DISTANCE_3D, DEBUG_VECT,
   LOCAL_POSITION_NED) through the runtime link's decoder: what precedes a step in the live loop;
 * **rt-rrt\\*** — one replanning step of the RT-RRT* baseline (``RTRRTAgent.decide``: re-root, update the
@@ -31,6 +33,9 @@ DEFAULT_STEPS = 20_000
 DEFAULT_WARMUP = 2_000
 RRT_ITERATIONS = 20
 BASELINE = "step: torch eager"
+#: The live loop's step rate for the cadence rows, and their timed calls (5 s a row).
+CADENCE_HZ = 10.0
+CADENCE_CALLS = 50
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,6 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-torch", action="store_true", help="skip the torch rows (and the ratios)")
     p.add_argument("--no-rrt", action="store_true", help="skip the RT-RRT* row")
+    p.add_argument(
+        "--no-cadence", action="store_true", help=f"skip the rows timed at the live loop's {CADENCE_HZ:g} Hz (10 s)"
+    )
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
 
 
@@ -162,7 +170,11 @@ def torch_sequential(layers):
 
 
 def build_cases(
-    model_path: str | Path, torch: bool = True, rrt: bool = True, rrt_iterations: int = RRT_ITERATIONS
+    model_path: str | Path,
+    torch: bool = True,
+    rrt: bool = True,
+    rrt_iterations: int = RRT_ITERATIONS,
+    cadence: bool = False,
 ) -> list[Case]:
     """Every row of the table, ready to time."""
     import numpy as np
@@ -236,11 +248,22 @@ def build_cases(
             return planner.setpoint(1000, tx, ty, 0.0)
 
         cases.append(Case(f"step: {label}", step))
+        if cadence and label in ("onnxruntime (runtime)", "torch eager"):
+            # The same step at the live loop's rate: between calls the thread sleeps as the runtime does
+            # between telemetry steps, so caches, TLBs and branch predictors have gone cold.
+            cases.append(
+                Case(f"cadence: step, {label}, {CADENCE_HZ:g} Hz", step, _sleeper(1.0 / CADENCE_HZ),
+                     calls=CADENCE_CALLS)
+            )
 
     cases.append(_decode_case())
     if rrt:
         cases.append(_rrt_case(scene, rrt_iterations))
     return cases
+
+
+def _sleeper(seconds: float) -> Callable[[], None]:
+    return lambda: time.sleep(seconds)
 
 
 def _decode_case() -> Case:
@@ -350,7 +373,13 @@ def add_ratios(rows: list[dict]) -> None:
     by_name = {r["name"]: r for r in rows}
     for r in rows:
         group = r["name"].split(":")[0]
-        base = by_name.get({"step": BASELINE, "inference": "inference: torch eager"}.get(group, ""))
+        base = by_name.get(
+            {
+                "step": BASELINE,
+                "inference": "inference: torch eager",
+                "cadence": f"cadence: step, torch eager, {CADENCE_HZ:g} Hz",
+            }.get(group, "")
+        )
         if base is None:
             continue
         r["x_vs_torch_p50"] = base["p50_us"] / r["p50_us"]
@@ -402,10 +431,12 @@ def measure(
     warmup: int = DEFAULT_WARMUP,
     torch: bool = True,
     rrt: bool = True,
+    cadence: bool = True,
 ) -> dict:
     """Build and time every case; the result as a JSON-ready dict."""
     label = machine()
-    rows = [summarize(c.name, *time_case(c, calls, warmup)) for c in build_cases(model_path, torch, rrt)]
+    cases = build_cases(model_path, torch, rrt, cadence=cadence)
+    rows = [summarize(c.name, *time_case(c, calls, warmup)) for c in cases]
     add_ratios(rows)
     return {
         "format": "qnav-bench-latency/1",
@@ -433,7 +464,7 @@ def run(args: argparse.Namespace) -> int:
             raise QnavError(
                 "the torch rows need the train extra (pip install 'qnav[train]'); or pass --no-torch"
             ) from None
-    result = measure(model_path, args.steps, args.warmup, torch, not args.no_rrt)
+    result = measure(model_path, args.steps, args.warmup, torch, not args.no_rrt, not args.no_cadence)
     print(format_table(result["rows"], result["machine"]))
     if args.json:
         from qnav.sim.tlog import atomic_write_json

@@ -34,12 +34,16 @@ def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
         "step: torch eager",
         "decode:",
         "rt-rrt*",
+        "cadence: step, onnxruntime",
+        "cadence: step, torch eager",
     ):
         assert any(n.startswith(prefix) for n in names), prefix
     rows = {row["name"]: row for row in result["rows"]}
     step = rows["step: onnxruntime (runtime)"]
     assert step["p50_us"] > 0 and step["p99_us"] >= step["p50_us"] and "x_vs_torch_p50" in step
     assert rows["step: torch eager"]["x_vs_torch_p50"] == 1.0
+    assert rows["cadence: step, torch eager, 10 Hz"]["x_vs_torch_p50"] == 1.0  # its own baseline, same cadence
+    assert rows["cadence: step, onnxruntime (runtime), 10 Hz"]["x_vs_torch_p50"] > 0
     assert "cores" in result["machine"] and "× p50" in r.stdout
 
 
