@@ -511,18 +511,7 @@ class BatchWorld:
         done = np.flatnonzero(terminated | truncated) if self.autoreset else np.zeros(0, dtype=np.int64)
         final_obs = None
         if done.size:
-            # Reset first, then observe the new episodes and the finished ones' last states in one cast.
-            last_pos, last_balls, last_goal = new_pos[done], c1[done], self.goal[done]
-            self.balls = c1.copy()
-            self.reset_envs(done, observe=False)
-            obs = self._observe(
-                np.concatenate([self.pos, last_pos]),
-                np.concatenate([self.balls, last_balls]),
-                np.concatenate([self.goal, last_goal]),
-            )
-            self.obs = obs[: self.n]
-            final_obs = np.full_like(self.obs, np.nan)
-            final_obs[done] = obs[self.n :]
+            final_obs = self._autoreset(done, new_pos, c1)
         else:
             self.obs = self._observe(new_pos, c1, self.goal)
         return StepResult(
@@ -534,6 +523,25 @@ class BatchWorld:
             moved=moved,
             final_obs=final_obs,
         )
+
+    def _autoreset(self, done: np.ndarray, new_pos: np.ndarray, balls: np.ndarray) -> np.ndarray:
+        """Start new episodes in the envs ``done`` that just ended at ``new_pos`` among ``balls``.
+
+        Resets first, then observes the new episodes and the finished ones' last states in one cast:
+        ``self.obs`` becomes the new observation; returns the last observations (NaN rows but ``done``).
+        """
+        last_pos, last_balls, last_goal = new_pos[done], balls[done], self.goal[done]
+        self.balls = balls.copy()
+        self.reset_envs(done, observe=False)
+        obs = self._observe(
+            np.concatenate([self.pos, last_pos]),
+            np.concatenate([self.balls, last_balls]),
+            np.concatenate([self.goal, last_goal]),
+        )
+        self.obs = obs[: self.n]
+        final_obs = np.full_like(self.obs, np.nan)
+        final_obs[done] = obs[self.n :]
+        return final_obs
 
     def _step_one(self, d: np.ndarray) -> StepResult:
         """:meth:`step_moves` of a one-env world in Python floats: the vectorised path's operations in the
@@ -611,18 +619,7 @@ class BatchWorld:
         final_obs = None
         if (term or trunc) and self.autoreset:
             # Rare (once per episode): the vectorised reset and two-row observation, exactly as in step_moves.
-            done = np.zeros(1, dtype=np.int64)
-            last_pos, last_balls, last_goal = new_pos[done], c1[done], self.goal[done]
-            self.balls = c1.copy()
-            self.reset_envs(done, observe=False)
-            obs = self._observe(
-                np.concatenate([self.pos, last_pos]),
-                np.concatenate([self.balls, last_balls]),
-                np.concatenate([self.goal, last_goal]),
-            )
-            self.obs = obs[:1]
-            final_obs = np.full_like(self.obs, np.nan)
-            final_obs[done] = obs[1:]
+            final_obs = self._autoreset(np.zeros(1, dtype=np.int64), new_pos, c1)
         else:
             self.obs = self._observe_one(nx, ny, balls1, self.goal)
         return StepResult(
