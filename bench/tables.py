@@ -475,13 +475,13 @@ def run_environment(cfg: TablesConfig, env: dict, want_paths: bool = False) -> d
     return out
 
 
-def _run_env_job(payload: tuple[dict, dict, bool]) -> dict:
-    cfg_dict, env, want_paths = payload
+def _run_env_job(payload: tuple[dict, dict, bool, dict]) -> dict:
+    cfg_dict, env, want_paths, snapshot = payload
     limit_threads()
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_environment(TablesConfig(**cfg_dict), env, want_paths)
     res["env_index"] = env["env"]
-    res["code"] = loaded_code()
+    res["code"] = loaded_code(snapshot)
     res["env_wall_s"] = time.perf_counter() - t0
     res["env_cpu_s"] = time.process_time() - c0
     return res
@@ -494,8 +494,9 @@ class PartialResults:
     ``DIR/run.json`` records what defines the results (every option but ``--jobs`` and ``--no-figures``,
     and the model file's SHA-256); resuming with other options or another model is refused, and a run
     without ``--resume`` starts afresh. Each environment's file also records the qnav modules that computed
-    it and a SHA-256 of their source: an environment whose code has changed since is run again, so the
-    tables never mix two versions of a planner.
+    it and a SHA-256 of the source they were loaded from (the source as it was when the run started; a
+    result of a module edited during the run gets none): an environment whose code has changed since is run
+    again, so the tables never mix two versions of a planner.
     """
 
     def __init__(self, folder: Path, cfg: TablesConfig, resume: bool):
@@ -545,27 +546,70 @@ class PartialResults:
         _atomic_write(self._path(int(res["env_index"])), json.dumps(_json_safe(res, lossless=True)).encode())
 
 
-def loaded_code() -> dict:
-    """The qnav modules loaded in this process and a SHA-256 of their source (what computed a result)."""
+#: The packages whose modules a run can load (all of qnav's).
+_SOURCE_PACKAGES = ("qnav.bench", "qnav.export", "qnav.planners", "qnav.runtime", "qnav.sim", "qnav.train")
+
+
+def source_snapshot() -> dict[str, list]:
+    """(SHA-256, mtime in ns, size) of every qnav module's source file, taken when a run starts."""
+    import importlib.util
+
+    snap: dict[str, list] = {}
+    for package in _SOURCE_PACKAGES:
+        spec = importlib.util.find_spec(package)
+        for folder in (spec.submodule_search_locations or []) if spec else []:
+            for path in sorted(Path(folder).glob("*.py")):
+                name = package if path.stem == "__init__" else f"{package}.{path.stem}"
+                snap[name] = _file_state(path)
+    return snap
+
+
+def _file_state(path: Path) -> list | None:
+    import hashlib
+
+    try:
+        st = path.stat()
+        return [hashlib.sha256(path.read_bytes()).hexdigest(), st.st_mtime_ns, st.st_size]
+    except OSError:
+        return None
+
+
+def loaded_code(snapshot: dict[str, list]) -> dict:
+    """The qnav modules loaded in this process and a SHA-256 of the source they were loaded from.
+
+    The source is the one of ``snapshot`` (taken when the run started). A module whose file is not as it
+    was then (edited during the run, even if changed back: its mtime differs) may have been imported from
+    other source than the snapshot says, so such a result gets no digest and is run again on resume.
+    """
     names = sorted(m for m, mod in sys.modules.items() if m.startswith("qnav.") and getattr(mod, "__file__", None))
-    return {"modules": names, "sha256": code_digest(names)}
+    changed = [m for m in names if snapshot.get(m) is None or _file_state(Path(sys.modules[m].__file__)) != snapshot[m]]
+    digest = None if changed else _digest((m, snapshot[m][0]) for m in names)
+    return {"modules": names, "sha256": digest, "changed_during_run": changed}
 
 
 def code_digest(modules: list[str]) -> str | None:
-    """SHA-256 over the current source of the named modules (None if one cannot be found)."""
-    import hashlib
+    """The digest :func:`loaded_code` gives the named modules' current source (None if one is missing)."""
     import importlib.util
 
-    h = hashlib.sha256()
+    hashes = []
     for name in modules:
         try:
             spec = importlib.util.find_spec(name)
-            source = Path(spec.origin).read_bytes() if spec and spec.origin else None
-        except (ImportError, OSError, ValueError):
-            source = None
-        if source is None:
+            state = _file_state(Path(spec.origin)) if spec and spec.origin else None
+        except (ImportError, ValueError):
+            state = None
+        if state is None:
             return None
-        h.update(name.encode() + b"\0" + source)
+        hashes.append((name, state[0]))
+    return _digest(hashes)
+
+
+def _digest(name_hashes) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, sha in name_hashes:
+        h.update(f"{name}\0{sha}\n".encode())
     return h.hexdigest()
 
 
@@ -605,11 +649,18 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: Pa
                 done[env["env"]] = res
         if done and progress is not None:
             progress(f"resuming: {len(done)} of {len(envs)} environments already done")
-    payloads = [(asdict(cfg), env, env["env"] == fig_env) for env in envs if env["env"] not in done]
+    snapshot = source_snapshot()
+    payloads = [(asdict(cfg), env, env["env"] == fig_env, snapshot) for env in envs if env["env"] not in done]
     finished = len(done)
 
     def collect(res: dict) -> None:
         nonlocal finished
+        changed = res["code"].get("changed_during_run")
+        if changed and progress is not None:
+            progress(
+                f"environment {res['env_index']}: qnav source changed during the run ({', '.join(changed)}); "
+                "it is run again on --resume"
+            )
         if partial is not None:
             partial.save(res)
         done[int(res["env_index"])] = res

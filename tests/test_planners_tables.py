@@ -187,3 +187,24 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path, monkeypatch):
     assert tables.PartialResults(folder, cfg, resume=True).load(1) is not None
     tables.PartialResults(folder, dataclasses.replace(cfg, trials=2), resume=False)
     assert not list(folder.glob("env-*.json"))
+
+
+def test_a_module_edited_during_a_run_gets_no_digest(tmp_path):
+    """Results are attributed to the source as it was when the run started; an edit made while it runs
+    (seen as another mtime, even if the content is changed back) leaves the result without a digest."""
+    import qnav.planners.rrtstar  # noqa: F401  (loaded, as in a worker)
+
+    snap = tables.source_snapshot()
+    assert {"qnav.planners.rrtstar", "qnav.bench.tables", "qnav.sim.world"} <= snap.keys()
+    good = tables.loaded_code(snap)
+    assert not good["changed_during_run"]
+    assert good["sha256"] is not None and good["sha256"] == tables.code_digest(good["modules"])
+    sha, mtime_ns, size = snap["qnav.planners.rrtstar"]
+    edited = snap | {"qnav.planners.rrtstar": [sha, mtime_ns + 1, size]}
+    bad = tables.loaded_code(edited)
+    assert bad["sha256"] is None and bad["changed_during_run"] == ["qnav.planners.rrtstar"]
+    cfg = tiny_config(envs=1)
+    partial = tables.PartialResults(tmp_path / "partial", cfg, resume=False)
+    partial.save({"env_index": 0, "records": [], "bounds": {}, "code": bad})
+    assert partial.load(0) is None  # run again on resume
+
