@@ -651,7 +651,7 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: Pa
             progress(f"resuming: {len(done)} of {len(envs)} environments already done")
     snapshot = source_snapshot()
     payloads = [(asdict(cfg), env, env["env"] == fig_env, snapshot) for env in envs if env["env"] not in done]
-    finished = len(done)
+    finished = resumed = len(done)
 
     def collect(res: dict) -> None:
         nonlocal finished
@@ -665,7 +665,7 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: Pa
             partial.save(res)
         done[int(res["env_index"])] = res
         finished += 1
-        _progress(progress, finished, len(envs), t_start)
+        _progress(progress, finished, len(envs), t_start, resumed)
 
     if cfg.jobs == 1 and not isolate:
         for p in payloads:
@@ -697,11 +697,12 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: Pa
     return report
 
 
-def _progress(progress, done: int, total: int, t_start: float) -> None:
+def _progress(progress, done: int, total: int, t_start: float, resumed: int = 0) -> None:
+    """``done`` of ``total`` environments finished, ``resumed`` of them read back (they took no time now)."""
     if progress is None:
         return
     elapsed = time.perf_counter() - t_start
-    eta = elapsed / done * (total - done)
+    eta = elapsed / (done - resumed) * (total - done)
     progress(f"environment {done}/{total} done ({elapsed:.0f} s elapsed, about {eta:.0f} s left)")
 
 
