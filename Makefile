@@ -32,7 +32,7 @@ model: setup          ## regenerate the shipped model from the committed config 
 	$(QNAV) card runs/default --out models --name qnav-default --checkpoint best.pt
 
 tables: setup         ## the paper's comparison tables, full run (resumable: run again to continue)
-	$(QNAV) bench tables --resume --out runs/tables-full
+	$(QNAV) bench tables --resume --jobs 2 --out runs/tables-full
 
 clean:
 	rm -rf runs/demo .pytest_cache .benchmarks

@@ -318,8 +318,8 @@ def run_environment(cfg: TablesConfig, env: dict, want_paths: bool = False) -> d
     bounds = {
         "env": e,
         "visibility_graph": vg.cost,
-        "lattice": lat.info.get("cost_to_goal_ball", math.inf) if lat.solved else math.inf,
-        "lattice_full": lat.cost,
+        "lattice": lat.cost,
+        "lattice_to_inside": lat.info.get("to_inside_cost", math.inf),
     }
     if want_paths:
         paths["Visibility graph (exact)"] = vg.path

@@ -19,8 +19,8 @@ optimum (which grazes obstacles) is an infimum: visibility is tested against the
 points where two obstacles, or an obstacle and a wall, touch at a single point (the bound may pass
 through them).
 
-**Lattice bound**: :func:`qnav.sim.lattice.lattice_shortest_path`, the best any policy with the 8 paper
-actions can do without noise.
+**Lattice bound**: :func:`qnav.sim.lattice.lattice_shortest_path` with ``until="entry"``, the best any
+policy with the 8 paper actions can do without noise (length until the goal ball is first entered).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from qnav.planners.problem import PlanResult, Problem, Termination, compute_clock, goal_cost, path_length
+from qnav.planners.problem import PlanResult, Problem, Termination, compute_clock
 from qnav.sim import geometry
 from qnav.sim.lattice import lattice_shortest_path
 from scipy.sparse import coo_matrix
@@ -295,9 +295,14 @@ def _goal_crossings(problem: Problem, vis: _Visibility) -> np.ndarray:
 
 
 def lattice_bound(problem: Problem) -> PlanResult:
-    """Best 8-action lattice path from the start (balls frozen), via :mod:`qnav.sim.lattice`."""
-    t0 = compute_clock()
-    lp = lattice_shortest_path(
+    """Best 8-action lattice path from the start (balls frozen), via :mod:`qnav.sim.lattice`.
+
+    ``cost`` (and ``path``, which ends on the goal circle) is the least length at which a lattice path
+    first enters the goal ball — the bound for every cost measured, like the planners', to the ball's
+    edge. ``info["to_inside_cost"]`` is the shortest lattice path to a point inside the ball (what an
+    episode walks before it succeeds) and ``info["to_inside_path"]`` that path.
+    """
+    args = (
         problem.start,
         problem.goal,
         problem.polys,
@@ -307,20 +312,14 @@ def lattice_bound(problem: Problem) -> PlanResult:
         problem.planning_radius,
         problem.goal_radius,
     )
+    t0 = compute_clock()
+    entry = lattice_shortest_path(*args, until="entry")
+    inside = lattice_shortest_path(*args)
     elapsed = compute_clock() - t0
-    if not lp.reachable:
+    if not entry.reachable:
         return PlanResult.unsolved("Lattice (8 actions)", elapsed, reason="no lattice path reaches the goal ball")
-    return PlanResult(
-        "Lattice (8 actions)",
-        True,
-        lp.points,
-        path_length(lp.points),
-        elapsed,
-        info={
-            "actions": lp.actions,
-            "cost_to_goal_ball": goal_cost(lp.points, problem.goal, problem.goal_radius),
-        },
-    )
+    info = {"actions": entry.actions, "to_inside_cost": inside.cost, "to_inside_path": inside.points}
+    return PlanResult("Lattice (8 actions)", True, entry.points, entry.cost, elapsed, info=info)
 
 
 class VisibilityGraphPlanner:

@@ -2,13 +2,17 @@
 
 Without noise the robot can only visit ``q0 + B·(i, j)`` for integers i, j. A lattice search with the
 same moves and the same swept collision check as the world (balls frozen at their t = 0 positions)
-gives the shortest such path to any lattice point inside the goal ball.
+gives the shortest such path to any lattice point inside the goal ball (what an episode walks until it
+succeeds) and, with ``until="entry"``, the least length at which such a path first enters the goal ball
+(the lower bound for costs measured to the ball's edge: a move of B px can cut through the ball's edge
+and end outside it, so the path to the nearest inside point is not the earliest entry).
 """
 
 from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from qnav.sim import geometry, model
@@ -38,57 +42,99 @@ def lattice_shortest_path(
     ball_radius: float = model.BALL_RADIUS,
     goal_radius: float = model.GOAL_RADIUS,
     step: float = model.B_GAIN,
+    until: Literal["inside", "entry"] = "inside",
 ) -> LatticePath:
-    """Dijkstra over the lattice anchored at ``start`` with the 8 paper actions."""
-    start = np.asarray(start, dtype=np.float64)
-    goal = np.asarray(goal, dtype=np.float64)
-    i_lo, i_hi = int(np.ceil(-start[0] / step)), int(np.floor((width - start[0]) / step))
-    j_lo, j_hi = int(np.ceil(-start[1] / step)), int(np.floor((height - start[1]) / step))
-    ii, jj = np.meshgrid(np.arange(i_lo, i_hi + 1), np.arange(j_lo, j_hi + 1), indexing="ij")
-    nx, ny = ii.shape
-    pts = start + step * np.stack([ii, jj], axis=-1).astype(np.float64)  # (nx, ny, 2)
-    moves = model.ACTIONS.astype(np.int64)
-    p0 = np.repeat(pts.reshape(-1, 1, 2), 8, axis=1)
-    p1 = p0 + step * model.ACTIONS[None]
-    free = ~geometry.segments_hit_static(
-        p0.reshape(-1, 2), p1.reshape(-1, 2), polys, width, height, discs, ball_radius
-    ).reshape(nx * ny, 8)
-    in_goal = (np.linalg.norm(pts - goal, axis=-1) <= goal_radius).reshape(-1)
-    step_cost = step * np.linalg.norm(model.ACTIONS, axis=1)
+    """Dijkstra over the lattice anchored at ``start`` with the 8 paper actions.
 
-    source = (-i_lo) * ny + (-j_lo)
-    dist = np.full(nx * ny, np.inf)
-    parent = np.full(nx * ny, -1)
-    parent_action = np.full(nx * ny, -1)
-    dist[source] = 0.0
-    heap = [(0.0, source)]
-    target = -1
-    while heap:
-        d, u = heapq.heappop(heap)
-        if d > dist[u]:
-            continue
-        if in_goal[u] and u != source:
-            target = u
-            break
-        ui, uj = divmod(u, ny)
-        for a in np.flatnonzero(free[u]):
-            vi, vj = ui + moves[a, 0], uj + moves[a, 1]
-            if not (0 <= vi < nx and 0 <= vj < ny):
-                continue
-            v = vi * ny + vj
-            nd = d + step_cost[a]
-            if nd < dist[v] - 1e-9:
-                dist[v] = nd
-                parent[v] = u
-                parent_action[v] = a
-                heapq.heappush(heap, (nd, v))
-    if target < 0:
+    ``until="inside"``: the shortest path to a lattice point inside the goal ball. ``until="entry"``: the
+    path with the least length until it first enters the ball, ``points`` ending there. Every lattice path
+    first enters the ball on some free move u → v from a point u outside it, after ``dist(u) + t·|move|``;
+    the minimum over those moves, with ``dist`` the lattice shortest distance, bounds the to-the-ball cost
+    of every policy with these moves (the episode's success, an end point inside the ball, may come later).
+    """
+    goal = np.asarray(goal, dtype=np.float64)
+    lat = _Lattice(start, polys, width, height, discs, ball_radius, step)
+    if until == "inside":
+        in_goal = np.linalg.norm(lat.points - goal, axis=-1) <= goal_radius
+        in_goal[lat.source] = False
+        dist, parent, parent_action, target = lat.dijkstra(stop=in_goal)
+        if target < 0:
+            return LatticePath(float("inf"), np.zeros((0, 2)), [])
+        chain, actions = lat.chain(parent, parent_action, target)
+        return LatticePath(float(dist[target]), lat.points[chain], actions)
+    if until != "entry":
+        raise ValueError(f"until must be 'inside' or 'entry', not {until!r}")
+    dist, parent, parent_action, _ = lat.dijkstra(stop=None)
+    outside = np.linalg.norm(lat.points - goal, axis=-1) > goal_radius
+    p0 = np.repeat(lat.points[:, None, :], 8, axis=1)
+    t_in = geometry.segment_circle_crossings(p0, p0 + step * model.ACTIONS[None], goal, goal_radius)[..., 0]
+    candidate = np.where(
+        lat.free & outside[:, None] & np.isfinite(dist)[:, None] & np.isfinite(t_in),
+        dist[:, None] + np.nan_to_num(t_in, nan=0.0) * lat.step_cost[None],
+        np.inf,
+    )
+    u, a = divmod(int(np.argmin(candidate)), 8)
+    if not np.isfinite(candidate[u, a]):
         return LatticePath(float("inf"), np.zeros((0, 2)), [])
-    chain, actions = [target], []
-    while chain[-1] != source:
-        actions.append(int(parent_action[chain[-1]]))
-        chain.append(int(parent[chain[-1]]))
-    chain.reverse()
-    actions.reverse()
-    flat = pts.reshape(-1, 2)
-    return LatticePath(float(dist[target]), flat[chain], actions)
+    chain, actions = lat.chain(parent, parent_action, u)
+    entry = lat.points[u] + t_in[u, a] * step * model.ACTIONS[a]
+    return LatticePath(float(candidate[u, a]), np.vstack([lat.points[chain], entry]), [*actions, int(a)])
+
+
+class _Lattice:
+    """The lattice points inside the arena, which of their 8 moves are free, and Dijkstra over them."""
+
+    def __init__(self, start, polys, width, height, discs, ball_radius, step):
+        start = np.asarray(start, dtype=np.float64)
+        i_lo, i_hi = int(np.ceil(-start[0] / step)), int(np.floor((width - start[0]) / step))
+        j_lo, j_hi = int(np.ceil(-start[1] / step)), int(np.floor((height - start[1]) / step))
+        ii, jj = np.meshgrid(np.arange(i_lo, i_hi + 1), np.arange(j_lo, j_hi + 1), indexing="ij")
+        self.nx, self.ny = ii.shape
+        self.points = (start + step * np.stack([ii, jj], axis=-1).astype(np.float64)).reshape(-1, 2)
+        p0 = np.repeat(self.points[:, None, :], 8, axis=1).reshape(-1, 2)
+        self.free = ~geometry.segments_hit_static(
+            p0, p0 + np.tile(step * model.ACTIONS, (len(self.points), 1)), polys, width, height, discs, ball_radius
+        ).reshape(-1, 8)
+        self.step_cost = step * np.linalg.norm(model.ACTIONS, axis=1)
+        self.source = (-i_lo) * self.ny + (-j_lo)
+
+    def dijkstra(self, stop: np.ndarray | None):
+        """Distances from the start; with ``stop`` (a mask) it ends at the first point popped in it."""
+        moves = model.ACTIONS.astype(np.int64)
+        n = len(self.points)
+        dist = np.full(n, np.inf)
+        parent = np.full(n, -1)
+        parent_action = np.full(n, -1)
+        dist[self.source] = 0.0
+        heap = [(0.0, self.source)]
+        target = -1
+        while heap:
+            d, u = heapq.heappop(heap)
+            if d > dist[u]:
+                continue
+            if stop is not None and stop[u]:
+                target = u
+                break
+            ui, uj = divmod(u, self.ny)
+            for a in np.flatnonzero(self.free[u]):
+                vi, vj = ui + moves[a, 0], uj + moves[a, 1]
+                if not (0 <= vi < self.nx and 0 <= vj < self.ny):
+                    continue
+                v = vi * self.ny + vj
+                nd = d + self.step_cost[a]
+                if nd < dist[v] - 1e-9:
+                    dist[v] = nd
+                    parent[v] = u
+                    parent_action[v] = a
+                    heapq.heappush(heap, (nd, v))
+        return dist, parent, parent_action, target
+
+    def chain(self, parent: np.ndarray, parent_action: np.ndarray, target: int) -> tuple[list[int], list[int]]:
+        """The point indices from the start to ``target`` and the actions between them."""
+        chain, actions = [target], []
+        while chain[-1] != self.source:
+            actions.append(int(parent_action[chain[-1]]))
+            chain.append(int(parent[chain[-1]]))
+        chain.reverse()
+        actions.reverse()
+        return chain, actions

@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from qnav.planners import Problem, lattice_bound, visibility_graph_shortest_path
+from qnav.planners import Problem, goal_cost, lattice_bound, visibility_graph_shortest_path
 from qnav.sim import geometry
 from qnav.sim.maps import parse_map
+from qnav.sim.model import ACTIONS, B_GAIN
 from qnav.sim.world import BatchWorld, WorldConfig
 
 
@@ -96,7 +97,7 @@ def test_visibility_graph_between_two_discs_and_a_polygon_is_a_lower_bound_of_th
     vg = visibility_graph_shortest_path(prob)
     lat = lattice_bound(prob)
     assert vg.solved and lat.solved
-    assert vg.cost <= lat.info["cost_to_goal_ball"] + 1e-9
+    assert vg.cost <= lat.cost + 1e-9
     assert vg.cost >= 540 - 60 - 30  # never below the straight line
 
 
@@ -140,8 +141,70 @@ def test_lattice_bound_hand_computed():
     assert res.info["actions"] == [2] * 9
     diag = lattice_bound(Problem(EMPTY, (100, 100), (400, 400)))
     # Lattice points within 30 px of (400, 400) are (400, 400) and its 4 axis neighbours; the cheapest
-    # is (370, 400) or (400, 370): 9 diagonals and 1 straight step.
-    assert diag.cost == pytest.approx(30 * math.sqrt(2) * 9 + 30)
+    # is (370, 400) or (400, 370): 9 diagonals and 1 straight step ...
+    assert diag.info["to_inside_cost"] == pytest.approx(30 * math.sqrt(2) * 9 + 30)
+    # ... but the diagonal (370, 370) → (400, 400) enters the ball 12.4 px into the move, so the path
+    # to the ball's edge is the straight line.
+    assert diag.cost == pytest.approx(300 * math.sqrt(2) - 30)
+    assert np.hypot(*(diag.path[-1] - (400, 400))) == pytest.approx(30)
+    assert diag.info["actions"] == [3] * 10
+
+
+def test_lattice_bound_counts_the_entry_into_the_goal_ball_not_the_end_of_the_move():
+    # Goal (385, 128): the nearest lattice point inside is (370, 130), 8 straight moves and a diagonal
+    # (282.4 px); the earliest entry is 8 straight moves and the diagonal (340, 100) → (370, 130), which
+    # crosses the circle at t = (4380 - sqrt(5439600)) / 3600 of its 42.4 px (hand-solved quadratic).
+    prob = Problem(EMPTY, (100, 100), (385, 128))
+    res = lattice_bound(prob)
+    t = (4380 - math.sqrt(5439600)) / 3600
+    assert res.cost == pytest.approx(240 + t * 30 * math.sqrt(2))
+    assert res.info["to_inside_cost"] == pytest.approx(240 + 30 * math.sqrt(2))
+    assert res.info["actions"] == [2] * 8 + [3]
+    assert goal_cost(res.path, prob.goal, prob.goal_radius) == pytest.approx(res.cost)
+    # A move can also cut through the edge of the ball and end outside it: (370, 100) → (400, 100)
+    # passes 28 px from the centre, both ends 31.8 px away; the bound must count such an entry.
+    along_row = 385 - math.sqrt(30**2 - 28**2) - 100
+    assert res.cost < along_row < res.info["to_inside_cost"]
+
+
+def test_lattice_bound_is_below_every_lattice_walk_to_the_ball():
+    # Random lattice walks (free moves only, drawn towards the goal) on sampled worlds: the to-the-ball
+    # cost of each is at least the bound, and the bound's own path reaches the ball at its cost.
+    rng = np.random.default_rng(5)
+    world = BatchWorld(4, WorldConfig(), seed=3)
+    reached = 0
+    for e in range(4):
+        prob = Problem.from_world(world, e)
+        res = lattice_bound(prob)
+        assert res.solved
+        assert goal_cost(res.path, prob.goal, prob.goal_radius) == pytest.approx(res.cost)
+        assert res.cost <= res.info["to_inside_cost"] + 1e-9
+        for _ in range(20):
+            q, walk = prob.start.copy(), [prob.start.copy()]
+            for _ in range(200):
+                nxt = q + B_GAIN * ACTIONS
+                free = ~geometry.segments_hit_static(
+                    np.repeat(q[None], 8, axis=0),
+                    nxt,
+                    prob.polys,
+                    prob.width,
+                    prob.height,
+                    prob.balls,
+                    prob.planning_radius,
+                )
+                if not free.any():
+                    break
+                d = np.linalg.norm(nxt - prob.goal, axis=1)
+                w = np.where(free, np.exp(-(d - d.min()) / 20.0), 0.0)
+                q = nxt[rng.choice(8, p=w / w.sum())]
+                walk.append(q.copy())
+                if np.hypot(*(q - prob.goal)) <= prob.goal_radius:
+                    break
+            cost = goal_cost(np.array(walk), prob.goal, prob.goal_radius)
+            if math.isfinite(cost):
+                reached += 1
+                assert cost >= res.cost - 1e-9
+    assert reached >= 40  # most of the 80 walks get there
 
 
 def test_lower_bounds_order_on_sampled_environments():
@@ -154,4 +217,4 @@ def test_lower_bounds_order_on_sampled_environments():
         assert vg.solved
         assert straight - 1e-9 <= vg.cost
         if lat.solved:
-            assert vg.cost <= lat.info["cost_to_goal_ball"] + 1e-9
+            assert vg.cost <= lat.cost + 1e-9

@@ -25,6 +25,9 @@ def test_quick_tables_with_the_shipped_model(tmp_path):
         assert table in proc.stdout
     data = json.loads((tmp_path / "tables.json").read_text())
     assert data["summary"]
+    # Both lower bounds hold for every successful static DQN trial (cost measured to the ball's edge).
+    for key in ("dqn_cost_over_visibility_graph", "dqn_cost_over_lattice"):
+        assert data["ratios"][key]["min"] >= 1 - 1e-9, key
     for name in ("tables.md", "tables.csv", "records.csv", "fig2_paths.png", "fig2_quiver.png"):
         assert (tmp_path / name).is_file(), name
     print(proc.stdout)
