@@ -408,4 +408,25 @@ class CCRRTStar(RRTStar):
         return (worst <= self.budget) & (c <= self.clock[targets]), c
 
     def _rewire_still_ok(self, node: int, new_clock: float) -> bool:
-        return new_clock <= self.clock[node]
+        """A rewire must not raise the node's clock, and must keep its subtree's edges within the budget.
+
+        Lowering the clock by a fraction of a step moves every execution step on the subtree's edges to
+        other points (Σ only shrinks, but a step can now land next to an obstacle that the old steps
+        straddled), so those edges are checked again at their new clocks.
+        """
+        shift = new_clock - self.clock[node]
+        if shift > 0:
+            return False
+        if abs(shift - round(shift)) < 1e-9:
+            return True  # whole steps: the same points, smaller Σ
+        below, stack = [], list(self.children[node])
+        while stack:
+            j = stack.pop()
+            below.append(j)
+            stack.extend(self.children[j])
+        if not below:
+            return True
+        sub = np.asarray(below)
+        up = self.parent[sub]
+        worst, _ = self.risk.edges_max_risk(self.index.points[up], self.clock[up] + shift, self.index.points[sub])
+        return bool(np.all(worst <= self.budget))

@@ -133,6 +133,21 @@ def test_chance_constrained_paths_satisfy_their_budget_monte_carlo(planner: str)
     assert np.all(mc.per_step <= budget + mc_tolerance(mc, np.full_like(mc.per_step, budget)))
 
 
+@pytest.mark.parametrize(("env", "trial"), [(47, 38), (27, 6), (34, 10)])
+def test_cc_rrt_rewiring_keeps_the_subtree_within_budget(env: int, trial: int):
+    # Trials of the full tables run whose CC-RRT* path broke the 0.05 budget (0.42, 0.36, 0.34) before
+    # rewires re-checked the subtree: lowering a node's clock by a fraction of a step had moved the
+    # execution steps of the edges below it onto points next to an obstacle.
+    from qnav.bench.tables import TablesConfig, sample_environments
+
+    cfg = TablesConfig(envs=env + 1, trials=trial + 1)
+    e = sample_environments(cfg)[env]
+    problem = Problem(cfg.map, e["start"], e["goal"], e["balls"], noise=NoiseModel(), risk_budget=cfg.risk_budget)
+    res = CCRRTStar(seed=cfg.trial_seed(env, trial)).setup(problem).solve(Termination(iterations=cfg.cc_iterations))
+    assert res.solved
+    assert path_risk(problem, res.path).maximum <= cfg.risk_budget + 1e-12
+
+
 def test_dqn_executed_path_risk_uses_its_own_steps():
     cfg = WorldConfig(map="default", noise=True, n_balls=2)
     policy = LatticePolicy("default")
