@@ -102,14 +102,18 @@ class RRTStar(Planner):
             self.children[old].remove(node)
         self.children[new_parent].append(node)
         self.parent[node] = new_parent
-        d_cost = new_cost - self.cost_to_come[node]
-        d_clock = new_clock - self.clock[node]
-        stack = [node]
+        sub = self._subtree(node)
+        self.cost_to_come[sub] += new_cost - self.cost_to_come[node]
+        self.clock[sub] += new_clock - self.clock[node]
+
+    def _subtree(self, node: int) -> np.ndarray:
+        """``node`` and every vertex below it (``node`` first)."""
+        out, stack = [], [node]
         while stack:
             j = stack.pop()
-            self.cost_to_come[j] += d_cost
-            self.clock[j] += d_clock
+            out.append(j)
             stack.extend(self.children[j])
+        return np.asarray(out, dtype=np.int64)
 
     @property
     def n_nodes(self) -> int:
@@ -419,14 +423,9 @@ class CCRRTStar(RRTStar):
             return False
         if abs(shift - round(shift)) < 1e-9:
             return True  # whole steps: the same points, smaller Σ
-        below, stack = [], list(self.children[node])
-        while stack:
-            j = stack.pop()
-            below.append(j)
-            stack.extend(self.children[j])
-        if not below:
+        sub = self._subtree(node)[1:]
+        if not sub.size:
             return True
-        sub = np.asarray(below)
         up = self.parent[sub]
         worst, _ = self.risk.edges_max_risk(self.index.points[up], self.clock[up] + shift, self.index.points[sub])
         return bool(np.all(worst <= self.budget))
