@@ -19,7 +19,7 @@ optimum (which grazes obstacles) is an infimum: visibility is tested against the
 points where two obstacles, or an obstacle and a wall, touch at a single point (the bound may pass
 through them).
 
-**Lattice bound**: :func:`qnav.sim.lattice.lattice_shortest_path` with ``until="entry"``, the best any
+**Lattice bound**: :func:`qnav.sim.lattice.lattice_paths` (its ``until="entry"`` answer), the best any
 policy with the 8 paper actions can do without noise (length until the goal ball is first entered).
 """
 
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from qnav.planners.problem import PlanResult, Problem, Termination, compute_clock
 from qnav.sim import geometry
-from qnav.sim.lattice import lattice_shortest_path
+from qnav.sim.lattice import lattice_paths
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -313,8 +313,7 @@ def lattice_bound(problem: Problem) -> PlanResult:
         problem.goal_radius,
     )
     t0 = compute_clock()
-    entry = lattice_shortest_path(*args, until="entry")
-    inside = lattice_shortest_path(*args)
+    entry, inside = lattice_paths(*args)
     elapsed = compute_clock() - t0
     if not entry.reachable:
         return PlanResult.unsolved("Lattice (8 actions)", elapsed, reason="no lattice path reaches the goal ball")

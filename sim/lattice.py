@@ -52,33 +52,41 @@ def lattice_shortest_path(
     the minimum over those moves, with ``dist`` the lattice shortest distance, bounds the to-the-ball cost
     of every policy with these moves (the episode's success, an end point inside the ball, may come later).
     """
+    if until not in ("inside", "entry"):
+        raise ValueError(f"until must be 'inside' or 'entry', not {until!r}")
     goal = np.asarray(goal, dtype=np.float64)
     lat = _Lattice(start, polys, width, height, discs, ball_radius, step)
     if until == "inside":
-        in_goal = np.linalg.norm(lat.points - goal, axis=-1) <= goal_radius
-        in_goal[lat.source] = False
+        in_goal = lat.inside(goal, goal_radius)
         dist, parent, parent_action, target = lat.dijkstra(stop=in_goal)
-        if target < 0:
-            return LatticePath(float("inf"), np.zeros((0, 2)), [])
-        chain, actions = lat.chain(parent, parent_action, target)
-        return LatticePath(float(dist[target]), lat.points[chain], actions)
-    if until != "entry":
-        raise ValueError(f"until must be 'inside' or 'entry', not {until!r}")
+        return lat.path_to(target, dist, parent, parent_action)
+    return lat.entry_path(goal, goal_radius, *lat.dijkstra(stop=None)[:3])
+
+
+def lattice_paths(
+    start: np.ndarray,
+    goal: np.ndarray,
+    polys: geometry.PolygonSet,
+    width: float,
+    height: float,
+    discs: np.ndarray | None = None,
+    ball_radius: float = model.BALL_RADIUS,
+    goal_radius: float = model.GOAL_RADIUS,
+    step: float = model.B_GAIN,
+) -> tuple[LatticePath, LatticePath]:
+    """Both of :func:`lattice_shortest_path`'s answers, ``(entry, inside)``, from one lattice and one search.
+
+    The full search pops the points in the same order as the one that stops at the first point inside
+    the ball, so the inside path is the same one.
+    """
+    goal = np.asarray(goal, dtype=np.float64)
+    lat = _Lattice(start, polys, width, height, discs, ball_radius, step)
     dist, parent, parent_action, _ = lat.dijkstra(stop=None)
-    outside = np.linalg.norm(lat.points - goal, axis=-1) > goal_radius
-    p0 = np.repeat(lat.points[:, None, :], 8, axis=1)
-    t_in = geometry.segment_circle_crossings(p0, p0 + step * model.ACTIONS[None], goal, goal_radius)[..., 0]
-    candidate = np.where(
-        lat.free & outside[:, None] & np.isfinite(dist)[:, None] & np.isfinite(t_in),
-        dist[:, None] + np.nan_to_num(t_in, nan=0.0) * lat.step_cost[None],
-        np.inf,
+    in_goal = lat.inside(goal, goal_radius)
+    target = int(np.argmin(np.where(in_goal, dist, np.inf))) if np.isfinite(dist[in_goal]).any() else -1
+    return lat.entry_path(goal, goal_radius, dist, parent, parent_action), lat.path_to(
+        target, dist, parent, parent_action
     )
-    u, a = divmod(int(np.argmin(candidate)), 8)
-    if not np.isfinite(candidate[u, a]):
-        return LatticePath(float("inf"), np.zeros((0, 2)), [])
-    chain, actions = lat.chain(parent, parent_action, u)
-    entry = lat.points[u] + t_in[u, a] * step * model.ACTIONS[a]
-    return LatticePath(float(candidate[u, a]), np.vstack([lat.points[chain], entry]), [*actions, int(a)])
 
 
 class _Lattice:
@@ -95,6 +103,7 @@ class _Lattice:
         self.free = ~geometry.segments_hit_static(
             p0, p0 + np.tile(step * model.ACTIONS, (len(self.points), 1)), polys, width, height, discs, ball_radius
         ).reshape(-1, 8)
+        self.step = step
         self.step_cost = step * np.linalg.norm(model.ACTIONS, axis=1)
         self.source = (-i_lo) * self.ny + (-j_lo)
 
@@ -138,3 +147,34 @@ class _Lattice:
         chain.reverse()
         actions.reverse()
         return chain, actions
+
+    def inside(self, goal: np.ndarray, goal_radius: float) -> np.ndarray:
+        """Which points lie in the goal ball (never the start: a path has at least one move)."""
+        in_goal = np.linalg.norm(self.points - goal, axis=-1) <= goal_radius
+        in_goal[self.source] = False
+        return in_goal
+
+    def path_to(self, target: int, dist, parent, parent_action) -> LatticePath:
+        """The searched path to point ``target`` (-1: none)."""
+        if target < 0:
+            return LatticePath(float("inf"), np.zeros((0, 2)), [])
+        chain, actions = self.chain(parent, parent_action, target)
+        return LatticePath(float(dist[target]), self.points[chain], actions)
+
+    def entry_path(self, goal: np.ndarray, goal_radius: float, dist, parent, parent_action) -> LatticePath:
+        """The path with the least length until it first enters the goal ball (full-search distances)."""
+        outside = np.linalg.norm(self.points - goal, axis=-1) > goal_radius
+        p0 = np.repeat(self.points[:, None, :], 8, axis=1)
+        step_moves = self.step * model.ACTIONS
+        t_in = geometry.segment_circle_crossings(p0, p0 + step_moves[None], goal, goal_radius)[..., 0]
+        candidate = np.where(
+            self.free & outside[:, None] & np.isfinite(dist)[:, None] & np.isfinite(t_in),
+            dist[:, None] + np.nan_to_num(t_in, nan=0.0) * self.step_cost[None],
+            np.inf,
+        )
+        u, a = divmod(int(np.argmin(candidate)), 8)
+        if not np.isfinite(candidate[u, a]):
+            return LatticePath(float("inf"), np.zeros((0, 2)), [])
+        chain, actions = self.chain(parent, parent_action, u)
+        entry = self.points[u] + t_in[u, a] * step_moves[a]
+        return LatticePath(float(candidate[u, a]), np.vstack([self.points[chain], entry]), [*actions, int(a)])
