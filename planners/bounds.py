@@ -19,7 +19,7 @@ optimum (which grazes obstacles) is an infimum: visibility is tested against the
 points where two obstacles, or an obstacle and a wall, touch at a single point (the bound may pass
 through them).
 
-**Lattice bound**: :func:`qnav.sim.lattice.lattice_paths` (its ``until="entry"`` answer), the best any
+**Lattice bound**: :class:`qnav.sim.lattice.Lattice` (its entry answer), the best any
 policy with the 8 paper actions can do without noise (length until the goal ball is first entered).
 """
 
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from qnav.planners.problem import PlanResult, Problem, Termination, compute_clock
 from qnav.sim import geometry
-from qnav.sim.lattice import lattice_paths
+from qnav.sim.lattice import Lattice
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -302,18 +302,11 @@ def lattice_bound(problem: Problem) -> PlanResult:
     edge. ``info["to_inside_cost"]`` is the shortest lattice path to a point inside the ball (what an
     episode walks before it succeeds) and ``info["to_inside_path"]`` that path.
     """
-    args = (
-        problem.start,
-        problem.goal,
-        problem.polys,
-        problem.width,
-        problem.height,
-        problem.balls,
-        problem.planning_radius,
-        problem.goal_radius,
-    )
     t0 = compute_clock()
-    entry, inside = lattice_paths(*args)
+    lattice = Lattice(
+        problem.start, problem.polys, problem.width, problem.height, problem.balls, problem.planning_radius
+    )
+    entry, inside = lattice.entry_and_inside(problem.goal, problem.goal_radius)
     elapsed = compute_clock() - t0
     if not entry.reachable:
         return PlanResult.unsolved("Lattice (8 actions)", elapsed, reason="no lattice path reaches the goal ball")

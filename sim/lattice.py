@@ -55,7 +55,7 @@ def lattice_shortest_path(
     if until not in ("inside", "entry"):
         raise ValueError(f"until must be 'inside' or 'entry', not {until!r}")
     goal = np.asarray(goal, dtype=np.float64)
-    lat = _Lattice(start, polys, width, height, discs, ball_radius, step)
+    lat = Lattice(start, polys, width, height, discs, ball_radius, step)
     if until == "inside":
         in_goal = lat.inside(goal, goal_radius)
         dist, parent, parent_action, target = lat.dijkstra(stop=in_goal)
@@ -63,36 +63,13 @@ def lattice_shortest_path(
     return lat.entry_path(goal, goal_radius, *lat.dijkstra(stop=None)[:3])
 
 
-def lattice_paths(
-    start: np.ndarray,
-    goal: np.ndarray,
-    polys: geometry.PolygonSet,
-    width: float,
-    height: float,
-    discs: np.ndarray | None = None,
-    ball_radius: float = model.BALL_RADIUS,
-    goal_radius: float = model.GOAL_RADIUS,
-    step: float = model.B_GAIN,
-) -> tuple[LatticePath, LatticePath]:
-    """Both of :func:`lattice_shortest_path`'s answers, ``(entry, inside)``, from one lattice and one search.
+class Lattice:
+    """The lattice points inside the arena, which of their 8 moves are free, and Dijkstra over them.
 
-    The full search pops the points in the same order as the one that stops at the first point inside
-    the ball, so the inside path is the same one.
+    Arguments as :func:`lattice_shortest_path`'s; build one to get both of its answers from one search.
     """
-    goal = np.asarray(goal, dtype=np.float64)
-    lat = _Lattice(start, polys, width, height, discs, ball_radius, step)
-    dist, parent, parent_action, _ = lat.dijkstra(stop=None)
-    in_goal = lat.inside(goal, goal_radius)
-    target = int(np.argmin(np.where(in_goal, dist, np.inf))) if np.isfinite(dist[in_goal]).any() else -1
-    return lat.entry_path(goal, goal_radius, dist, parent, parent_action), lat.path_to(
-        target, dist, parent, parent_action
-    )
 
-
-class _Lattice:
-    """The lattice points inside the arena, which of their 8 moves are free, and Dijkstra over them."""
-
-    def __init__(self, start, polys, width, height, discs, ball_radius, step):
+    def __init__(self, start, polys, width, height, discs=None, ball_radius=model.BALL_RADIUS, step=model.B_GAIN):
         start = np.asarray(start, dtype=np.float64)
         i_lo, i_hi = int(np.ceil(-start[0] / step)), int(np.floor((width - start[0]) / step))
         j_lo, j_hi = int(np.ceil(-start[1] / step)), int(np.floor((height - start[1]) / step))
@@ -147,6 +124,19 @@ class _Lattice:
         chain.reverse()
         actions.reverse()
         return chain, actions
+
+    def entry_and_inside(self, goal: np.ndarray, goal_radius: float) -> tuple[LatticePath, LatticePath]:
+        """Both answers of :func:`lattice_shortest_path`, ``(entry, inside)``, from one full search.
+
+        The full search pops the points in the same order as the one that stops at the first point inside
+        the ball, so its inside path is the same one.
+        """
+        goal = np.asarray(goal, dtype=np.float64)
+        dist, parent, parent_action, _ = self.dijkstra(stop=None)
+        in_goal = self.inside(goal, goal_radius)
+        target = int(np.argmin(np.where(in_goal, dist, np.inf))) if np.isfinite(dist[in_goal]).any() else -1
+        inside = self.path_to(target, dist, parent, parent_action)
+        return self.entry_path(goal, goal_radius, dist, parent, parent_action), inside
 
     def inside(self, goal: np.ndarray, goal_radius: float) -> np.ndarray:
         """Which points lie in the goal ball (never the start: a path has at least one move)."""

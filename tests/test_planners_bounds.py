@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from qnav.planners import Problem, goal_cost, lattice_bound, visibility_graph_shortest_path
 from qnav.sim import geometry
-from qnav.sim.lattice import lattice_paths, lattice_shortest_path
+from qnav.sim.lattice import Lattice, lattice_shortest_path
 from qnav.sim.maps import parse_map
 from qnav.sim.model import ACTIONS, B_GAIN
 from qnav.sim.world import BatchWorld, WorldConfig
@@ -208,7 +208,7 @@ def test_lattice_bound_is_below_every_lattice_walk_to_the_ball():
     assert reached >= 40  # most of the 80 walks get there
 
 
-def test_lattice_paths_gives_both_searches_answers_from_one():
+def test_lattice_entry_and_inside_gives_both_searches_answers_from_one():
     # One full search must return exactly what the early-stopping search to the inside and the entry
     # search return (the same paths, not just the same costs), and unreachable goals on both sides.
     world = BatchWorld(6, WorldConfig(), seed=8)
@@ -218,17 +218,17 @@ def test_lattice_paths_gives_both_searches_answers_from_one():
     wall_to_wall = make_map([[0, 280], [600, 280], [600, 320], [0, 320]])
     problems.append(Problem(wall_to_wall, (100, 100), (100, 500)))  # no way across
     for prob in problems:
-        args = (prob.start, prob.goal, prob.polys, prob.width, prob.height, prob.balls, prob.planning_radius)
-        both = lattice_paths(*args, goal_radius=prob.goal_radius)
+        world_args = (prob.polys, prob.width, prob.height, prob.balls, prob.planning_radius)
+        both = Lattice(prob.start, *world_args).entry_and_inside(prob.goal, prob.goal_radius)
         alone = (
-            lattice_shortest_path(*args, goal_radius=prob.goal_radius, until="entry"),
-            lattice_shortest_path(*args, goal_radius=prob.goal_radius),
+            lattice_shortest_path(prob.start, prob.goal, *world_args, goal_radius=prob.goal_radius, until="entry"),
+            lattice_shortest_path(prob.start, prob.goal, *world_args, goal_radius=prob.goal_radius),
         )
         for one, other in zip(both, alone, strict=True):
             assert one.cost == other.cost
             assert one.actions == other.actions
             np.testing.assert_array_equal(one.points, other.points)
-    assert [path.reachable for path in lattice_paths(*args, goal_radius=prob.goal_radius)] == [False, False]
+    assert [path.reachable for path in both] == [False, False]  # the last problem
 
 
 def test_lower_bounds_order_on_sampled_environments():
