@@ -127,6 +127,14 @@ class ExportReport:
     int8: dict | None = None
 
 
+def trained_ball_counts(cfg: dict) -> list[int]:
+    """The ball counts a training config's episodes had: those with a positive weight, else its n_balls."""
+    weights = cfg.get("ball_count_weights") or []
+    if weights:
+        return [c for c, w in enumerate(weights) if w > 0]
+    return [int(cfg.get("n_balls", 4))]
+
+
 def export_checkpoint(
     checkpoint: str | Path,
     out: str | Path,
@@ -164,7 +172,8 @@ def export_checkpoint(
         pad_point=list(S.PAD_POINT), d_max=float(net.arch["d_max"]), goal_radius=M.GOAL_RADIUS,
         architecture={"type": "dueling-double-dqn", **net.arch,
                       "layers": f"24-{net.arch['hidden']}-{net.arch['hidden']}-8 (folded)",
-                      "n_balls": int(cfg.get("n_balls", 4))},
+                      "n_balls": int(cfg.get("n_balls", 4)),
+                      "ball_counts": trained_ball_counts(cfg)},
         train_config_hash=str(ckpt.get("config_hash", "")), seed=int(cfg.get("seed", 0)),
         qnav_version=qnav_version(), eval=card_eval or {},
     )

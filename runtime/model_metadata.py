@@ -11,7 +11,8 @@ Fields (all required unless marked optional)::
     px_to_m                metres per px of the LOCAL_NED transform
     map_name, map_hash     the map the model was trained on (content hash, sha256 hex)
     obstacle_slots         6; pad_point [x, y]; d_max (px); goal_radius (px)
-    architecture           network description (dueling, hidden sizes, input features)
+    architecture           network description (dueling, hidden sizes, input features); ``n_balls``
+                           and ``ball_counts``: the ball counts of the training episodes
     train_config_hash      hash of the TrainConfig; seed
     eval                   the model card's evaluation results (optional: {} if none)
     qnav_version           version of qnav that exported it
@@ -82,6 +83,19 @@ class ModelMetadata:
         meta = cls(**{k: data[k] for k in names if k in data})
         meta.check_layout(source)
         return meta
+
+    @property
+    def trained_ball_counts(self) -> list[int]:
+        """Ball counts the model saw in training (a model from before ``ball_counts``: its one n_balls)."""
+        counts = self.architecture.get("ball_counts")
+        if isinstance(counts, list) and counts:
+            return [int(c) for c in counts]
+        return [int(self.architecture.get("n_balls", 4))]
+
+    @property
+    def max_trained_balls(self) -> int:
+        """The most balls any training episode had: a world with more is input the model never saw."""
+        return max(self.trained_ball_counts)
 
     def check_layout(self, source: str = "model") -> None:
         """The state layout this runtime builds must be the one the model was trained on."""

@@ -38,6 +38,12 @@ D_MAX = 150.0
 BALL_RADIUS = 30.0
 #: The paper allows k1 ≤ 6 balls, which is also the number of obstacle slots in the state.
 MAX_BALLS = 6
+#: The paper's experiments use six balls: the default of every world, scenario, evaluation and table.
+DEFAULT_BALLS = 6
+#: Where a ball slot that holds no ball this episode keeps its centre (a world with a per-episode ball
+#: count, see ``WorldConfig.ball_count_weights``): so far outside the arena that no sensor (d_max) and no
+#: step (≤ B·√2) can reach it; the state builder never sees it (it is masked as not valid).
+PARKED_BALL = (-1.0e4, -1.0e4)
 #: Ball speed κ (px per step) of the "moving obstacles" scenario; κ = 0 is the static environment.
 KAPPA_MOVING = 5.0
 #: Ball step directions (eq. 4): the 8 action directions normalised to unit length, so that κ is the

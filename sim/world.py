@@ -43,6 +43,8 @@ STAGE_ATTEMPTS = 25
 EPISODE_TRIES = 8
 #: Counter tag of episode redraws (distinct from the stage tags 100+j, 200 and 300).
 _TAG_REDRAW = 1000
+#: Counter tag of an episode's ball-count draw (a per-episode count, ``WorldConfig.ball_count_weights``).
+_TAG_COUNT = 2000
 #: Outcome values as plain ints for the vectorised step: numpy converts an IntEnum member slowly (≈ 9 µs
 #: per use, a few % of a 1024-env step).
 _RUNNING, _GOAL, _BALL, _POLYGON, _WALL, _TIMEOUT, _POLYGON_CONTINUE = (
@@ -77,12 +79,16 @@ class WorldConfigError(QnavError):
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """Options of the world. Defaults are the paper's static environment with 4 balls and no noise."""
+    """Options of the world. Defaults are the paper's static environment with 6 balls and no noise."""
 
     map: str = "default"
     """Built-in map name or path of a map JSON file."""
-    n_balls: int = 4
-    """Number of dynamic ball obstacles k1 (0..6, the paper's bound and the state's slot count)."""
+    n_balls: int = model.DEFAULT_BALLS
+    """Number of dynamic ball obstacles k1 (0..6, the paper's bound and the state's slot count); with
+    ``ball_count_weights`` the largest count an episode can have."""
+    ball_count_weights: tuple[float, ...] = ()
+    """Per-episode ball count: relative weights of the counts 0, 1, …, n_balls (n_balls + 1 values), one
+    count drawn per episode from the env's own stream. Empty: every episode has n_balls balls."""
     kappa: float = 0.0
     """Ball step length κ in px per step (0: static balls). The moving scenario uses 5."""
     ball_radius: float = model.BALL_RADIUS
@@ -108,6 +114,17 @@ class WorldConfig:
                 f"obstacle count {self.n_balls} exceeds the state's {state_layout.N_OBSTACLE_SLOTS} "
                 "obstacle slots (the paper's k1 ≤ 6)"
             )
+        weights = self.ball_count_weights
+        if weights:
+            if len(weights) != self.n_balls + 1:
+                raise WorldConfigError(
+                    f"ball_count_weights needs one weight per count 0..{self.n_balls} "
+                    f"({self.n_balls + 1} values), got {len(weights)}"
+                )
+            if not all(isinstance(w, int | float) and math.isfinite(w) and w >= 0 for w in weights) or not (
+                sum(weights) > 0
+            ):
+                raise WorldConfigError(f"ball_count_weights must be finite, ≥ 0 and not all 0, got {weights!r}")
         if not (self.kappa >= 0 and math.isfinite(self.kappa)):
             raise WorldConfigError(f"kappa must be a finite number ≥ 0, got {self.kappa!r}")
         if not self.lam > 0:
@@ -189,6 +206,10 @@ class BatchWorld:
         self.pos = np.zeros((n, 2))
         self.goal = np.zeros((n, 2))
         self.balls = np.zeros((n, k, 2))
+        #: Balls in each env's current episode: slots ≥ count hold :data:`model.PARKED_BALL`.
+        self.count = np.full(n, k, dtype=np.int64)
+        weights = np.asarray(self.config.ball_count_weights, dtype=np.float64)
+        self._count_cdf = np.cumsum(weights) / weights.sum() if weights.size else None
         self.steps = np.zeros(n, dtype=np.int64)
         self.episode = np.zeros(n, dtype=np.int64)
         self.keys = np.zeros(n, dtype=np.uint64)
@@ -223,21 +244,38 @@ class BatchWorld:
         if advance:
             self.episode[envs] += 1
         keys = rng.derive(self.keys[envs], self.episode[envs], rng.STREAM_RESET)
-        balls, start, goal = self._sample_episodes(keys, self.lam[envs])
+        if self._count_cdf is not None:
+            u = rng.uniform(rng.derive(keys, _TAG_COUNT), 1)[:, 0]
+            self.count[envs] = np.minimum(np.searchsorted(self._count_cdf, u, side="right"), self.config.n_balls)
+        counts = self.count[envs]
+        balls, start, goal = self._sample_episodes(keys, self.lam[envs], counts)
         self.balls[envs] = balls
         self.pos[envs] = start
         self.goal[envs] = goal
         self.steps[envs] = 0
         if observe:
-            self.obs[envs] = self._observe(start, balls, goal)
+            self.obs[envs] = self._observe(start, balls, goal, self._valid(counts))
+
+    def _valid(self, counts: np.ndarray) -> np.ndarray | None:
+        """Which ball slots hold a ball (M, K) for envs with these counts; None when every slot does."""
+        k = self.config.n_balls
+        if self._count_cdf is None or bool((counts == k).all()):
+            return None
+        return np.arange(k) < counts[:, None]
+
+    def active_balls(self, env: int) -> np.ndarray:
+        """The balls of env's current episode (count, 2), without the parked slots."""
+        return self.balls[env, : int(self.count[env])]
 
     def _sample_episodes(
-        self, keys: np.ndarray, lam: np.ndarray
+        self, keys: np.ndarray, lam: np.ndarray, counts: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Balls, start and goal (eqs. 18–20) for each key; an env whose stages fail is redrawn whole.
 
         Stage s (ball j: tag 100 + j, start: 200, goal: 300) of an env draws the candidates of attempt a
         from ``derive(key, tag, a)``; the first attempt's uniforms of every stage come from one call.
+        An env with ``counts`` below the slot count draws only its first ``count`` balls (the same draws as
+        a world of that many balls) and parks the other slots at :data:`model.PARKED_BALL`.
         """
         n, k = len(keys), self.config.n_balls
         tags = np.array([*(100 + j for j in range(k)), 200, 300], dtype=np.int64)
@@ -251,7 +289,7 @@ class BatchWorld:
             stage_keys = rng.derive(np.repeat(ek, len(tags)), np.tile(tags, m))
             first_u = rng.uniform(rng.derive(stage_keys, 0), 2 * CANDIDATES).reshape(m, len(tags), -1)
             stage_keys = stage_keys.reshape(m, len(tags))
-            b, ok = self._sample_balls(stage_keys[:, :k], first_u[:, :k])
+            b, ok = self._sample_balls(stage_keys[:, :k], first_u[:, :k], counts[pending])
             rows = np.flatnonzero(ok)
             s, ok_s = self._sample_start(stage_keys[rows, k], first_u[rows, k], b[rows])
             rows = rows[ok_s]
@@ -334,8 +372,11 @@ class BatchWorld:
                 break
         return out, found
 
-    def _sample_balls(self, stage_keys: np.ndarray, first_u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ball centres, one stage per ball (each must keep its gap to the earlier ones).
+    def _sample_balls(
+        self, stage_keys: np.ndarray, first_u: np.ndarray, counts: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ball centres, one stage per ball (each must keep its gap to the earlier ones); env i draws its
+        first ``counts[i]`` balls and parks the rest.
 
         Fast path: the first attempt of every ball at once, with one exact check of all its unsure
         candidates; an env whose ball j has no accepted candidate there continues through
@@ -366,11 +407,11 @@ class BatchWorld:
                 dy = cand[:, j, :, 1, None] - balls[:, None, :j, 1]
                 ok = ok & (dx * dx + dy * dy >= far * far).all(axis=2)
             balls[:, j] = cand[everyone, j, ok.argmax(axis=1)]
-            resume[(resume == k) & ~ok.any(axis=1)] = j
+            resume[(resume == k) & ~ok.any(axis=1) & (counts > j)] = j
         for j0 in np.unique(resume[resume < k]):
             group = np.flatnonzero(resume == j0)
             for j in range(j0, k):
-                idx = group[found[group]]
+                idx = group[found[group] & (counts[group] > j)]
                 placed = balls[idx, :j]
 
                 def accept(c: np.ndarray, rows: np.ndarray, placed: np.ndarray = placed) -> np.ndarray:
@@ -382,6 +423,7 @@ class BatchWorld:
                 )
                 balls[idx, j] = pts
                 found[idx[~ok]] = False
+        balls[np.arange(k) >= counts[:, None]] = model.PARKED_BALL
         return balls, found
 
     def _sample_start(
@@ -430,9 +472,13 @@ class BatchWorld:
         )
 
     # ------------------------------------------------------------------ stepping
-    def _observe(self, pos: np.ndarray, balls: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def _observe(
+        self, pos: np.ndarray, balls: np.ndarray, goal: np.ndarray, valid: np.ndarray | None = None
+    ) -> np.ndarray:
+        """States of these positions among ``balls``; ``valid`` masks the parked slots (see :meth:`_valid`).
+        Parked balls are beyond every sensor's reach, so the ranges need no mask."""
         ranges = self.caster.cast(pos, balls, self.config.ball_radius)
-        return state_layout.build_states(pos, ranges, balls, goal)
+        return state_layout.build_states(pos, ranges, balls, goal, valid)
 
     def sensors(self) -> np.ndarray:
         """Current range readings (N, 8)."""
@@ -513,7 +559,7 @@ class BatchWorld:
         if done.size:
             final_obs = self._autoreset(done, new_pos, c1)
         else:
-            self.obs = self._observe(new_pos, c1, self.goal)
+            self.obs = self._observe(new_pos, c1, self.goal, self._valid(self.count))
         return StepResult(
             obs=self.obs,
             reward=reward,
@@ -531,12 +577,14 @@ class BatchWorld:
         ``self.obs`` becomes the new observation; returns the last observations (NaN rows but ``done``).
         """
         last_pos, last_balls, last_goal = new_pos[done], balls[done], self.goal[done]
+        last_count = self.count[done]
         self.balls = balls.copy()
         self.reset_envs(done, observe=False)
         obs = self._observe(
             np.concatenate([self.pos, last_pos]),
             np.concatenate([self.balls, last_balls]),
             np.concatenate([self.goal, last_goal]),
+            self._valid(np.concatenate([self.count, last_count])),
         )
         self.obs = obs[: self.n]
         final_obs = np.full_like(self.obs, np.nan)
@@ -559,12 +607,12 @@ class BatchWorld:
             wx, wy = rng.normal_one(rng.derive_one(step_key, rng.STREAM_NOISE), 2)[0].tolist()
             qx, qy = qx + model.NOISE_STD * wx, qy + model.NOISE_STD * wy
         c0 = self.balls
-        k = cfg.n_balls
+        k = int(self.count[0])
         if k == 0 or not self.kappa[0]:
             c1 = c0
-            balls0 = balls1 = c0[0].tolist()
+            balls0 = balls1 = c0[0, :k].tolist()
         else:
-            balls0 = c0[0].tolist()
+            balls0 = c0[0, :k].tolist()
             kappa = float(self.kappa[0])
             u = rng.uniform_one(rng.derive_one(step_key, rng.STREAM_BALLS), k)
             lo = cfg.ball_radius
@@ -578,7 +626,8 @@ class BatchWorld:
                 bx = 2 * hi_x - bx if bx > hi_x else bx
                 by = 2 * hi_y - by if by > hi_y else by
                 balls1.append([bx, by])
-            c1 = np.array([balls1]).reshape(1, k, 2)
+            c1 = c0.copy()
+            c1[0, :k] = balls1
 
         width, height = float(self.map.width), float(self.map.height)
         t_poly = geometry.segment_polygon_contact_one(px, py, qx, qy, self.polys) if self.polys.n_polygons else math.inf
@@ -621,7 +670,10 @@ class BatchWorld:
             # Rare (once per episode): the vectorised reset and two-row observation, exactly as in step_moves.
             final_obs = self._autoreset(np.zeros(1, dtype=np.int64), new_pos, c1)
         else:
-            self.obs = self._observe_one(nx, ny, balls1, self.goal)
+            ranges = self.caster.cast_one(nx, ny, balls1, cfg.ball_radius)
+            gx, gy = self.goal[0].tolist()
+            self.obs = np.empty((1, state_layout.STATE_DIM), dtype=np.float32)
+            state_layout.fill_state(self.obs[0], nx, ny, ranges, balls1, gx, gy)
         return StepResult(
             obs=self.obs,
             reward=np.array([reward]),
@@ -631,21 +683,6 @@ class BatchWorld:
             moved=np.array([moved]),
             final_obs=final_obs,
         )
-
-    def _observe_one(self, x: float, y: float, balls: list, goal: np.ndarray) -> np.ndarray:
-        """:meth:`_observe` of one env from Python floats: :meth:`RayCaster.cast_one` and the state of
-        :func:`state_layout.build_states` (balls ordered by distance, stable; float32 rounding as there)."""
-        ranges = self.caster.cast_one(x, y, balls, self.config.ball_radius)
-        dist2 = []
-        for bx, by in balls:
-            dx, dy = bx - x, by - y
-            dist2.append(dx * dx + dy * dy)
-        order = sorted(range(len(balls)), key=dist2.__getitem__)[: state_layout.N_OBSTACLE_SLOTS]
-        slots: list[float] = []
-        for j in order:
-            slots += balls[j] if math.isfinite(dist2[j]) else state_layout.PAD_POINT
-        slots += state_layout.PAD_POINT * (state_layout.N_OBSTACLE_SLOTS - len(order))
-        return np.array([[x, y, *ranges, *slots, *goal[0].tolist()]], dtype=np.float32)
 
     def set_episode(
         self,
@@ -664,8 +701,9 @@ class BatchWorld:
             if b.shape != self.balls.shape[1:]:
                 raise WorldConfigError(f"expected {self.balls.shape[1]} balls, got {len(b)}")
             self.balls[env] = b
+            self.count[env] = len(b)
         i = np.array([env])
-        self.obs[env] = self._observe(self.pos[i], self.balls[i], self.goal[i])[0]
+        self.obs[env] = self._observe(self.pos[i], self.balls[i], self.goal[i], self._valid(self.count[i]))[0]
 
     def _move_balls(self, c0: np.ndarray, step_keys: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -679,6 +717,9 @@ class BatchWorld:
         hi = self.size - cfg.ball_radius
         c1 = np.where(c1 < lo, 2 * lo - c1, c1)
         c1 = np.where(c1 > hi, 2 * hi - c1, c1)
+        valid = self._valid(self.count)
+        if valid is not None:
+            c1 = np.where(valid[:, :, None], c1, c0)  # parked slots stay parked
         return c1
 
     def ball_directions(self) -> np.ndarray:

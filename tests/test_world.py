@@ -475,3 +475,85 @@ def test_bad_env_count_and_map() -> None:
         BatchWorld(0)
     with pytest.raises(MapError, match="unknown map 'nowhere'"):
         BatchWorld(1, WorldConfig(map="nowhere"))
+
+
+# ----------------------------------------------------------------------------- per-episode ball count
+MIXED = WorldConfig(n_balls=6, ball_count_weights=(1, 1, 1, 1, 1, 2, 3), kappa=5.0, noise=True, max_steps=40)
+
+
+def _fixed_count_twin(cfg: WorldConfig, seed: int, episode: int, count: int) -> BatchWorld:
+    """A one-env world of exactly ``count`` balls at the given episode of the stream seeded ``seed``."""
+    twin = BatchWorld(1, cfg.replace(n_balls=count, ball_count_weights=()), seeds=[seed], autoreset=False)
+    twin.fast_single = False
+    twin.episode[0] = episode
+    twin.reset_envs(np.array([0]), advance=False)
+    return twin
+
+
+@pytest.mark.parametrize("fast_single", [False, True])
+def test_mixed_counts_replay_like_a_world_of_that_count(fast_single: bool) -> None:
+    """Env i's episode e with count c is, step for step, episode e of a world of c balls seeded s + i."""
+    n, seed = 12, 900
+    batch = BatchWorld(n, MIXED, seed=seed) if not fast_single else None
+    worlds = [batch] if batch is not None else [BatchWorld(1, MIXED, seeds=[seed + i]) for i in range(n)]
+    g = np.random.default_rng(3)
+    twins: list[BatchWorld | None] = [None] * n
+    counts_seen: set[int] = set()
+    compared = 0
+
+    def env_view(i: int) -> tuple[BatchWorld, int]:
+        return (batch, i) if batch is not None else (worlds[i], 0)
+
+    for i in range(n):
+        w, j = env_view(i)
+        twins[i] = _fixed_count_twin(MIXED, seed + i, int(w.episode[j]), int(w.count[j]))
+        np.testing.assert_array_equal(twins[i].obs[0], w.obs[j])
+    for _ in range(160):
+        actions = g.integers(0, 8, n)
+        if batch is not None:
+            results = [batch.step(actions)] * n
+        else:
+            results = [worlds[i].step(actions[i : i + 1]) for i in range(n)]
+        for i in range(n):
+            w, j = env_view(i)
+            r = results[i]
+            t = twins[i].step(actions[i : i + 1])
+            assert t.reward[0] == r.reward[j] and t.outcome[0] == r.outcome[j] and t.moved[0] == r.moved[j]
+            done = bool(r.terminated[j] or r.truncated[j])
+            last = r.final_obs[j] if done else r.obs[j]
+            np.testing.assert_array_equal(t.obs[0], last)
+            counts_seen.add(int(twins[i].count[0]))
+            compared += 1
+            if done:
+                twins[i] = _fixed_count_twin(MIXED, seed + i, int(w.episode[j]), int(w.count[j]))
+                np.testing.assert_array_equal(twins[i].obs[0], w.obs[j])
+                assert np.all(w.balls[j, int(w.count[j]) :] == model.PARKED_BALL)
+            else:
+                np.testing.assert_array_equal(twins[i].balls[0], w.active_balls(j))
+    assert counts_seen == set(range(7)), counts_seen  # every count, none and six included
+    assert compared == 160 * n
+
+
+def test_ball_counts_follow_their_weights() -> None:
+    weights = (0, 1, 0, 1, 0, 2, 4)
+    world = BatchWorld(8000, WorldConfig(n_balls=6, ball_count_weights=weights), seed=5)
+    freq = np.bincount(world.count, minlength=7) / world.n
+    expected = np.array(weights) / sum(weights)
+    np.testing.assert_allclose(freq, expected, atol=0.02)
+    assert freq[0] == freq[2] == freq[4] == 0.0
+    # Parked slots are padding in the state, never an obstacle the network sees.
+    for i in np.flatnonzero(world.count < 6)[:50]:
+        slots = world.obs[i, state_layout.OBSTACLES].reshape(-1, 2)
+        assert np.all(slots[world.count[i] :] == state_layout.PAD_POINT)
+
+
+@pytest.mark.parametrize(
+    ("weights", "words"),
+    [((1, 1), ("one weight per count", "7 values")), ((1, 1, 1, 1, 1, 1, -1), ("≥ 0",)),
+     ((0,) * 7, ("not all 0",)), ((1, 1, 1, math.nan, 1, 1, 1), ("finite",))],
+)
+def test_bad_ball_count_weights(weights: tuple, words: tuple[str, ...]) -> None:
+    with pytest.raises(WorldConfigError) as exc:
+        BatchWorld(1, WorldConfig(n_balls=6, ball_count_weights=weights))
+    for w in words:
+        assert w in str(exc.value)

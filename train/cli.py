@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 from qnav.runtime.errors import QnavError
@@ -49,7 +50,9 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--noise", action="store_true", help="process noise P_w = 5 I")
     p.add_argument("--kappa", type=float, default=0.0, help="ball step length κ in px (0: static)")
-    p.add_argument("--obstacles", type=int, default=None, help="number of balls (default: the model's)")
+    p.add_argument("--obstacles", type=int, default=None,
+                   help="number of balls, 0..6 (default: 6, the paper's; a count above the model's trained "
+                        "maximum is reported)")
     p.add_argument("--seed", type=int, default=None, help="seed of episode 0 (episode i uses seed + i)")
     p.add_argument("--map", default=None, help="map (default: the model's)")
     p.add_argument("--no-lattice", action="store_true", help="skip the lattice-optimum comparison")
@@ -75,11 +78,20 @@ def model_world_defaults(path: str, policy=None) -> dict:
         name = meta.map_name if meta.map_name in builtin_map_names() else "default"
         if load_map(name).hash != meta.map_hash:
             raise QnavError(f"{p}: trained on map {meta.map_name!r} which is not available here")
-        return {"map": name, "n_balls": int(meta.architecture.get("n_balls", 4))}
+        return {"map": name, "max_trained_balls": meta.max_trained_balls}
+    from qnav.export.onnx_export import trained_ball_counts
     from qnav.train.checkpoint import load_checkpoint
 
     cfg = load_checkpoint(p).get("config", {})
-    return {"map": cfg.get("map", "default"), "n_balls": int(cfg.get("n_balls", 4))}
+    return {"map": cfg.get("map", "default"), "max_trained_balls": max(trained_ball_counts(cfg))}
+
+
+def more_balls_than_trained(n_balls: int, max_trained: int) -> str | None:
+    """The one-line notice when a world holds more balls than the model was trained for (else None)."""
+    if n_balls <= max_trained:
+        return None
+    return (f"note: the world has {n_balls} balls, the model was trained with at most {max_trained}: "
+            "its obstacle slots beyond that never held a ball in training")
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -91,18 +103,25 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise QnavError("--episodes must be ≥ 1")
     policy = load_policy(args.model)
     defaults = model_world_defaults(args.model, policy)
+    from qnav.sim import model as M
+
     wc = WorldConfig(
         map=args.map or defaults["map"],
-        n_balls=defaults["n_balls"] if args.obstacles is None else args.obstacles,
+        n_balls=M.DEFAULT_BALLS if args.obstacles is None else args.obstacles,
         kappa=args.kappa, noise=args.noise, lam=math.inf,
     )
     wc.validate()
+    notice = more_balls_than_trained(wc.n_balls, defaults["max_trained_balls"])
+    if notice:
+        print(notice, file=sys.stderr)
     seed = ev.EVAL_SEED if args.seed is None else args.seed
     lattice = not args.no_lattice and not args.noise and args.kappa == 0
     act = policy.act if args.no_loop_guard else ev.guarded(policy, args.episodes).act
     summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice)
     summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
-                   map=wc.map, loop_guard=not args.no_loop_guard)
+                   map=wc.map, loop_guard=not args.no_loop_guard,
+                   max_trained_balls=defaults["max_trained_balls"],
+                   more_balls_than_trained=notice is not None)
     print(format_summary(summary))
     if args.json:
         _write_json(args.json, summary)
@@ -131,7 +150,8 @@ def format_summary(s: dict) -> str:
               f"(over {s['lattice_compared']} episodes)"),
     ]
     width = max(len(k) for k, _ in rows)
-    head = (f"qnav eval  model={s.get('model')}  map={s.get('map')}  noise={s.get('noise')}  kappa={s.get('kappa')}"
+    head = (f"qnav eval  model={s.get('model')}  map={s.get('map')}  balls={s.get('n_balls')}"
+            f"  noise={s.get('noise')}  kappa={s.get('kappa')}"
             f"  loop_guard={s.get('loop_guard')}")
     return "\n".join([head] + [f"  {k:<{width}}  {v}" for k, v in rows])
 

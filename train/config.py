@@ -35,8 +35,12 @@ class TrainConfig:
     # --- environment -----------------------------------------------------------------------------
     map: str = "default"
     """Map the model is trained for (built-in name or JSON path); the model is tied to it."""
-    n_balls: int = 4
-    """Dynamic ball obstacles per episode (0..6)."""
+    n_balls: int = model.DEFAULT_BALLS
+    """Dynamic ball obstacles per episode (0..6); with ``ball_count_weights`` the most an episode has."""
+    ball_count_weights: list[float] = dataclasses.field(default_factory=list)
+    """Per-episode ball count: relative weights of the counts 0, 1, …, n_balls (n_balls + 1 values; empty:
+    always n_balls). Every count the model must serve is then seen with its padding; periodic evaluation
+    stays at n_balls."""
     kappa: float = 0.0
     """Ball step length κ in px during training (0: static balls)."""
     moving_fraction: float = 0.0
@@ -137,6 +141,14 @@ class TrainConfig:
     def validate(self) -> None:
         checks = [
             (0 <= self.n_balls <= model.MAX_BALLS, f"n_balls must be in 0..{model.MAX_BALLS}"),
+            (
+                not self.ball_count_weights or (
+                    len(self.ball_count_weights) == self.n_balls + 1
+                    and all(math.isfinite(w) and w >= 0 for w in self.ball_count_weights)
+                    and sum(self.ball_count_weights) > 0
+                ),
+                "ball_count_weights needs n_balls + 1 finite weights ≥ 0, not all 0",
+            ),
             (self.kappa >= 0 and self.kappa_moving >= 0, "kappa must be ≥ 0"),
             (0 <= self.moving_fraction <= 1, "moving_fraction must be in [0, 1]"),
             (0 <= self.noise_fraction <= 1, "noise_fraction must be in [0, 1]"),
@@ -237,6 +249,10 @@ def _coerce(name: str, value: Any, hint: Any, source: str) -> Any:
         if not isinstance(value, str):
             raise bad("a string")
         return value
+    if hint == list[float]:
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int | float) for v in value):
+            raise bad("a list of numbers")
+        return [float(v) for v in value]
     return value
 
 
@@ -247,6 +263,8 @@ def _toml_value(value: Any) -> str:
         return "inf" if math.isinf(value) else repr(value)
     if isinstance(value, str):
         return json.dumps(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return str(value)
 
 

@@ -99,7 +99,8 @@ def training_reward(
 
 def world_config(cfg: TrainConfig, noise: bool | None = None, kappa: float | None = None) -> WorldConfig:
     return WorldConfig(
-        map=cfg.map, n_balls=cfg.n_balls, kappa=cfg.kappa if kappa is None else kappa,
+        map=cfg.map, n_balls=cfg.n_balls, ball_count_weights=tuple(cfg.ball_count_weights),
+        kappa=cfg.kappa if kappa is None else kappa,
         noise=cfg.noise if noise is None else noise, lam=cfg.lambda_start, max_steps=cfg.max_steps,
         polygon_terminal=cfg.polygon_terminal,
     )
@@ -299,8 +300,9 @@ class Trainer:
     def evaluate(self, episodes: int | None = None) -> dict:
         n = episodes or self.cfg.eval_episodes
         policy = ev.guarded(TorchPolicy(self.net), n)
-        wc = world_config(self.cfg, noise=False, kappa=0.0).replace(lam=math.inf, polygon_terminal=True,
-                                                                   max_steps=model.MAX_STEPS)
+        wc = world_config(self.cfg, noise=False, kappa=0.0).replace(
+            lam=math.inf, polygon_terminal=True, max_steps=model.MAX_STEPS, ball_count_weights=()
+        )
         summary, _ = ev.evaluate(policy.act, wc, n, seed=ev.PERIODIC_EVAL_SEED)
         self.net.train()
         return summary
@@ -319,7 +321,8 @@ class Trainer:
             "map": {"name": w.map.name, "hash": w.map.hash},
             "counters": {k: v for k, v in vars(self.c).items()},
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
-            "world": {"pos": w.pos, "goal": w.goal, "balls": w.balls, "steps": w.steps, "episode": w.episode,
+            "world": {"pos": w.pos, "goal": w.goal, "balls": w.balls, "count": w.count, "steps": w.steps,
+                      "episode": w.episode,
                       "keys": w.keys, "lam": w.lam, "obs": w.obs},
             "obs": self.obs,
             "nstep": self.nstep.state_dict(),
@@ -341,6 +344,8 @@ class Trainer:
         torch.set_rng_state(torch.as_tensor(ck["rng"]["torch"]))
         w, ws = self.world, ck["world"]
         w.pos, w.goal, w.balls = ws["pos"].copy(), ws["goal"].copy(), ws["balls"].copy()
+        if "count" in ws:
+            w.count = ws["count"].copy()
         w.steps, w.episode, w.keys = ws["steps"].copy(), ws["episode"].copy(), ws["keys"].copy()
         w.lam, w.obs = ws["lam"].copy(), ws["obs"].copy()
         self.obs = ck["obs"].copy()

@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.plot == "policy":
-        world = BatchWorld(1, WorldConfig(map=defaults["map"], n_balls=defaults["n_balls"]), seed=args.seed)
+        world = BatchWorld(1, WorldConfig(map=defaults["map"], n_balls=model.DEFAULT_BALLS), seed=args.seed)
         goal = parse_point(args.goal)
         balls = world.balls[0]
         xs = np.arange(args.spacing / 2, world.map.width, args.spacing)
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         fig.colorbar(sc, ax=axes[1], shrink=0.8)
         fig.suptitle(f"{Path(args.model).name}: policy for goal ({goal[0]:g}, {goal[1]:g})")
     else:
-        wc = WorldConfig(map=defaults["map"], n_balls=defaults["n_balls"], noise=args.noise, kappa=args.kappa,
+        wc = WorldConfig(map=defaults["map"], n_balls=model.DEFAULT_BALLS, noise=args.noise, kappa=args.kappa,
                          lam=math.inf)
         seed = ev.EVAL_SEED if args.seed is None else args.seed
         records, paths, world = ev.run_episodes(ev.guarded(policy, args.episodes).act, wc, args.episodes, seed,
