@@ -94,7 +94,7 @@ class Case:
 
 @dataclass
 class Scene:
-    """A realistic single-step input: an eval episode's start on the model's map, four balls."""
+    """A realistic single-step input: an eval episode's start on the model's map, six balls."""
 
     x: float
     y: float
@@ -104,7 +104,7 @@ class Scene:
     world: object = field(repr=False, default=None)
 
 
-def make_scene(n_balls: int = 4, seed: int | None = None) -> Scene:
+def make_scene(n_balls: int = 6, seed: int | None = None) -> Scene:
     from qnav.sim.world import BatchWorld, WorldConfig
     from qnav.train.evaluate import EVAL_SEED
 
@@ -235,7 +235,7 @@ def build_cases(
 
     policy = OnnxPolicy(model_path)
     meta = policy.metadata
-    scene = make_scene(int(meta.architecture.get("n_balls", 4)))
+    scene = make_scene()
     frame = ScalarFrame.of(MapFrame.for_map(float(meta.architecture.get("height", 600.0)), scale=meta.px_to_m))
     moves = (meta.b_px * np.asarray(meta.actions, dtype=np.float64)).tolist()
     x, y, ranges, obstacles, (gx, gy) = scene.x, scene.y, scene.ranges, scene.obstacles, scene.goal

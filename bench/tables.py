@@ -7,7 +7,7 @@
 * Table 3 — moving balls (κ = 5 px/step) with noise: DQN, RT-RRT*, CC-RRT* re-planned every step —
   success, collisions, path cost and per-step compute.
 
-Environments (start, goal, 4 balls) are sampled by :class:`qnav.sim.world.BatchWorld` from seeds; every
+Environments (start, goal, six balls by default) are sampled by :class:`qnav.sim.world.BatchWorld` from seeds; every
 planner sees the same environments, and trial t of every planner uses the same trial seed (which also
 drives the world's noise and ball motion). Path cost is the length until the path first enters the goal
 ball. Compute time is CPU time of this process (``time.process_time``); numpy/BLAS/onnxruntime are
@@ -57,7 +57,7 @@ class TablesConfig:
     trials: int = FULL_TRIALS
     jobs: int = 1
     seed: int = 0
-    n_balls: int = 4
+    n_balls: int = 6
     rrt_iterations: int = 5000
     fmt_samples: int = 5000
     cc_iterations: int = 5000

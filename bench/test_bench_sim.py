@@ -38,7 +38,7 @@ from qnav.sim.world import BatchWorld
 STEPS_PER_ROUND = 200
 ROUNDS = 5
 TARGET_STEPS_PER_S = 1000
-SCENARIO = Scenario(map="default", obstacles=4, kappa=5.0, noise=True, seed=1)
+SCENARIO = Scenario(map="default", obstacles=6, kappa=5.0, noise=True, seed=1)
 
 
 def machine() -> str:

@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from qnav.planners.problem import PlanResult, Problem, Termination, compute_clock
+from qnav.planners.problem import PlanResult, Problem, Termination, compute_clock, goal_cost
 from qnav.sim import geometry
 from qnav.sim.lattice import Lattice
 from scipy.sparse import coo_matrix
@@ -312,6 +312,13 @@ def lattice_bound(problem: Problem) -> PlanResult:
         return PlanResult.unsolved("Lattice (8 actions)", elapsed, reason="no lattice path reaches the goal ball")
     info = {"actions": entry.actions, "to_inside_cost": inside.cost, "to_inside_path": inside.points}
     return PlanResult("Lattice (8 actions)", True, entry.points, entry.cost, elapsed, info=info)
+
+
+def against_exact(world: object, env: int, path: np.ndarray) -> tuple[float, float]:
+    """An episode's path cost until it first enters the goal ball, and the exact optimum of the same
+    episode (its t = 0 balls): the pair whose ratio ``qnav eval --exact`` and the model card report."""
+    problem = Problem.from_world(world, env)
+    return goal_cost(path, problem.goal, problem.goal_radius), visibility_graph_shortest_path(problem).cost
 
 
 class VisibilityGraphPlanner:

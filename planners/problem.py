@@ -134,7 +134,7 @@ class Problem:
             world.map,  # type: ignore[attr-defined]
             world.pos[env].copy(),  # type: ignore[attr-defined]
             world.goal[env].copy(),  # type: ignore[attr-defined]
-            world.balls[env].copy(),  # type: ignore[attr-defined]
+            world.active_balls(env).copy(),  # type: ignore[attr-defined]
             **kwargs,
         )
 

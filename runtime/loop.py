@@ -116,6 +116,9 @@ class RunOptions:
     map_hash: str | None = None
     #: Called after every step with a :class:`Progress`.
     progress: Callable[[Progress], None] | None = None
+    #: Called once with a one-line notice when the vehicle tracks more obstacles than the model was
+    #: trained with (the run goes on: the nearest six fill the state's slots).
+    notice: Callable[[str], None] | None = None
 
     def validate(self) -> RunOptions:
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
@@ -508,6 +511,8 @@ class Companion:
         self.steps = 0
         self.holds = {"budget": 0, "inference": 0, "stale": 0}
         self.late = 0
+        #: The most obstacle tracks any step's state was built from.
+        self.max_tracked = 0
         self.stale_events: list[dict] = []
         self.engaged = False
         self.outcome: str | None = None
@@ -1036,7 +1041,10 @@ class Companion:
         self._stepped_ms = t_ms
         planner = self.planner
         if tel.sensors_fresh(self.options.telemetry_timeout_s * 1000.0):
-            tx, ty, action = planner.plan(x, y, tel.ranges, tel.obstacles(), self.goal[0], self.goal[1], rx_ns)
+            obstacles = tel.obstacles()
+            if len(obstacles) > self.max_tracked:
+                self._more_tracked(len(obstacles))
+            tx, ty, action = planner.plan(x, y, tel.ranges, obstacles, self.goal[0], self.goal[1], rx_ns)
             if action < 0:
                 self.holds[planner.hold_reason] += 1
         else:
@@ -1062,6 +1070,13 @@ class Companion:
             g = self.goal
             dist = math.hypot(x - g[0], y - g[1])
             self.options.progress(Progress(self.steps, t_ms, (x, y), g, dist, action, step_ns / 1000.0))
+
+    def _more_tracked(self, n: int) -> None:
+        """A step saw ``n`` tracks, more than any before: the notice, once, when it exceeds training's."""
+        trained = self.meta.max_trained_balls
+        if self.max_tracked <= trained < n and self.options.notice is not None:
+            self.options.notice(obstacle_notice(n, trained))
+        self.max_tracked = n
 
     # --------------------------------------------------------------------------------- summary
     def summary(self) -> dict:
@@ -1101,6 +1116,12 @@ class Companion:
             "goal_px": None if self.goal is None else [round(self.goal[0], 4), round(self.goal[1], 4)],
             "goal_radius_px": self.goal_radius,
             "goals": self.goals,
+            "obstacles": {
+                "max_tracked": self.max_tracked,
+                "max_trained": self.meta.max_trained_balls,
+                "more_than_trained": self.max_tracked > self.meta.max_trained_balls,
+                "state_slots": S.N_OBSTACLE_SLOTS,
+            },
             "budget_ms": self.options.budget_ms,
             "latency_us": self.latency.summary(),
             "misses": {
@@ -1119,6 +1140,14 @@ class Companion:
             "started_unix": round(self.started_wall, 3),
             "duration_s": round(time.time() - self.started_wall, 3),
         }
+
+
+def obstacle_notice(tracked: int, trained: int) -> str:
+    """The one line a run prints when the world holds more obstacles than the model was trained with."""
+    slots = S.N_OBSTACLE_SLOTS
+    beyond = f"; the nearest {slots} fill the state" if tracked > slots else ""
+    return (f"note: {tracked} obstacles tracked, the model was trained with at most {trained}{beyond} "
+            "(input it never saw in training)")
 
 
 def _builtin_map_name(hash_prefix: str) -> str | None:

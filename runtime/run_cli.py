@@ -152,7 +152,13 @@ def options_from_args(args: argparse.Namespace, progress=None):
         loop_guard=not args.no_loop_guard,
         map_origin_ned=tuple(args.map_origin_ned),
         progress=progress,
+        notice=print_notice,
     ).validate()
+
+
+def print_notice(line: str) -> None:
+    """A run's one-line notices go to stderr, beside the progress lines."""
+    print(f"qnav run: {line}", file=sys.stderr, flush=True)
 
 
 def check_map(policy, map_spec: str | None, options) -> None:

@@ -2,7 +2,7 @@
 
     import gymnasium as gym
     import qnav.sim.gym_env  # registers the id
-    env = gym.make("qnav/PathPlanning-v0", map="default", noise=True, kappa=5.0, obstacles=4)
+    env = gym.make("qnav/PathPlanning-v0", map="default", noise=True, kappa=5.0, obstacles=6)
     venv = gym.make_vec("qnav/PathPlanning-v0", num_envs=64, vectorization_mode="vector_entry_point")
 
 The single env is a :class:`~qnav.sim.world.BatchWorld` of one; the vector env is one batch world of
@@ -31,7 +31,7 @@ def make_config(
     map: str = "default",
     noise: bool = False,
     kappa: float = 0.0,
-    obstacles: int = 4,
+    obstacles: int = model.DEFAULT_BALLS,
     lam: float = math.inf,
     max_steps: int = model.MAX_STEPS,
     polygon_terminal: bool = True,

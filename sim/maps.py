@@ -151,7 +151,8 @@ def load_map(name_or_path: str | Path | Map = "default") -> Map:
         return name_or_path
     text_name = str(name_or_path)
     path = Path(text_name)
-    if path.suffix == ".json" or path.exists():
+    # A built-in name wins over a folder of that name in the working directory (e.g. ``runs/default``).
+    if path.suffix == ".json" or path.is_file() or (path.exists() and text_name not in builtin_map_names()):
         if not path.is_file():
             raise MapError(f"map file not found: {path}")
         source = str(path)

@@ -38,6 +38,9 @@ D_MAX = 150.0
 BALL_RADIUS = 30.0
 #: The paper allows k1 ≤ 6 balls, which is also the number of obstacle slots in the state.
 MAX_BALLS = 6
+#: The most balls a world (an evaluation, a sim scenario) may hold: more than the state's six slots, to
+#: measure the nearest-six contract (the state keeps the six nearest). Training uses at most MAX_BALLS.
+MAX_WORLD_BALLS = 16
 #: The paper's experiments use six balls: the default of every world, scenario, evaluation and table.
 DEFAULT_BALLS = 6
 #: Where a ball slot that holds no ball this episode keeps its centre (a world with a per-episode ball

@@ -4,7 +4,7 @@ Format (TOML, every key optional; positions in map px, x right, y down)::
 
     map = "default"          # built-in map name or map file (relative paths: next to the scenario)
     seed = 0
-    obstacles = 4            # dynamic balls k1 (0..6)
+    obstacles = 6            # dynamic balls k1 (0..6, the paper's six by default; up to 16)
     kappa = 5.0              # ball step length (px per step); 0 = static balls
     noise = false            # process noise w ~ N(0, 5 I) on every driven step
     start = [100, 300]       # fixed start (default: sampled from the seed like training episodes)
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 from qnav.runtime.errors import QnavError
-from qnav.sim import geometry
+from qnav.sim import geometry, model
 from qnav.sim.maps import Map, load_map
 from qnav.sim.world import WorldConfig
 
@@ -73,7 +73,7 @@ class GoalChange:
 class Scenario:
     map: str = "default"
     seed: int = 0
-    obstacles: int = 4
+    obstacles: int = model.DEFAULT_BALLS
     kappa: float = 5.0
     noise: bool = False
     start: tuple[float, float] | None = None

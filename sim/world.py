@@ -84,8 +84,8 @@ class WorldConfig:
     map: str = "default"
     """Built-in map name or path of a map JSON file."""
     n_balls: int = model.DEFAULT_BALLS
-    """Number of dynamic ball obstacles k1 (0..6, the paper's bound and the state's slot count); with
-    ``ball_count_weights`` the largest count an episode can have."""
+    """Number of dynamic ball obstacles k1: 0..6 (the paper's bound and the state's slot count), up to
+    16 to measure the nearest-six contract; with ``ball_count_weights`` the most an episode can have."""
     ball_count_weights: tuple[float, ...] = ()
     """Per-episode ball count: relative weights of the counts 0, 1, …, n_balls (n_balls + 1 values), one
     count drawn per episode from the env's own stream. Empty: every episode has n_balls balls."""
@@ -109,10 +109,10 @@ class WorldConfig:
     def validate(self) -> None:
         if not isinstance(self.n_balls, int) or self.n_balls < 0:
             raise WorldConfigError(f"obstacle count must be a non-negative integer, got {self.n_balls!r}")
-        if self.n_balls > model.MAX_BALLS:
+        if self.n_balls > model.MAX_WORLD_BALLS:
             raise WorldConfigError(
-                f"obstacle count {self.n_balls} exceeds the state's {state_layout.N_OBSTACLE_SLOTS} "
-                "obstacle slots (the paper's k1 ≤ 6)"
+                f"obstacle count {self.n_balls} exceeds the world's {model.MAX_WORLD_BALLS} (the state keeps the "
+                f"{state_layout.N_OBSTACLE_SLOTS} nearest; the paper's k1 ≤ 6)"
             )
         weights = self.ball_count_weights
         if weights:

@@ -144,3 +144,19 @@ def test_main_returns_exit_codes_in_process(capsys: pytest.CaptureFixture[str]) 
     assert cli.main(["maps", "atlantis"]) != 0
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "unknown map" in err
+
+
+@pytest.mark.parametrize(("balls", "noted"), [(10, True), (6, False)])
+def test_eval_says_when_the_world_has_more_balls_than_trained(tmp_path: Path, balls: int, noted: bool) -> None:
+    model = Path(__file__).resolve().parents[1] / "models" / "qnav-default.onnx"
+    out = tmp_path / "eval.json"
+    proc = run_qnav("eval", "--model", str(model), "--obstacles", str(balls), "--episodes", "4", "--no-lattice",
+                    "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(out.read_text())
+    trained = summary["max_trained_balls"]
+    assert summary["n_balls"] == balls and summary["more_balls_than_trained"] is (balls > trained)
+    notes = [line for line in proc.stderr.splitlines() if line.startswith("note:")]
+    assert len(notes) == (1 if balls > trained else 0)
+    if noted:
+        assert f"the world has {balls} balls, the model was trained with at most {trained}" in notes[0]

@@ -119,7 +119,7 @@ def test_reset_seed_replays() -> None:
     "options",
     [
         {"kappa": -1.0},
-        {"obstacles": 7},
+        {"obstacles": 17},
         {"lam": 0.0},
         {"lam": -3.0},
         {"map": "no-such-map"},
@@ -183,7 +183,7 @@ def test_vector_options_and_errors() -> None:
     d = np.linalg.norm(obs[:, state_layout.ROBOT] - obs[:, state_layout.GOAL], axis=1)
     assert (d < 45.0).all()
     with pytest.raises(QnavError):
-        gym.make_vec(gym_env.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", obstacles=9)
+        gym.make_vec(gym_env.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", obstacles=17)
 
 
 def test_observation_space_bounds() -> None:

@@ -324,3 +324,28 @@ def test_other_connection_kinds_reach_the_goal(policy, episode, transport):
     finally:
         sim.stop()
     assert summary["outcome"] == "goal" and sim.env.current.outcome == "goal"
+
+
+def test_more_obstacles_than_trained_are_reported_once(policy):
+    """A world of 8 balls: the runtime builds its states from the nearest six, says once that the model
+    never saw this many, and records it in the summary."""
+    trained = policy.metadata.max_trained_balls
+    scenario = Scenario(seed=ev.EVAL_SEED, obstacles=8, kappa=0.0, max_steps=20)
+    notices: list[str] = []
+    sim = start_sim(scenario)
+    summary = run_against(sim, policy, max_steps=20, notice=notices.append)
+    assert summary["obstacles"] == {
+        "max_tracked": 8, "max_trained": trained, "more_than_trained": True, "state_slots": 6,
+    }
+    assert len(notices) == 1 and "\n" not in notices[0]
+    assert f"8 obstacles tracked, the model was trained with at most {trained}" in notices[0]
+    assert "nearest 6" in notices[0]
+
+
+def test_a_world_within_the_trained_counts_gives_no_notice(policy):
+    trained = policy.metadata.max_trained_balls
+    notices: list[str] = []
+    sim = start_sim(Scenario(seed=ev.EVAL_SEED, obstacles=trained, kappa=0.0, max_steps=5))
+    summary = run_against(sim, policy, max_steps=5, notice=notices.append)
+    assert summary["obstacles"]["max_tracked"] == trained and not summary["obstacles"]["more_than_trained"]
+    assert notices == []

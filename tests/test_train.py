@@ -171,8 +171,9 @@ def test_checkpoint_resume_gives_the_same_next_updates(tmp_path):
 
 
 def test_smoke_training_improves_on_a_trivial_task(tmp_path):
-    # Empty map, no balls, goals within 80 px: a few hundred updates must beat the untrained net.
-    cfg = _tiny(map="empty", n_balls=0, total_env_steps=40_000, learning_starts=1000, lambda_start=80.0,
+    # Empty map, no balls, goals within 80 px: a few thousand updates must beat the untrained net (40 000 steps
+    # reached 0.55–0.72 over seeds 0–2 on one machine and more on another: 60 000 leave a margin).
+    cfg = _tiny(map="empty", n_balls=0, total_env_steps=60_000, learning_starts=1000, lambda_start=80.0,
                 eps_decay_steps=15_000, lr=1e-3, save_replay=False, max_steps=30, hidden=64, n_envs=16,
                 buffer_size=40_000, target_update=200)
     tr = dqn.Trainer(cfg, tmp_path)

@@ -34,7 +34,7 @@ def cmd_card(args: argparse.Namespace) -> int:
     import torch
     from qnav.export.onnx_export import export_checkpoint
     from qnav.runtime.fileio import machine_description
-    from qnav.sim.world import WorldConfig
+    from qnav.sim import model as M
     from qnav.train import evaluate as ev
     from qnav.train.checkpoint import load_checkpoint, save_checkpoint
     from qnav.train.dqn import TorchPolicy, network_from_checkpoint
@@ -47,17 +47,9 @@ def cmd_card(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     policy = TorchPolicy(net)
-    results = {}
-    for name, opts in SCENARIOS.items():
-        wc = WorldConfig(map=cfg["map"], n_balls=cfg["n_balls"], lam=math.inf, **opts)
-        summary, _ = ev.evaluate(ev.guarded(policy, args.episodes).act, wc, args.episodes, seed=ev.EVAL_SEED,
-                                 with_lattice=name == "static")
-        plain, _ = ev.evaluate(policy.act, wc, args.episodes, seed=ev.EVAL_SEED, with_lattice=name == "static")
-        summary["without_loop_guard"] = {k: plain[k] for k in ("success", "collision", "timeout",
-                                                               "mean_cost_over_lattice", "cost_ratio_of_means")}
-        results[name] = summary
-        print(f"{name:13s} success {summary['success']:.3f} collision {summary['collision']:.3f} "
-              f"timeout {summary['timeout']:.3f} cost/lattice {summary['mean_cost_over_lattice']}")
+    from qnav.planners.bounds import against_exact
+
+    results = evaluate_card(policy, cfg["map"], args.episodes, against_exact)
     counters = ck["counters"]
     evals_path = run / "eval.json"
     history = json.loads(evals_path.read_text()) if evals_path.is_file() else []
@@ -81,8 +73,9 @@ def cmd_card(args: argparse.Namespace) -> int:
         "machine": machine_description(),
         "python": platform.python_version(),
         "torch": str(torch.__version__),
-        "eval": {"episodes": args.episodes, "seed": ev.EVAL_SEED, **results},
+        "eval": {"episodes": args.episodes, "seed": ev.EVAL_SEED, "n_balls": M.DEFAULT_BALLS, **results},
         "training_evals": history,
+        "ball_counts": _trained_counts(cfg),
     }
     slim = {k: ck[k] for k in ("arch", "model", "config", "config_hash", "map", "counters", "world_fingerprint")}
     slim["last_eval"] = ck.get("last_eval")
@@ -98,6 +91,47 @@ def cmd_card(args: argparse.Namespace) -> int:
     return 0
 
 
+#: What the card keeps of an evaluation without the loop guard, and of each ball count's evaluations.
+_BRIEF = ("success", "collision", "collision_ball", "collision_polygon", "collision_wall", "timeout",
+          "mean_cost_over_lattice", "cost_ratio_of_means")
+
+
+def evaluate_card(policy, map_name: str, episodes: int, exact=None) -> dict:
+    """The card's evaluations, ``episodes`` held-out episodes each, with and without the loop guard: the
+    three scenarios at the paper's six balls (static also against the lattice and, with ``exact``, the
+    exact optimum), and every ball count 0..6 in each scenario."""
+    from qnav.sim import model as M
+    from qnav.sim.world import WorldConfig
+    from qnav.train import evaluate as ev
+
+    def one(n_balls: int, opts: dict, static: bool, with_exact: bool) -> dict:
+        wc = WorldConfig(map=map_name, n_balls=n_balls, lam=math.inf, **opts)
+        guarded, _ = ev.evaluate(ev.guarded(policy, episodes).act, wc, episodes, seed=ev.EVAL_SEED,
+                                 with_lattice=static, exact=exact if with_exact else None)
+        plain, _ = ev.evaluate(policy.act, wc, episodes, seed=ev.EVAL_SEED, with_lattice=static)
+        guarded["without_loop_guard"] = {k: plain[k] for k in _BRIEF}
+        return guarded
+
+    results: dict = {}
+    for name, opts in SCENARIOS.items():
+        results[name] = one(M.DEFAULT_BALLS, opts, name == "static", name == "static")
+        s = results[name]
+        print(f"{name:13s} {M.DEFAULT_BALLS} balls: success {s['success']:.3f} collision {s['collision']:.3f} "
+              f"timeout {s['timeout']:.3f} cost/lattice {s['mean_cost_over_lattice']} "
+              f"cost/exact {s.get('mean_cost_over_exact')}", flush=True)
+    by_count: dict = {}
+    for count in range(M.MAX_BALLS + 1):
+        by_count[str(count)] = {}
+        for name, opts in SCENARIOS.items():
+            full = results[name] if count == M.DEFAULT_BALLS else one(count, opts, name == "static", False)
+            by_count[str(count)][name] = {k: full[k] for k in _BRIEF} | {
+                "without_loop_guard": full["without_loop_guard"]}
+        print(f"{count} balls: " + ", ".join(f"{n} {by_count[str(count)][n]['success']:.3f}" for n in SCENARIOS),
+              flush=True)
+    results["by_count"] = by_count
+    return results
+
+
 def render_markdown(card: dict) -> str:
     e = card["eval"]
 
@@ -105,10 +139,22 @@ def render_markdown(card: dict) -> str:
         s = e[name]
         lat = s.get("mean_cost_over_lattice")
         rom = s.get("cost_ratio_of_means")
+        exact = s.get("mean_cost_over_exact")
+        plain = s["without_loop_guard"]
         return (f"| {label} | {100 * s['success']:.1f} % | {100 * s['collision']:.1f} % "
                 f"(ball {100 * s['collision_ball']:.1f}, polygon {100 * s['collision_polygon']:.1f}, "
                 f"wall {100 * s['collision_wall']:.1f}) | {100 * s['timeout']:.1f} % | {s['mean_steps']:.1f} | "
-                f"{'-' if lat is None else f'{lat:.4f} / {rom:.4f}'} |")
+                f"{'-' if lat is None else f'{lat:.4f} / {rom:.4f}'} | {'-' if exact is None else f'{exact:.4f}'} | "
+                f"{100 * plain['success']:.1f} % |")
+
+    def pct(x: float) -> str:
+        return f"{100 * x:.1f} %"
+
+    count_rows = []
+    for count, scen in e.get("by_count", {}).items():
+        cells = [f"{pct(scen[n]['success'])} ({pct(scen[n]['without_loop_guard']['success'])})" for n in SCENARIOS]
+        lat = scen["static"].get("mean_cost_over_lattice")
+        count_rows.append(f"| {count} | " + " | ".join(cells) + f" | {'-' if lat is None else f'{lat:.4f}'} |")
 
     t95 = card.get("time_to_95_static_success_s")
     lines = [
@@ -126,17 +172,42 @@ def render_markdown(card: dict) -> str:
         f"- ONNX: `{card['onnx']['file']}`, max |ΔQ| vs torch {card['onnx']['max_abs_dq']:.1e} over "
         f"{card['onnx']['verified_states']:,} states, {card['onnx']['argmax_mismatches']} argmax mismatches",
         "",
-        f"Evaluation: `qnav eval`, {e['episodes']} episodes each, seeds {e['seed']} + i (disjoint from training), "
-        "full map (no λ bound).",
+        f"- trained on ball counts {card.get('ball_counts', '-')} per episode "
+        f"(weights {card['config'].get('ball_count_weights') or '-'})",
         "",
-        "| scenario | success | collision | timeout | mean steps | cost / lattice (mean ratio / ratio of means) |",
-        "|---|---|---|---|---|---|",
+        f"Evaluation: `qnav eval`, {e['episodes']} episodes each, seeds {e['seed']} + i (disjoint from training), "
+        "full map (no λ bound), the deployed planner (Q-network + loop guard; the last column without it).",
+        "",
+        f"**Six balls** ({e.get('n_balls', 6)} balls of radius 30 px, the paper's setting):",
+        "",
+        "| scenario | success | collision | timeout | mean steps | cost / lattice (mean ratio / ratio of means) "
+        "| cost / exact optimum | success without the loop guard |",
+        "|---|---|---|---|---|---|---|---|",
         row("static", "static, no noise"),
         row("noise", "static, noise P_w = 5 I"),
         row("moving_noise", "moving balls (κ = 5), noise"),
         "",
+        "Cost / exact optimum: each successful static episode's path until it first enters the goal ball over "
+        "the exact shortest path into the ball (tangent visibility graph), mean of per-episode ratios.",
+        "",
     ]
+    if count_rows:
+        lines += [
+            f"**Success by ball count** (0–6 balls, {e['episodes']} episodes per cell; in brackets: without "
+            "the loop guard):",
+            "",
+            "| balls | static | noise P_w = 5 I | moving κ = 5 + noise | static cost / lattice |",
+            "|---|---|---|---|---|",
+            *count_rows,
+            "",
+        ]
     return "\n".join(lines)
+
+
+def _trained_counts(cfg: dict) -> list[int]:
+    from qnav.export.onnx_export import trained_ball_counts
+
+    return trained_ball_counts(cfg)
 
 
 def _write(path: Path, text: str) -> None:

@@ -18,7 +18,27 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--time-limit", type=float, help="override time_limit_s (seconds of wall time)")
     p.add_argument("--steps", type=int, help="override total_env_steps")
+    p.add_argument("--map", help="override the map (a built-in name or a map JSON file): train for your own map")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, VALUE in TOML syntax (e.g. --set n_envs=32); repeatable")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_overrides(pairs: list[str]) -> dict:
+    """``--set KEY=VALUE`` pairs as a dict, each value read as a TOML value."""
+    import tomllib
+
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise QnavError(f"--set expects KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise QnavError(f"--set {key}: {text!r} is not a TOML value (strings need quotes)") from None
+    return out
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -28,15 +48,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     from qnav.train.dqn import train
 
     cfg = TrainConfig.load(args.config)
-    overrides = {}
+    overrides = config_overrides(args.set)
+    if args.map is not None:
+        overrides["map"] = args.map
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.time_limit is not None:
         overrides["time_limit_s"] = args.time_limit
     if args.steps is not None:
         overrides["total_env_steps"] = args.steps
-    cfg = dataclasses.replace(cfg, **overrides)
-    cfg.validate()
+    cfg = TrainConfig.from_dict(dataclasses.asdict(cfg) | overrides, "command line")
     result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
     ev = result["final_eval"]
     print(f"done: {result['counters']['env_steps']} env steps, {result['counters']['updates']} updates, "
@@ -56,6 +77,9 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of episode 0 (episode i uses seed + i)")
     p.add_argument("--map", default=None, help="map (default: the model's)")
     p.add_argument("--no-lattice", action="store_true", help="skip the lattice-optimum comparison")
+    p.add_argument("--exact", action="store_true",
+                   help="also compare each successful static episode with the exact shortest path "
+                        "(tangent visibility graph; needs scipy)")
     p.add_argument("--no-loop-guard", action="store_true",
                    help="plain argmax (the deployed planner avoids revisiting its last positions; "
                         "runtime/loop_guard.py)")
@@ -117,7 +141,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     seed = ev.EVAL_SEED if args.seed is None else args.seed
     lattice = not args.no_lattice and not args.noise and args.kappa == 0
     act = policy.act if args.no_loop_guard else ev.guarded(policy, args.episodes).act
-    summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice)
+    exact = None
+    if args.exact:
+        if args.noise or args.kappa:
+            raise QnavError("--exact compares static episodes without noise (drop --noise / --kappa)")
+        from qnav.planners.bounds import against_exact as exact
+    summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice, exact=exact)
     summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
                    map=wc.map, loop_guard=not args.no_loop_guard,
                    max_trained_balls=defaults["max_trained_balls"],
@@ -149,6 +178,9 @@ def format_summary(s: dict) -> str:
          else f"{s['mean_cost_over_lattice']:.4f} mean of ratios, {s['cost_ratio_of_means']:.4f} ratio of means "
               f"(over {s['lattice_compared']} episodes)"),
     ]
+    if s.get("mean_cost_over_exact") is not None:
+        rows.append(("cost / exact optimum", f"{s['mean_cost_over_exact']:.4f} mean of ratios, min "
+                     f"{s['min_cost_over_exact']:.4f} (to the goal ball's edge, over {s['exact_compared']} episodes)"))
     width = max(len(k) for k, _ in rows)
     head = (f"qnav eval  model={s.get('model')}  map={s.get('map')}  balls={s.get('n_balls')}"
             f"  noise={s.get('noise')}  kappa={s.get('kappa')}"

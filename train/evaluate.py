@@ -23,6 +23,9 @@ EVAL_SEED = 2**41
 PERIODIC_EVAL_SEED = 2**40
 
 ActFn = Callable[[np.ndarray], np.ndarray]
+#: ``exact(world, env, path) -> (path cost to the goal ball, exact optimum)`` of one successful episode:
+#: the exact shortest path is a planner (``qnav.planners.bounds.against_exact``), handed in by the caller.
+ExactFn = Callable[[BatchWorld, int, np.ndarray], tuple[float, float]]
 
 
 def guarded(policy, n: int):
@@ -42,6 +45,9 @@ class EpisodeRecord:
     start: list[float]
     goal: list[float]
     lattice_cost: float | None = None
+    #: With an exact bound: the path's length until it first enters the goal ball, and the exact optimum.
+    edge_cost: float | None = None
+    exact_cost: float | None = None
 
 
 def run_episodes(
@@ -101,7 +107,18 @@ def summarize(records: list[EpisodeRecord]) -> dict:
         "cost_ratio_of_means": (float(np.mean([r.cost for r in compared]) / np.mean([r.lattice_cost for r in compared]))
                                 if compared else None),
         "lattice_compared": len(ratios),
+        **_exact_summary(success),
     }
+
+
+def _exact_summary(success: list[EpisodeRecord]) -> dict:
+    pairs = [(r.edge_cost, r.exact_cost) for r in success
+             if r.exact_cost and r.edge_cost is not None and math.isfinite(r.exact_cost)]
+    if not pairs:
+        return {}
+    ratios = [a / b for a, b in pairs]
+    return {"mean_cost_over_exact": float(np.mean(ratios)), "min_cost_over_exact": float(np.min(ratios)),
+            "exact_compared": len(ratios)}
 
 
 def evaluate(
@@ -110,14 +127,20 @@ def evaluate(
     episodes: int = 1000,
     seed: int = EVAL_SEED,
     with_lattice: bool = False,
+    exact: ExactFn | None = None,
 ) -> tuple[dict, list[EpisodeRecord]]:
-    """Success / collision / timeout rates, steps and path cost; optionally against the lattice optimum."""
-    records, _, world = run_episodes(act, config, episodes, seed)
+    """Success / collision / timeout rates, steps and path cost; optionally against the lattice optimum
+    and (``exact``) the exact shortest path."""
+    records, paths, world = run_episodes(act, config, episodes, seed, record_paths=exact is not None)
+    if exact is not None and paths is not None:
+        for i, rec in enumerate(records):
+            if rec.outcome == "GOAL":
+                rec.edge_cost, rec.exact_cost = exact(world, i, paths[i])
     if with_lattice:
         for i, rec in enumerate(records):
             if rec.outcome == "GOAL":
                 best = lattice.lattice_shortest_path(
-                    world.pos[i], world.goal[i], world.polys, *world.size, world.balls[i],
+                    world.pos[i], world.goal[i], world.polys, *world.size, world.active_balls(i),
                     config.ball_radius, config.goal_radius,
                 )
                 rec.lattice_cost = best.cost
