@@ -133,6 +133,7 @@ def add_tables_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--map", default="default", help="map name or file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the environment and trial streams")
+    parser.add_argument("--balls", type=int, help="balls per environment (default 6, the paper's)")
     parser.add_argument("--out", default="runs/tables", help="output folder (markdown, CSV, JSON, PNG)")
     parser.add_argument("--rrt-iterations", type=int, help="RRT* iterations (default 5000)")
     parser.add_argument("--fmt-samples", type=int, help="FMT* / Robust-FMT* samples (default 5000)")
@@ -164,6 +165,8 @@ def config_from_args(args: argparse.Namespace) -> TablesConfig:
         "figures": not args.no_figures,
         "ompl": not args.no_ompl,
     }
+    if args.balls is not None:
+        changes["n_balls"] = args.balls
     for name in (
         "envs",
         "trials",
@@ -873,7 +876,7 @@ def render_markdown(report: dict, cfg: TablesConfig) -> str:
     label = lambda name: dqn if name == "DQN" else name  # noqa: E731
 
     lines += [
-        "## Table 1 — static obstacles, no noise",
+        f"## Table 1 — static obstacles ({cfg.n_balls} balls), no noise",
         "",
         "| Planner | Success | Path cost (px) | Compute per plan (ms) |",
         "|---|---|---|---|",
@@ -898,7 +901,7 @@ def render_markdown(report: dict, cfg: TablesConfig) -> str:
     lines += ["", "RT-RRT* and DQN: compute summed over the executed episode (one decision per step).", ""]
 
     lines += [
-        "## Table 2 — process noise (P_w = 5 I), static obstacles",
+        f"## Table 2 — process noise (P_w = 5 I), static obstacles ({cfg.n_balls} balls)",
         "",
         f"Per-step risk budget of the chance-constrained planners: {cfg.risk_budget:g}.",
         "",
@@ -920,7 +923,8 @@ def render_markdown(report: dict, cfg: TablesConfig) -> str:
     ]
 
     lines += [
-        f"## Table 3 — moving obstacles (κ = {cfg.kappa:g} px/step) with noise, re-planning every step",
+        f"## Table 3 — moving obstacles ({cfg.n_balls} balls, κ = {cfg.kappa:g} px/step) with noise, "
+        "re-planning every step",
         "",
         f"Per-step compute budget of RT-RRT* and CC-RRT*: {1000 * cfg.step_budget_s:g} ms.",
         "",

@@ -1,4 +1,4 @@
-"""``qnav plot policy`` and ``qnav plot episodes``: real PNGs from the shipped model; bad input is one line."""
+"""``qnav plot policy``, ``episodes`` and ``training``: real PNGs (the shipped model, a run folder); bad input is one line."""
 
 from __future__ import annotations
 
@@ -44,3 +44,21 @@ def test_plot_bad_input(tmp_path: Path) -> None:
         "missing.onnx",
     )
     assert not (tmp_path / "x.png").exists()
+
+
+def test_training_curve_of_a_run(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    import json
+
+    run = tmp_path / "run"
+    run.mkdir()
+    evals = [{"env_steps": 125_000 * (k + 1), "wall_time": 20.0 * (k + 1), "success": s, "episodes": 1000,
+              "mean_path_cost_success": 400.0 - 5 * k} for k, s in enumerate([0.7, 0.9, 0.96, 0.99])]
+    (run / "eval.json").write_text(json.dumps(evals))
+    (run / "config.toml").write_text("n_balls = 6\n")
+    proc = run_qnav("plot", "training", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert (run / "training.png").read_bytes()[:8] == PNG_MAGIC
+    assert_one_line_error(run_qnav("plot", "training", str(tmp_path / "nowhere")), "no eval.json")
+    (run / "eval.json").write_text("[{\"wall_time\": 1}]")
+    assert_one_line_error(run_qnav("plot", "training", str(run), "--out", str(tmp_path / "x.png")), "eval history")

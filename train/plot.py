@@ -1,8 +1,10 @@
-"""``qnav plot policy`` (the paper's Fig. 2f/g: greedy action quiver and max-Q) and ``qnav plot episodes``."""
+"""``qnav plot policy`` (the paper's Fig. 2f/g: greedy action quiver and max-Q), ``qnav plot episodes`` and
+``qnav plot training`` (a run's periodic evaluations against wall time and env steps)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import math
 from pathlib import Path
@@ -28,6 +30,73 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     eps.add_argument("--seed", type=int, default=None)
     eps.add_argument("--noise", action="store_true")
     eps.add_argument("--kappa", type=float, default=0.0)
+    tr = sub.add_parser("training", help="a training run's curve: periodic-eval success and path cost vs wall "
+                                         "time and env steps")
+    tr.add_argument("run", help="training run folder (reads eval.json)")
+    tr.add_argument("--out", help="PNG to write (default: RUN/training.png)")
+
+
+def run_training_plot(args: argparse.Namespace) -> int:
+    """``qnav plot training RUN``: success and mean path cost of the periodic evaluations."""
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(args.run)
+    evals_path = run_dir / "eval.json"
+    if not evals_path.is_file():
+        raise QnavError(f"{run_dir}: no eval.json (not a training run, or no evaluation yet)")
+    try:
+        evals = json.loads(evals_path.read_text())
+        wall = np.array([e["wall_time"] for e in evals], dtype=float) / 60.0
+        steps = np.array([e["env_steps"] for e in evals], dtype=float) / 1e6
+        success = 100.0 * np.array([e["success"] for e in evals], dtype=float)
+        cost = np.array([np.nan if e.get("mean_path_cost_success") is None else e["mean_path_cost_success"]
+                         for e in evals], dtype=float)
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise QnavError(f"{evals_path}: not a qnav eval history ({type(exc).__name__}: {exc})") from None
+    if not len(evals):
+        raise QnavError(f"{evals_path}: no evaluations yet")
+    episodes = evals[-1].get("episodes", "?")
+    balls = "?"
+    with contextlib.suppress(OSError, ValueError):
+        import tomllib
+
+        balls = tomllib.loads((run_dir / "config.toml").read_text()).get("n_balls", "?")
+    reached = np.flatnonzero(success >= 95.0)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    axes[0].plot(wall, success, "o-", ms=3)
+    axes[0].set_xlabel("wall time (min)")
+    axes[1].plot(steps, success, "o-", ms=3)
+    axes[1].set_xlabel("env steps (millions)")
+    for ax in axes[:2]:
+        ax.axhline(95.0, color="0.5", ls="--", lw=1)
+        ax.set_ylabel("greedy static success (%)")
+        ax.set_ylim(max(0.0, min(success.min() - 5, 90.0)), 100.5)
+        ax.grid(alpha=0.3)
+    if reached.size:
+        k = int(reached[0])
+        axes[0].axvline(wall[k], color="tab:green", lw=1)
+        axes[0].annotate(f"95 % after {60 * wall[k]:.0f} s", (wall[k], 95.0), xytext=(6, -16),
+                         textcoords="offset points", color="tab:green")
+    axes[2].plot(wall, cost, "o-", ms=3, color="tab:orange")
+    axes[2].set_xlabel("wall time (min)")
+    axes[2].set_ylabel("mean path cost of successes (px)")
+    axes[2].grid(alpha=0.3)
+    fig.suptitle(f"{run_dir.name}: periodic evaluation, {episodes} held-out episodes each ({balls} static balls, "
+                 "full map, no noise, the deployed planner)")
+    fig.tight_layout()
+    out = Path(args.out) if args.out else run_dir / "training.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(out, buf.getvalue())
+    print(f"wrote {out}")
+    return 0
 
 
 def parse_point(text: str) -> np.ndarray:
@@ -52,6 +121,12 @@ def draw_map(ax, world_map, balls=None, ball_radius: float = 30.0) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot == "training":
+        return run_training_plot(args)
+    return _run_model_plot(args)
+
+
+def _run_model_plot(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
                 continue
             rec, path = records[i], paths[i]
             c = colors.get(rec.outcome, "tab:red")
-            draw_map(ax, world.map, world.balls[i], world.config.ball_radius)
+            draw_map(ax, world.map, world.active_balls(i), world.config.ball_radius)
             ax.add_patch(Circle(rec.goal, world.config.goal_radius, fill=False, color=c, lw=1.0, zorder=4))
             ax.plot(path[:, 0], path[:, 1], "-", color=c, lw=1.4, zorder=5)
             ax.plot(*rec.start, "o", color=c, ms=4, zorder=6)
