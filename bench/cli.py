@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from qnav.runtime.errors import QnavError
+    from qnav.core.errors import QnavError
 
     if args.bench_module is None:
         raise QnavError(f"`qnav bench {args.bench}` is not available ({args.bench_missing} missing)")

@@ -2,7 +2,7 @@
 
 Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one thread everywhere):
 
-* **state** — :func:`qnav.runtime.state.fill_state` (the runtime's fast path) and ``build_state`` (the
+* **state** — :func:`qnav.core.state.fill_state` (the runtime's fast path) and ``build_state`` (the
   batch reference of one state);
 * **inference** — onnxruntime through the runtime's IOBinding runner, onnxruntime ``session.run``, torch
   eager (the same three folded layers as the ONNX graph, ``inference_mode``), plain numpy matmuls
@@ -68,7 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def parse_widths(text: str | None) -> list[int]:
     """``--widths`` as a list of hidden widths (1..4096)."""
-    from qnav.runtime.errors import QnavError
+    from qnav.core.errors import QnavError
 
     if not text:
         return []
@@ -198,8 +198,8 @@ def width_variant(model_path: str | Path, hidden: int, folder: Path) -> Path:
     import numpy as np
     import onnx
     from onnx import numpy_helper
-    from qnav.runtime.state import STATE_DIM
-    from qnav.sim.model import N_ACTIONS
+    from qnav.core.model import N_ACTIONS
+    from qnav.core.state import STATE_DIM
 
     model = onnx.load(str(model_path))
     widths = {d for init in model.graph.initializer for d in init.dims} - {STATE_DIM, N_ACTIONS}
@@ -226,9 +226,9 @@ def build_cases(
     """Every row of the table, ready to time."""
     import numpy as np
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
-    from qnav.runtime import state as S
-    from qnav.runtime.frames import MapFrame
-    from qnav.runtime.link import SetpointPacker
+    from qnav.core import state as S
+    from qnav.core.frames import MapFrame
+    from qnav.link.packers import SetpointPacker
     from qnav.runtime.loop import ScalarFrame, StepPlanner
     from qnav.runtime.loop_guard import LoopGuard
     from qnav.runtime.policy import OnnxPolicy
@@ -332,10 +332,11 @@ def _decode_case() -> Case:
     """One step's telemetry datagram, decoded by the runtime link (a real loopback socket, never read)."""
     import numpy as np
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
-    from qnav.runtime.frames import MapFrame
-    from qnav.runtime.link import VehicleLink
+    from qnav.core import model
+    from qnav.core.frames import MapFrame
+    from qnav.link import protocol
+    from qnav.link.link import MavlinkLink
     from qnav.runtime.loop import WANTED
-    from qnav.sim import model, protocol
 
     frame = MapFrame.for_map(600.0)
     scene = make_scene()
@@ -350,8 +351,8 @@ def _decode_case() -> Case:
     for m in msgs:
         datagram += m.pack(mav)
         mav.seq = (mav.seq + 1) % 256
-    link = VehicleLink("udpin:127.0.0.1:0", wanted=WANTED)
-    return Case(f"decode: one step's telemetry ({len(msgs)} frames)", lambda: link.decode_datagram(datagram))
+    link = MavlinkLink("udpin:127.0.0.1:0", 1, protocol.RUNTIME_COMPONENT_ID, wanted=WANTED)
+    return Case(f"decode: one step's telemetry ({len(msgs)} frames)", lambda: link.decode(datagram))
 
 
 def _rrt_case(scene: Scene, iterations: int) -> Case:
@@ -451,7 +452,7 @@ def add_ratios(rows: list[dict]) -> None:
 
 
 def machine() -> str:
-    from qnav.runtime.fileio import machine_description
+    from qnav.core.fileio import machine_description
 
     return machine_description(load=True)
 
@@ -478,8 +479,8 @@ def format_table(rows: list[dict], label: str) -> str:
 
 
 def default_model() -> Path:
-    from qnav.runtime.demo import shipped_model_path
-    from qnav.runtime.errors import QnavError
+    from qnav.cli.demo import shipped_model_path
+    from qnav.core.errors import QnavError
 
     path = shipped_model_path()
     if path is None:
@@ -511,7 +512,7 @@ def measure(
 
 
 def run(args: argparse.Namespace) -> int:
-    from qnav.runtime.errors import QnavError
+    from qnav.core.errors import QnavError
 
     if args.steps < 100 or args.warmup < 0:
         raise QnavError("--steps must be ≥ 100 and --warmup ≥ 0")
@@ -536,7 +537,7 @@ def run(args: argparse.Namespace) -> int:
     result = measure(model_path, args.steps, args.warmup, torch, not args.no_rrt, not args.no_cadence, widths)
     print(format_table(result["rows"], result["machine"]))
     if args.json:
-        from qnav.sim.tlog import atomic_write_json
+        from qnav.link.tlog import atomic_write_json
 
         atomic_write_json(args.json, result)
         print(f"results: {args.json}")
@@ -546,6 +547,6 @@ def run(args: argparse.Namespace) -> int:
 if __name__ == "__main__":  # pragma: no cover
     import sys
 
-    from qnav.runtime.cli import main
+    from qnav.cli.main import main
 
     sys.exit(main(["bench", "latency", *sys.argv[1:]]))

@@ -28,8 +28,8 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
-from qnav.runtime.fileio import atomic_write_bytes
+from qnav.core.errors import QnavError
+from qnav.core.fileio import atomic_write_bytes
 
 DEFAULT_MODEL = "models/qnav-default.onnx"
 #: The paper's run: 100 environments × 50 trials.
@@ -240,7 +240,7 @@ def make_act(cfg: TablesConfig):
     policy = load_policy(cfg.model, **kwargs)
     meta = getattr(policy, "metadata", None)
     if meta is not None and hasattr(meta, "check_fits"):
-        from qnav.sim.maps import load_map
+        from qnav.core.maps import load_map
 
         meta.check_fits(map_hash=load_map(cfg.map).hash, source=str(cfg.model))  # a model is tied to its map
     q_fn = getattr(policy, "q_values", None) or getattr(policy, "q", None)
@@ -818,7 +818,7 @@ def summarise(records: list[dict], bounds: list[dict], cfg: TablesConfig, dqn_la
 
 def machine_info() -> dict:
     """What the numbers were measured on."""
-    from qnav.runtime.fileio import cpu_model
+    from qnav.core.fileio import cpu_model
 
     cpu = cpu_model()
     import numpy as np
@@ -1085,8 +1085,8 @@ def draw_figures(report: dict, out: Path, cfg: TablesConfig) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-    from qnav.sim import model
-    from qnav.sim.maps import load_map
+    from qnav.core import model
+    from qnav.core.maps import load_map
 
     fig_env = report["figure_env"]
     env = {k: np.asarray(v) for k, v in fig_env["env"].items()}
@@ -1124,8 +1124,9 @@ def _quiver_figure(cfg: TablesConfig, env: dict, world_map, dqn_label: str):
     when the policy has ``q_values``."""
     import matplotlib.pyplot as plt
     import numpy as np
-    from qnav.runtime import state as state_layout
-    from qnav.sim import geometry, model
+    from qnav.core import model
+    from qnav.core import state as state_layout
+    from qnav.sim import geometry
 
     act, q_fn, _ = make_act(cfg)
     xs = np.arange(15.0, world_map.width, 30.0)

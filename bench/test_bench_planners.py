@@ -33,7 +33,7 @@ SAMPLES = 2000
 
 
 def machine() -> str:
-    from qnav.runtime.fileio import machine_description
+    from qnav.core.fileio import machine_description
 
     return machine_description(load=True)
 

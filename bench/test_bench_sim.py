@@ -30,7 +30,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
-from qnav.sim.protocol import WORLD_SET_IDS
+from qnav.link.protocol import WORLD_SET_IDS
 from qnav.sim.scenario import Scenario
 from qnav.sim.sitl import SimConfig, VehicleSim
 from qnav.sim.world import BatchWorld
@@ -42,7 +42,7 @@ SCENARIO = Scenario(map="default", obstacles=6, kappa=5.0, noise=True, seed=1)
 
 
 def machine() -> str:
-    from qnav.runtime.fileio import machine_description
+    from qnav.core.fileio import machine_description
 
     return machine_description(load=True)
 
@@ -134,7 +134,7 @@ def _subprocess_sim():
         [
             sys.executable,
             "-m",
-            "qnav.runtime.cli",
+            "qnav.cli.main",
             "sim",
             "--mavlink",
             "udpin:127.0.0.1:0",

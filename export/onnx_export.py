@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from qnav.runtime import state as S
-from qnav.runtime.errors import QnavError
-from qnav.runtime.fileio import FileWriteError, atomic_write_bytes
-from qnav.runtime.model_metadata import ACTION_OUTPUT, INPUT_NAME, METADATA_KEY, Q_OUTPUT, ModelMetadata
+from qnav.core import state as S
+from qnav.core.errors import QnavError
+from qnav.core.fileio import FileWriteError, atomic_write_bytes
+from qnav.core.model_metadata import ACTION_OUTPUT, INPUT_NAME, METADATA_KEY, Q_OUTPUT, ModelMetadata
 
 DEFAULT_OPSET = 17
 #: Verification bounds (issue 4): max |ΔQ| and the top-2 gap below which an argmax tie may flip.
@@ -147,10 +147,10 @@ def export_checkpoint(
     """Export ``checkpoint`` to ``out`` (atomically), after verifying ORT against torch."""
     import onnx
     import torch
-    from qnav.runtime.cli import qnav_version
-    from qnav.runtime.frames import DEFAULT_SCALE_M_PER_PX
-    from qnav.sim import model as M
-    from qnav.sim.maps import load_map
+    from qnav.cli.main import qnav_version
+    from qnav.core import model as M
+    from qnav.core.frames import DEFAULT_SCALE_M_PER_PX
+    from qnav.core.maps import load_map
     from qnav.train.checkpoint import load_checkpoint
     from qnav.train.dqn import TorchPolicy, network_from_checkpoint
 

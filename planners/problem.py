@@ -20,9 +20,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from qnav.runtime.errors import QnavError
-from qnav.sim import geometry, model
-from qnav.sim.maps import Map, load_map
+from qnav.core import model
+from qnav.core.errors import QnavError
+from qnav.core.maps import Map, load_map
+from qnav.sim import geometry
 
 
 class PlanningError(QnavError):

@@ -19,6 +19,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from qnav.core import model
+from qnav.core import state as state_layout
+from qnav.core.model import Outcome
 from qnav.planners.problem import (
     DEFAULT_RISK_BUDGET,
     NoiseModel,
@@ -28,10 +31,7 @@ from qnav.planners.problem import (
     goal_cost,
     path_length,
 )
-from qnav.runtime import state as state_layout
-from qnav.sim import model
 from qnav.sim.lattice import lattice_shortest_path
-from qnav.sim.model import Outcome
 from qnav.sim.world import BatchWorld, WorldConfig
 
 ActFn = Callable[[np.ndarray], np.ndarray]
@@ -44,7 +44,7 @@ class Episode:
     points: np.ndarray
     """(T + 1, 2) robot positions q[0..T]."""
     outcome: int
-    """Final :class:`qnav.sim.model.Outcome`."""
+    """Final :class:`qnav.core.model.Outcome`."""
     compute_times: np.ndarray
     """(T,) CPU seconds of each control step's decision."""
     goal: np.ndarray
@@ -308,8 +308,8 @@ class LatticePolicy:
         ball_radius: float = model.BALL_RADIUS,
         goal_radius: float = model.GOAL_RADIUS,
     ):
+        from qnav.core.maps import load_map
         from qnav.sim import geometry
-        from qnav.sim.maps import load_map
 
         self.map = load_map(world_map)  # type: ignore[arg-type]
         self.polys = geometry.PolygonSet.from_map(self.map)

@@ -7,17 +7,17 @@ Sequence (DESIGN.md §4–5, docs/runtime.md):
 2. **check** — ask the vehicle's system for qnav sim's parameters (SIM_SCALE, SIM_D_MAX,
    SIM_GOAL_RADIUS, SIM_LOCKSTEP; a real autopilot simply does not answer) and the vehicle for
    AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE; qnav sim names its map in uid2,
-   :func:`qnav.sim.protocol.decode_map_uid2`), and refuse a model whose metadata does not fit; nothing
+   :func:`qnav.link.protocol.decode_map_uid2`), and refuse a model whose metadata does not fit; nothing
    is armed, switched or set before this passed;
 3. **ready** — wait for a position, the 8 range sensors and a goal (``--goal`` or the vehicle's
    DEBUG_VECT "GOAL"); warm the ONNX session up;
 4. **engage** — ArduPilot: GUIDED, then arm (retried while the autopilot says it is not ready, e.g.
    EKF still converging); PX4: stream hold setpoints for a second, OFFBOARD, arm;
 5. **loop** — per LOCAL_POSITION_NED (sent last in a step, so the step's sensor set is complete): the
-   state (:func:`qnav.runtime.state.fill_state`), Q-values (:class:`~qnav.runtime.policy.SingleStateRunner`),
+   state (:func:`qnav.core.state.fill_state`), Q-values (:class:`~qnav.runtime.policy.SingleStateRunner`),
    the loop-guarded action (:meth:`~qnav.runtime.loop_guard.LoopGuard.choose_one`, the planner
    ``qnav eval`` measures), setpoint ``q + B·a`` → LOCAL_NED → SET_POSITION_TARGET_LOCAL_NED
-   (:class:`~qnav.runtime.link.SetpointPacker`); the setpoint is re-sent at ``resend_hz`` between steps
+   (:class:`~qnav.link.packers.SetpointPacker`); the setpoint is re-sent at ``resend_hz`` between steps
    (not in the sim's lockstep mode, where every setpoint is a step);
 6. **stop** — at the goal (HOLD), at ``max_steps`` (HOLD), or when the vehicle ends it: left GUIDED
    (pilot takeover: no more setpoints), disarmed, heartbeat lost, or the sim reported a collision or
@@ -42,14 +42,14 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from qnav.runtime import state as S
-from qnav.runtime.errors import QnavError
-from qnav.runtime.frames import MapFrame
+from qnav.core import state as S
+from qnav.core.errors import QnavError
+from qnav.core.frames import MapFrame
+from qnav.core.model_metadata import ModelMetadataError
+from qnav.link import protocol
+from qnav.link.protocol import EventKind, RoverMode
 from qnav.runtime.loop_guard import LoopGuard
-from qnav.runtime.model_metadata import ModelMetadataError
 from qnav.runtime.policy import OnnxPolicy
-from qnav.sim import protocol
-from qnav.sim.protocol import EventKind, RoverMode
 
 RUN_SUMMARY_FORMAT = "qnav-run-summary/1"
 #: Message ids the loop decodes; everything else is skipped undecoded (after its CRC check).
@@ -157,7 +157,7 @@ class Progress:
 # ------------------------------------------------------------------------------------------ frames
 @dataclass(frozen=True)
 class ScalarFrame:
-    """A :class:`~qnav.runtime.frames.MapFrame` as two scalar affine maps for the per-step path.
+    """A :class:`~qnav.core.frames.MapFrame` as two scalar affine maps for the per-step path.
 
     The coefficients are read off the MapFrame itself (its origin and the images of the unit vectors),
     so this is the same transform, evaluated with Python floats instead of small numpy arrays.
@@ -555,17 +555,17 @@ class Companion:
         if not batch:
             return
         if not self.vehicle.known:  # a greeting may carry the sensors before the vehicle's HEARTBEAT
-            for msg, _ in batch:
-                if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-                    self._on_heartbeat(msg)
+            for inc in batch:
+                if inc.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                    self._on_heartbeat(inc.msg)
         last_lpn = -1
-        for k, (msg, _) in enumerate(batch):
-            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        for k, inc in enumerate(batch):
+            if inc.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                 last_lpn = k
         fresh = False
-        for k, (msg, rx_ns) in enumerate(batch):
+        for k, inc in enumerate(batch):
             try:
-                fresh |= self._handle(msg, rx_ns)
+                fresh |= self._handle(inc.msg, inc.t_ns)
             except Exception:  # a message no handler foresaw must never end the run
                 self.telemetry._count("message_handler_error")
             if k == last_lpn and fresh and self.engaged and self.outcome is None:
@@ -697,8 +697,8 @@ class Companion:
     # -------------------------------------------------------------------------------- sending
     def _heartbeat(self) -> None:
         self._last_heartbeat_out = time.monotonic()
-        mav = self.link.mav
-        self.link.send(
+        mav = self.link.encoder
+        self.link.send_one(
             mav.heartbeat_encode(
                 mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
                 mavlink.MAV_AUTOPILOT_INVALID,
@@ -709,7 +709,7 @@ class Companion:
         )
 
     def _statustext(self, severity: int, text: str) -> None:
-        self.link.send(self.link.mav.statustext_encode(severity, text[: protocol.STATUSTEXT_MAX].encode()))
+        self.link.send_one(self.link.encoder.statustext_encode(severity, text[: protocol.STATUSTEXT_MAX].encode()))
 
     def _command(self, command: int, *params: float, timeout: float | None = None) -> int | None:
         """COMMAND_LONG to the vehicle; its COMMAND_ACK result (None: no answer in time, after 3 tries)."""
@@ -718,7 +718,7 @@ class Companion:
         p = [*params, *([0.0] * (7 - len(params)))]
         for attempt in range(3):
             self._pending_acks.pop(command, None)
-            self.link.send(self.link.mav.command_long_encode(v.system_id, v.component_id, command, attempt, *p))
+            self.link.send_one(self.link.encoder.command_long_encode(v.system_id, v.component_id, command, attempt, *p))
             deadline = time.monotonic() + wait
             while time.monotonic() < deadline:
                 self._poll(min(0.05, deadline - time.monotonic()))
@@ -820,10 +820,10 @@ class Companion:
                 f"vehicle {v.system_id}/{v.component_id} runs autopilot type {v.autopilot}: "
                 f"only ArduPilot and PX4 are supported"
             )
-        from qnav.runtime.link import SetpointPacker
+        from qnav.link.packers import SetpointPacker
 
         self._packer = SetpointPacker(
-            self.link.mav,
+            self.link.encoder,
             v.system_id,
             v.component_id,
             mavlink.MAV_FRAME_LOCAL_NED,
@@ -837,8 +837,8 @@ class Companion:
         """MAV_CMD_REQUEST_MESSAGE AUTOPILOT_VERSION to the vehicle (its ack and reply come via _poll)."""
         v = self.vehicle
         self._pending_acks.pop(mavlink.MAV_CMD_REQUEST_MESSAGE, None)
-        self.link.send(
-            self.link.mav.command_long_encode(
+        self.link.send_one(
+            self.link.encoder.command_long_encode(
                 v.system_id,
                 v.component_id,
                 mavlink.MAV_CMD_REQUEST_MESSAGE,
@@ -869,7 +869,7 @@ class Companion:
         """Read qnav sim's parameters and map tag if the vehicle has them; refuse a model that does not fit."""
         v = self.vehicle
         for name in SIM_PARAMS:
-            self.link.send(self.link.mav.param_request_read_encode(v.system_id, 0, name.encode(), -1))
+            self.link.send_one(self.link.encoder.param_request_read_encode(v.system_id, 0, name.encode(), -1))
         self._request_autopilot_version()
         retried = False
         deadline = time.monotonic() + self.options.param_timeout_s
@@ -904,7 +904,7 @@ class Companion:
             # A real ArduPilot streams only what was asked for (SRn_* rates may be 0 on this port):
             # positions at the step rate, EKF status to know when arming makes sense.
             for msg_id, interval_us in STREAM_REQUESTS:
-                msg = self.link.mav.command_long_encode(
+                msg = self.link.encoder.command_long_encode(
                     v.system_id,
                     v.component_id,
                     mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
@@ -917,7 +917,7 @@ class Companion:
                     0,
                     0,
                 )
-                self.link.send(msg)
+                self.link.send_one(msg)
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.options.connect_timeout_s
@@ -1080,7 +1080,7 @@ class Companion:
 
     # --------------------------------------------------------------------------------- summary
     def summary(self) -> dict:
-        from qnav.runtime.cli import qnav_version
+        from qnav.cli.main import qnav_version
 
         v = self.vehicle
         link = self.link
@@ -1152,7 +1152,7 @@ def obstacle_notice(tracked: int, trained: int) -> str:
 
 def _builtin_map_name(hash_prefix: str) -> str | None:
     """Name of the built-in map whose content hash starts with ``hash_prefix`` (None: none does)."""
-    from qnav.sim.maps import builtin_map_names, load_map
+    from qnav.core.maps import builtin_map_names, load_map
 
     try:
         for name in builtin_map_names():

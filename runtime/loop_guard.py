@@ -11,7 +11,7 @@ experiments and `qnav run` all use it (no train/serve skew), and `--no-loop-guar
 from __future__ import annotations
 
 import numpy as np
-from qnav.runtime import state as S
+from qnav.core import state as S
 
 DEFAULT_HORIZON = 8
 DEFAULT_RADIUS = 10.0

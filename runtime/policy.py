@@ -10,9 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from qnav.runtime import state as S
-from qnav.runtime.errors import QnavError
-from qnav.runtime.model_metadata import (
+from qnav.core import state as S
+from qnav.core.errors import QnavError
+from qnav.core.model_metadata import (
     ACTION_OUTPUT,
     INPUT_NAME,
     METADATA_KEY,

@@ -12,8 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
-from qnav.sim.signing import add_signing_arguments
+from qnav.core.errors import QnavError
+from qnav.link.signing import add_signing_arguments
 
 DEFAULT_BUDGET_MS = 10.0
 
@@ -165,7 +165,7 @@ def check_map(policy, map_spec: str | None, options) -> None:
     """``--map``: the model must have been trained on this map; its arena size sets the frame."""
     if map_spec is None:
         return
-    from qnav.sim.maps import load_map
+    from qnav.core.maps import load_map
 
     world_map = load_map(map_spec)
     policy.metadata.check_fits(map_hash=world_map.hash, source=str(policy.path))
@@ -207,22 +207,16 @@ def drive(
     summary_path: str | Path | None = None,
 ) -> dict:
     """Open the link, run one :class:`~qnav.runtime.loop.Companion`, close, write the summary JSON."""
-    from qnav.runtime.link import VehicleLink
+    from qnav.core.fileio import atomic_write_json
+    from qnav.link.link import MavlinkLink
+    from qnav.link.protocol import RUNTIME_COMPONENT_ID
+    from qnav.link.signing import check_link_id
     from qnav.runtime.loop import WANTED, Companion
-    from qnav.sim.signing import check_link_id
-    from qnav.sim.tlog import atomic_write_json
 
     check_link_id(signing_link_id)
     if not 1 <= sysid <= 255:
         raise QnavError(f"--sysid must be 1..255, got {sysid}")
-    link = VehicleLink(
-        url,
-        system_id=sysid,
-        signing_key=signing_key,
-        signing_link_id=signing_link_id,
-        tlog_path=tlog_path,
-        wanted=WANTED,
-    )
+    link = MavlinkLink(url, sysid, RUNTIME_COMPONENT_ID, signing_key, signing_link_id, tlog_path, wanted=WANTED)
     try:
         companion = Companion(policy, link, options)
         with sigterm_as_interrupt():
@@ -277,8 +271,8 @@ def progress_printer(stream=None, every: int = 10):
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``qnav run``: 0 when the goal was reached, 1 for any other end, 2 for a usage error."""
-    from qnav.sim.signing import signing_from_args
-    from qnav.sim.tlog import prepare_log_dir
+    from qnav.link.signing import signing_from_args
+    from qnav.link.tlog import prepare_log_dir
 
     policy = load_onnx_policy(args.model)
     options = options_from_args(args, None if args.quiet else progress_printer())

@@ -10,7 +10,7 @@ import signal
 import sys
 import threading
 
-from qnav.sim.signing import add_signing_arguments
+from qnav.link.signing import add_signing_arguments
 
 DEFAULT_ENDPOINT = "udpout:127.0.0.1:14550"
 
@@ -118,8 +118,8 @@ def _scenario(args: argparse.Namespace):
 
 def run_sim(args: argparse.Namespace) -> int:
     """Handler of ``qnav sim``."""
-    from qnav.runtime.errors import QnavError
-    from qnav.sim.signing import signing_from_args
+    from qnav.core.errors import QnavError
+    from qnav.link.signing import signing_from_args
 
     if args.perception and not args.vehicle:
         raise QnavError("--perception needs --vehicle URL (the vehicle's MAVLink endpoint)")
@@ -186,7 +186,7 @@ def run_sim(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m qnav.sim.cli`` = ``qnav sim``."""
-    from qnav.runtime.cli import main as qnav_main
+    from qnav.cli.main import main as qnav_main
 
     return qnav_main(["sim", *(sys.argv[1:] if argv is None else argv)])
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from qnav.runtime.errors import QnavError
+from qnav.core.errors import QnavError
 
 #: Shortest allowed step period: one ``time_boot_ms`` tick per step.
 MIN_STEP_PERIOD_S = 0.001

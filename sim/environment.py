@@ -13,11 +13,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from qnav.runtime import state as state_layout
-from qnav.runtime.frames import MapFrame
-from qnav.sim import geometry, model
-from qnav.sim.model import Outcome
-from qnav.sim.protocol import WorldSample, collision_detail, encode_world_set
+from qnav.core import model
+from qnav.core import state as state_layout
+from qnav.core.frames import MapFrame
+from qnav.core.model import Outcome
+from qnav.link.protocol import WorldSample, collision_detail, encode_world_set
+from qnav.sim import geometry
 from qnav.sim.scenario import GoalChange, Scenario, ScenarioError
 from qnav.sim.world import BatchWorld, StepResult
 
@@ -119,7 +120,7 @@ class SimEnvironment:
         return WorldSample(time_boot_ms, self.ranges, self.balls, self.goal, self.goal_radius)
 
     def world_set(self, mav, time_boot_ms: int, streams: frozenset[int] | None = None) -> list:
-        """This step's world set as messages of ``mav`` (see :func:`qnav.sim.protocol.encode_world_set`)."""
+        """This step's world set as messages of ``mav`` (see :func:`qnav.link.protocol.encode_world_set`)."""
         return encode_world_set(
             mav, self.sample(time_boot_ms), self.frame, self.world.config.d_max, self.arena_diagonal_px, streams
         )

@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from qnav.sim.maps import Map
+from qnav.core.maps import Map
 
 #: Absolute slack (px) in the clip interval test, so that an exact vertex or edge graze counts as contact
 #: despite rounding.

@@ -19,9 +19,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
-from qnav.runtime import state as state_layout
-from qnav.sim import model
-from qnav.sim.maps import load_map
+from qnav.core import model
+from qnav.core import state as state_layout
+from qnav.core.maps import load_map
 from qnav.sim.world import BatchWorld, WorldConfig
 
 ENV_ID = "qnav/PathPlanning-v0"

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from qnav.sim import geometry, model
+from qnav.core import model
+from qnav.sim import geometry
 
 
 @dataclass(frozen=True)

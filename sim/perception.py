@@ -2,7 +2,7 @@
 
 ``qnav sim --perception --vehicle URL`` connects to a vehicle (a real ArduPilot Rover SITL, a robot, or
 ``qnav sim --no-world``), follows its LOCAL_POSITION_NED and publishes, as component
-:data:`~qnav.sim.protocol.PERCEPTION_COMPONENT_ID` (158, MAV_COMP_ID_PERIPHERAL) of the vehicle's system,
+:data:`~qnav.link.protocol.PERCEPTION_COMPONENT_ID` (158, MAV_COMP_ID_PERIPHERAL) of the vehicle's system,
 the world set computed around the vehicle's position: 8 DISTANCE_SENSOR, the balls as
 OBSTACLE_DISTANCE_3D and the goal as DEBUG_VECT "GOAL" (same units and order as in vehicle mode).
 
@@ -27,14 +27,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from qnav.runtime.cli import qnav_version
-from qnav.runtime.errors import QnavError
-from qnav.sim import model, protocol
+from qnav.cli.main import qnav_version
+from qnav.core import model
+from qnav.core.errors import QnavError
+from qnav.core.model import Outcome
+from qnav.link import protocol
+from qnav.link.link import Incoming, MavlinkLink
+from qnav.link.protocol import EventKind, mavlink
 from qnav.sim.clock import check_step_period
 from qnav.sim.environment import SimEnvironment
-from qnav.sim.mavlink_frontend import Incoming, MavlinkLink
-from qnav.sim.model import Outcome
-from qnav.sim.protocol import EventKind, mavlink
 from qnav.sim.scenario import Scenario, load_scenario
 from qnav.sim.service import Param, ParamTable, SimService, world_params
 
@@ -78,7 +79,7 @@ class PerceptionSim(SimService):
             )
             try:
                 self.runtime_link = MavlinkLink(
-                    config.mavlink, self.system_id, self.component_id, key, lid, self.tlog
+                    config.mavlink, self.system_id, self.component_id, key, lid, self.tlog, serial=False
                 )
             except BaseException:
                 self.vehicle_link.close()

@@ -29,9 +29,10 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from qnav.runtime.errors import QnavError
-from qnav.sim import geometry, model
-from qnav.sim.maps import Map, load_map
+from qnav.core import model
+from qnav.core.errors import QnavError
+from qnav.core.maps import Map, load_map
+from qnav.sim import geometry
 from qnav.sim.world import WorldConfig
 
 #: The world's own step limit is disabled in the sim (the scenario's ``max_steps`` applies instead).

@@ -14,11 +14,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
-from qnav.sim import protocol
-from qnav.sim.mavlink_frontend import Incoming, MavlinkLink, Waker, wait_readable
-from qnav.sim.protocol import EventKind, mavlink
-from qnav.sim.tlog import TlogWriter, atomic_write_json, prepare_log_dir
+from qnav.core.errors import QnavError
+from qnav.link import protocol
+from qnav.link.link import Incoming, MavlinkLink, Waker, wait_readable
+from qnav.link.protocol import EventKind, mavlink
+from qnav.link.tlog import TlogWriter, atomic_write_json, prepare_log_dir
 
 #: Repeated rejection notices (same text) are sent at most this often (wall seconds).
 NOTICE_INTERVAL_S = 1.0

@@ -24,13 +24,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from qnav.runtime.cli import qnav_version
-from qnav.runtime.errors import QnavError
-from qnav.sim import protocol
+from qnav.cli.main import qnav_version
+from qnav.core.errors import QnavError
+from qnav.link import protocol
+from qnav.link.link import Incoming, MavlinkLink
+from qnav.link.protocol import EventKind, RoverMode, mavlink
 from qnav.sim.clock import RealTimePacer, SimClock, check_step_period
 from qnav.sim.environment import SimEnvironment
-from qnav.sim.mavlink_frontend import Incoming, MavlinkLink
-from qnav.sim.protocol import EventKind, RoverMode, mavlink
 from qnav.sim.scenario import Scenario, load_scenario
 from qnav.sim.service import Param, ParamTable, SimService, finite_number, world_params
 from qnav.sim.vehicle import Event, PointVehicle
@@ -91,6 +91,7 @@ class VehicleSim(SimService):
                 config.signing_key,
                 config.signing_link_id,
                 self.tlog,
+                serial=False,
             )
         except BaseException:
             if self.tlog is not None:
@@ -410,7 +411,7 @@ class VehicleSim(SimService):
     def _autopilot_version(self):
         """AUTOPILOT_VERSION: capabilities, qnav's version, uid "QNAV" and the map tag in uid2.
 
-        uid2 names the map the vehicle runs (:func:`qnav.sim.protocol.encode_map_uid2`), so that a runtime
+        uid2 names the map the vehicle runs (:func:`qnav.link.protocol.encode_map_uid2`), so that a runtime
         can refuse a model trained for another one. Without the world (``publish_world=False``, a bare
         autopilot stand-in) it is zeros, like a real autopilot's: the world's map is not this vehicle's.
         """

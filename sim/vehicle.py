@@ -7,7 +7,7 @@ Otherwise (disarmed, HOLD, crashed) the vehicle stands still and no noise is app
 
 Rules, as on an ArduPilot Rover:
 
-* setpoints are honoured only when armed in GUIDED (see :func:`qnav.sim.protocol.setpoint_problem` for the
+* setpoints are honoured only when armed in GUIDED (see :func:`qnav.link.protocol.setpoint_problem` for the
   accepted frame and masks); entering GUIDED holds the current position until the first setpoint;
 * after a collision the vehicle is disarmed and *crashed*: it cannot be armed until the episode is
   reset (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN or :meth:`reset`);
@@ -21,9 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from qnav.core.model import Outcome
+from qnav.link.protocol import SUPPORTED_MODES, EventKind, RoverMode, mavlink
 from qnav.sim.environment import SimEnvironment
-from qnav.sim.model import Outcome
-from qnav.sim.protocol import SUPPORTED_MODES, EventKind, RoverMode, mavlink
 
 Event = tuple[EventKind, str]
 

@@ -25,11 +25,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from qnav.runtime import state as state_layout
-from qnav.runtime.errors import QnavError
-from qnav.sim import geometry, model, rng
-from qnav.sim.maps import Map, load_map
-from qnav.sim.model import Outcome
+from qnav.core import model
+from qnav.core import state as state_layout
+from qnav.core.errors import QnavError
+from qnav.core.maps import Map, load_map
+from qnav.core.model import Outcome
+from qnav.sim import geometry, rng
 
 #: Candidates proposed per env in one rejection-sampling attempt. Balls and starts are drawn from the
 #: cells of the clearance grid that can be clear (see :meth:`geometry.ClearanceGrid.sample`), so most

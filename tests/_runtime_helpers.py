@@ -17,11 +17,12 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
+from qnav.link import protocol
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "qnav-default.onnx"
 DEV = Path("/tmp/qnav-dev.onnx")
-RUNTIME_COMPONENT = 191
+RUNTIME_COMPONENT = protocol.RUNTIME_COMPONENT_ID
 
 
 def model_path() -> Path:
@@ -52,7 +53,7 @@ def runtime_url(sim) -> str:
 def qnav(*args: str, timeout: float = 120.0, env: dict | None = None) -> subprocess.CompletedProcess:
     """Run the ``qnav`` CLI in a fresh interpreter."""
     return subprocess.run(
-        [sys.executable, "-m", "qnav.runtime.cli", *args],
+        [sys.executable, "-m", "qnav.cli.main", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -95,10 +96,10 @@ def planner_outcome(policy, scenario, limit: int = 300) -> str:
     MAVLink: "goal", "collision" or "timeout". Tests use it to pick episodes the model under test solves,
     so that they test the runtime, not the model's quality.
     """
+    from qnav.core import model
+    from qnav.core.model import Outcome
     from qnav.runtime.loop_guard import GuardedPolicy
-    from qnav.sim import model
     from qnav.sim.environment import SimEnvironment
-    from qnav.sim.model import Outcome
 
     env = SimEnvironment(scenario, record=False)
     guarded = GuardedPolicy(policy, 1, model.ACTIONS, model.B_GAIN)

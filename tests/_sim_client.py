@@ -16,7 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from qnav.sim import signing
+from qnav.link import signing
 
 LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
 POSITION_MASK = 0x0DF8

@@ -46,7 +46,7 @@ def map_file(tmp_path: Path) -> Callable[..., str]:
 
 
 def map_doc(polygons: Sequence[Sequence[Sequence[float]]], width: float = 600, height: float = 600) -> dict:
-    """A decoded map document for :func:`qnav.sim.maps.parse_map`."""
+    """A decoded map document for :func:`qnav.core.maps.parse_map`."""
     return {
         "name": "doc",
         "arena": {"width": width, "height": height},

@@ -8,13 +8,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from qnav.runtime import cli
-from qnav.sim.maps import load_map
+from qnav.cli import main as cli
+from qnav.core.maps import load_map
 
 
 def run_qnav(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "qnav.runtime.cli", *args],
+        [sys.executable, "-m", "qnav.cli.main", *args],
         capture_output=True,
         text=True,
         timeout=120,

@@ -13,8 +13,8 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
+from qnav.core.model_metadata import METADATA_KEY, ModelMetadata, ModelMetadataError  # noqa: E402
 from qnav.export import onnx_export as ox  # noqa: E402
-from qnav.runtime.model_metadata import METADATA_KEY, ModelMetadata, ModelMetadataError  # noqa: E402
 from qnav.runtime.policy import ModelLoadError, OnnxPolicy  # noqa: E402
 from qnav.sim.world import WorldConfig  # noqa: E402
 from qnav.train import dqn  # noqa: E402
@@ -84,7 +84,7 @@ def test_dynamic_batch_and_action_output(exported, small_checkpoint):
 
 
 def _run_cli(*argv) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "qnav.runtime.cli", *argv], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "qnav.cli.main", *argv], capture_output=True, text=True)
 
 
 def test_bad_export_inputs_are_one_line_errors_and_leave_nothing(tmp_path, small_checkpoint):

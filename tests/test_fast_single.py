@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from qnav.sim import geometry, model, rng
-from qnav.sim.maps import load_map
-from qnav.sim.model import Outcome
+from qnav.core import model
+from qnav.core.maps import load_map
+from qnav.core.model import Outcome
+from qnav.sim import geometry, rng
 from qnav.sim.world import BatchWorld, StepResult, WorldConfig
 
 

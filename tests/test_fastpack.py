@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from qnav.sim import protocol
-from qnav.sim.fastpack import MessagePacker
-from qnav.sim.protocol import mavlink
+from qnav.link import protocol
+from qnav.link.packers import MessagePacker
+from qnav.link.protocol import mavlink
 
 
 def random_args(g: np.random.Generator, name: str) -> tuple:
@@ -52,7 +52,7 @@ def test_frames_equal_pymavlink(packer: MessagePacker) -> None:
 
 def test_world_set_frames_and_sequence_through_the_link() -> None:
     """encode_world_set's stand-ins interleave with pymavlink messages in one sequence, as before."""
-    from qnav.runtime.frames import MapFrame
+    from qnav.core.frames import MapFrame
 
     frame = MapFrame.for_map(600.0)
     sample = protocol.WorldSample(1234, np.linspace(0.0, 150.0, 8), np.array([[10.0, 20.0], [300.0, 0.0]]),
@@ -104,7 +104,7 @@ def reference_world_set(mav: mavlink.MAVLink, sample: protocol.WorldSample, fram
 
 def test_world_set_equals_the_numpy_reference() -> None:
     """Random samples (half-cm ties in the ranges, offset frames): the same frames as the old encoder."""
-    from qnav.runtime.frames import MapFrame
+    from qnav.core.frames import MapFrame
 
     g = np.random.default_rng(4)
     for i in range(400):

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from qnav.runtime.frames import DEFAULT_SCALE_M_PER_PX, MapFrame
+from qnav.core.frames import DEFAULT_SCALE_M_PER_PX, MapFrame
 
 px_points = hnp.arrays(np.float64, st.tuples(st.integers(1, 20), st.just(2)), elements=st.floats(-1000, 1600))
 

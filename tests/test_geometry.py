@@ -12,8 +12,9 @@ from conftest import (
     ref_ray_reading,
     ref_segment_polygon,
 )
-from qnav.sim import geometry, model
-from qnav.sim.maps import load_map, parse_map
+from qnav.core import model
+from qnav.core.maps import load_map, parse_map
+from qnav.sim import geometry
 
 SQRT2 = math.sqrt(2.0)
 D_MAX = model.D_MAX

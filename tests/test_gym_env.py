@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import qnav.sim.gym_env as gym_env
 from gymnasium.utils.env_checker import check_env as gym_check_env
-from qnav.runtime import state as state_layout
-from qnav.runtime.errors import QnavError
+from qnav.core import state as state_layout
+from qnav.core.errors import QnavError
 from qnav.sim.world import BatchWorld
 
 OPTIONS = {"map": "default", "noise": True, "kappa": 5.0, "obstacles": 4}

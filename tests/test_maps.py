@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import map_doc
-from qnav.runtime.errors import QnavError
-from qnav.sim.maps import Map, MapError, builtin_map_names, load_map, parse_map
+from qnav.core.errors import QnavError
+from qnav.core.maps import Map, MapError, builtin_map_names, load_map, parse_map
 
 #: The default map's content hash. It identifies the geometry models are trained on: it must only
 #: change together with the map's geometry (and then every trained model's metadata is stale).

@@ -1,4 +1,4 @@
-"""The MAVLink wire format module (qnav.sim.mavwire) against pymavlink's own frames and CRC."""
+"""The MAVLink wire format module (qnav.link.mavwire) against pymavlink's own frames and CRC."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v10 import ardupilotmega as mavlink1
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from qnav.sim import mavwire, signing
+from qnav.link import mavwire, signing
 
 
 @given(st.binary(min_size=0, max_size=300))

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from qnav.sim import model
-from qnav.sim.model import Outcome
+from qnav.core import model
+from qnav.core.model import Outcome
 from qnav.sim.world import BatchWorld, WorldConfig
 from scipy import stats
 

@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import pytest
+from qnav.core.maps import parse_map
+from qnav.core.model import ACTIONS, B_GAIN
 from qnav.planners import Problem, goal_cost, lattice_bound, visibility_graph_shortest_path
 from qnav.sim import geometry
 from qnav.sim.lattice import Lattice, lattice_shortest_path
-from qnav.sim.maps import parse_map
-from qnav.sim.model import ACTIONS, B_GAIN
 from qnav.sim.world import BatchWorld, WorldConfig
 
 

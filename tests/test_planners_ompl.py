@@ -7,10 +7,10 @@ import pytest
 
 pytest.importorskip("ompl")
 
+from qnav.core.maps import load_map, parse_map
 from qnav.planners import FMTStar, Problem, RRTStar, Termination, goal_cost
 from qnav.planners.ompl_planners import OMPLFMTStar, OMPLRRTStar
 from qnav.sim import geometry
-from qnav.sim.maps import load_map, parse_map
 from qnav.sim.world import BatchWorld, WorldConfig
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from qnav.core import model
+from qnav.core.maps import load_map, parse_map
 from qnav.planners import (
     CCRRTStar,
     NoiseModel,
@@ -17,8 +19,6 @@ from qnav.planners import (
 )
 from qnav.planners.risk import execution_points, path_clock, step_clock
 from qnav.planners.rollout import LatticePolicy, policy_rollouts
-from qnav.sim import model
-from qnav.sim.maps import load_map, parse_map
 from qnav.sim.world import WorldConfig
 from scipy.special import ndtr
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from qnav.core import model
+from qnav.core.maps import load_map
+from qnav.core.model import Outcome
 from qnav.planners import Problem, RTRRTStar, Termination
 from qnav.planners.rollout import RTRRTAgent, box_limited_target, online_rollouts
-from qnav.sim import geometry, model
-from qnav.sim.maps import load_map
-from qnav.sim.model import Outcome
+from qnav.sim import geometry
 from qnav.sim.world import WorldConfig
 
 EMPTY = load_map("empty")

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from qnav.core.errors import QnavError
+from qnav.core.maps import load_map, parse_map
 from qnav.planners import (
     CCRRTStar,
     FMTStar,
@@ -21,9 +23,7 @@ from qnav.planners import (
     trim_to_goal,
     visibility_graph_shortest_path,
 )
-from qnav.runtime.errors import QnavError
 from qnav.sim import geometry
-from qnav.sim.maps import load_map, parse_map
 
 
 def make_map(*polygons: list[list[float]], name: str = "hand") -> object:

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 from qnav.bench import tables
-from qnav.runtime.cli import main
+from qnav.cli.main import main
 
 TINY = [
     "--envs",

@@ -1,4 +1,4 @@
-"""``qnav plot policy``, ``episodes`` and ``training``: real PNGs (the shipped model, a run folder); bad input is one line."""
+"""``qnav plot policy``, ``episodes`` and ``training``: real PNGs; bad input is one line."""
 
 from __future__ import annotations
 

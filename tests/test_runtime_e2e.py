@@ -12,6 +12,7 @@ import socket
 
 import pytest
 from _runtime_helpers import (
+    RUNTIME_COMPONENT,
     first_solved,
     model_path,
     qnav,
@@ -20,10 +21,10 @@ from _runtime_helpers import (
     start_sim,
     tlog_messages,
 )
+from qnav.link import protocol
+from qnav.link.protocol import mavlink
 from qnav.runtime.loop import RunOptions
 from qnav.runtime.run_cli import drive, load_onnx_policy
-from qnav.sim import protocol
-from qnav.sim.protocol import mavlink
 from qnav.sim.scenario import GoalChange, Scenario
 from qnav.train import evaluate as ev
 
@@ -127,7 +128,7 @@ def test_signed_link_reaches_the_goal(policy, episode, lockstep, tmp_path):
     assert sum(n for k, n in summary["signing"].items() if k != "accepted") == 0
     counts = sim.snapshot()["signing"]
     assert counts["accepted"] > 0 and counts["bad_signature"] == counts["unsigned"] == counts["replayed"] == 0
-    frames = [t for t, m in tlog_messages(tmp_path / "run.tlog") if m.get_srcComponent() == 191]
+    frames = [t for t, m in tlog_messages(tmp_path / "run.tlog") if m.get_srcComponent() == RUNTIME_COMPONENT]
     assert frames  # the runtime's own frames are in its log
     assert all(m.get_msgbuf()[2] & 0x01 for _, m in sent_setpoints(tmp_path / "run.tlog"))  # signed flag
 
@@ -167,7 +168,7 @@ def test_goal_from_a_gcs_addressed_to_the_companion_is_reached(policy):
             msg = gcs.set_position_target_local_ned_encode(
                 0,
                 1,
-                191,
+                RUNTIME_COMPONENT,
                 mavlink.MAV_FRAME_LOCAL_NED,
                 0x0DF8,
                 float(new_goal[0]),
@@ -226,10 +227,12 @@ def test_qnav_run_cli_in_its_own_process(episode, tmp_path):
         m.type_mask == protocol.SETPOINT_TYPE_MASK and m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
         for _, m in setpoints
     )
-    kinds = {m.get_type() for _, m in tlog_messages(tlogs[0]) if m.get_srcComponent() == 191}
+    kinds = {m.get_type() for _, m in tlog_messages(tlogs[0]) if m.get_srcComponent() == RUNTIME_COMPONENT}
     assert {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"} <= kinds
     heartbeat = next(
-        m for _, m in tlog_messages(tlogs[0]) if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
+        m
+        for _, m in tlog_messages(tlogs[0])
+        if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == RUNTIME_COMPONENT
     )
     assert heartbeat.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
 
@@ -255,7 +258,7 @@ def test_path_png_is_a_valid_image(tmp_path):
     import zlib
 
     import numpy as np
-    from qnav.runtime.demo import encode_png
+    from qnav.cli.demo import encode_png
 
     img = np.random.default_rng(0).integers(0, 256, size=(7, 5, 3), dtype=np.uint8)
     data = encode_png(img)

@@ -11,10 +11,10 @@ import socket
 
 import pytest
 from _runtime_helpers import RUNTIME_COMPONENT, model_path, qnav, runtime_url, start_sim, tlog_messages
-from qnav.runtime.cli import main
+from qnav.cli.main import main
+from qnav.core.maps import builtin_map_names, load_map
+from qnav.link.protocol import mavlink
 from qnav.runtime.policy import OnnxPolicy
-from qnav.sim.maps import builtin_map_names, load_map
-from qnav.sim.protocol import mavlink
 from qnav.sim.scenario import Scenario
 
 SCENARIO = Scenario(seed=1, obstacles=4, kappa=0.0)
@@ -163,13 +163,13 @@ def test_unreachable_tcp_vehicle(capsys):
         err = one_line_error(
             capsys, ["run", "--model", str(model_path()), "--connect", f"tcp:127.0.0.1:{port}"]
         )
-    assert f"cannot open tcp:127.0.0.1:{port}" in err
+    assert f"cannot connect to tcp:127.0.0.1:{port}" in err
 
 
 @pytest.mark.parametrize(
     ("flags", "words"),
     [
-        (["--connect", "bogus"], "bad connection"),
+        (["--connect", "bogus"], "bad MAVLink endpoint"),
         (["--connect", "udpout:127.0.0.1:9", "--goal", "1,two"], "--goal"),
         (["--connect", "udpout:127.0.0.1:9", "--budget-ms", "-1"], "--budget-ms"),
         (["--connect", "udpout:127.0.0.1:9", "--max-steps", "0"], "--max-steps"),

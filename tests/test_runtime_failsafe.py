@@ -17,6 +17,7 @@ import threading
 import numpy as np
 import pytest
 from _runtime_helpers import (
+    RUNTIME_COMPONENT,
     finite,
     first_solved,
     model_path,
@@ -27,10 +28,10 @@ from _runtime_helpers import (
     tlog_messages,
 )
 from _sim_client import SimClient
-from qnav.runtime.frames import MapFrame
+from qnav.core.frames import MapFrame
+from qnav.link.protocol import RoverMode, mavlink
 from qnav.runtime.loop import RunOptions, Telemetry
 from qnav.runtime.run_cli import drive, load_onnx_policy
-from qnav.sim.protocol import RoverMode, mavlink
 from qnav.sim.scenario import Scenario
 from qnav.train import evaluate as ev
 
@@ -120,7 +121,7 @@ def test_telemetry_stopped_mid_run_holds_within_the_configured_age(policy, long_
     late = [m for t, m in sent_setpoints(tmp_path / "run.tlog") if gap_start + timeout_s + 0.05 < t < gap_end]
     assert late, "the hold setpoint is re-sent while telemetry is stale"
     assert all((m.x, m.y) == pytest.approx((last.x, last.y), abs=1e-4) for m in late)
-    texts = [m.text for t, m in log if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191]
+    texts = [m.text for t, m in log if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == RUNTIME_COMPONENT]
     assert any("telemetry stale" in text for text in texts)
 
 
@@ -168,7 +169,7 @@ def test_vehicle_switched_out_of_guided_gets_no_more_setpoints(policy, long_epis
         m
         for t, m in log
         if t > told
-        and m.get_srcComponent() == 191
+        and m.get_srcComponent() == RUNTIME_COMPONENT
         and m.get_type() in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG")
     ]
     assert after == []
@@ -249,7 +250,7 @@ def _hostile_datagrams(rng: random.Random, mav) -> list[bytes]:
         pack(mav.distance_sensor_encode(0, 0, 1500, 65535, 0, 9, 99, 255)),  # unknown orientation
         pack(
             mav.set_position_target_local_ned_encode(
-                0, 1, 191, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8, nan, 1.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0
+                0, 1, RUNTIME_COMPONENT, mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8, nan, 1.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0
             )
         ),
         pack(mav.statustext_encode(6, b"\xff\xfe not utf-8 \x00")),

@@ -19,12 +19,13 @@ from hypothesis import strategies as st
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from qnav.runtime import state
-from qnav.runtime.frames import MapFrame
-from qnav.runtime.link import LinkError, SetpointPacker, parse_connection
+from qnav.core import model, state
+from qnav.core.frames import MapFrame
+from qnav.link import signing
+from qnav.link.endpoint import LinkError, parse_endpoint
+from qnav.link.packers import SetpointPacker
 from qnav.runtime.loop import ScalarFrame
 from qnav.runtime.loop_guard import LoopGuard
-from qnav.sim import model, signing
 
 coord = st.floats(min_value=-50.0, max_value=650.0, allow_nan=False, width=64)
 grid = st.integers(min_value=0, max_value=6).map(lambda i: 100.0 * i)  # ties are common on a grid
@@ -173,20 +174,20 @@ def test_scalar_frame_equals_map_frame(xy, offset, scale):
 
 
 @pytest.mark.parametrize(
-    ("url", "kind", "address"),
+    ("url", "kind", "host", "port", "baud"),
     [
-        ("udpin:127.0.0.1:14550", "udpin", "127.0.0.1:14550"),
-        ("udp:127.0.0.1:0", "udpin", "127.0.0.1:0"),
-        ("udpout:localhost:14550", "udpout", "localhost:14550"),
-        ("tcp:127.0.0.1:5760", "tcp", "127.0.0.1:5760"),
-        ("tcpin:127.0.0.1:5760", "tcpin", "127.0.0.1:5760"),
-        ("/dev/ttyUSB0,57600", "serial", "/dev/ttyUSB0"),
-        ("serial:/dev/ttyACM0:921600", "serial", "/dev/ttyACM0"),
+        ("udpin:127.0.0.1:14550", "udpin", "127.0.0.1", 14550, 115200),
+        ("udp:127.0.0.1:0", "udpin", "127.0.0.1", 0, 115200),
+        ("udpout:localhost:14550", "udpout", "localhost", 14550, 115200),
+        ("tcp:127.0.0.1:5760", "tcp", "127.0.0.1", 5760, 115200),
+        ("tcpin:127.0.0.1:5760", "tcpin", "127.0.0.1", 5760, 115200),
+        ("/dev/ttyUSB0,57600", "serial", "/dev/ttyUSB0", 0, 57600),
+        ("serial:/dev/ttyACM0:921600", "serial", "/dev/ttyACM0", 0, 921600),
     ],
 )
-def test_connection_strings(url, kind, address):
-    c = parse_connection(url)
-    assert (c.kind, c.address) == (kind, address)
+def test_connection_strings(url, kind, host, port, baud):
+    c = parse_endpoint(url)
+    assert (c.kind, c.host, c.port, c.baud) == (kind, host, port, baud)
 
 
 @pytest.mark.parametrize(
@@ -204,7 +205,7 @@ def test_connection_strings(url, kind, address):
 )
 def test_bad_connection_strings_are_one_line_errors(url):
     with pytest.raises(LinkError) as err:
-        parse_connection(url)
+        parse_endpoint(url)
     assert "\n" not in str(err.value)
 
 

@@ -33,8 +33,8 @@ import numpy, onnxruntime, pymavlink.mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 allowed = {m.split(".")[0] for m in sys.modules}
 import qnav.runtime
-import qnav.runtime.cli, qnav.runtime.demo, qnav.runtime.link, qnav.runtime.loop, qnav.runtime.run_cli
-from qnav.runtime.cli import build_parser
+import qnav.cli.main, qnav.cli.demo, qnav.link.link, qnav.runtime.loop, qnav.runtime.run_cli
+from qnav.cli.main import build_parser
 build_parser()  # every subcommand's arguments (what `qnav run` builds before running)
 from qnav.runtime.policy import OnnxPolicy
 OnnxPolicy(sys.argv[1]).single_state_runner().run()
@@ -67,7 +67,7 @@ def test_qnav_run_drives_the_sim_without_torch():
     candidates = [Scenario(seed=ev.EVAL_SEED + k, obstacles=4, kappa=0.0, max_steps=150) for k in range(10)]
     sim = start_sim(first_solved(load_onnx_policy(str(model_path())), candidates))
     code = """
-from qnav.runtime.cli import main
+from qnav.cli.main import main
 code = main(sys.argv[1:])
 assert "torch" not in sys.modules
 sys.exit(code)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from _sim_client import SimClient
 
-QNAV = [sys.executable, "-m", "qnav.runtime.cli"]
+QNAV = [sys.executable, "-m", "qnav.cli.main"]
 ENV = {**os.environ, "MAVLINK20": "1"}
 
 
@@ -110,7 +110,7 @@ def test_port_in_use_is_a_one_line_error_and_leaves_no_log(tmp_path):
     ("args", "words"),
     [
         (["--map", "no-such-map"], ["unknown map"]),
-        (["--obstacles", "9"], ["obstacle count"]),
+        (["--obstacles", "17"], ["obstacle count"]),
         (["--kappa", "-1"], ["kappa"]),
         (["--step-period", "0"], ["step period"]),
         (["--speedup", "-2"], ["speed-up"]),

@@ -19,7 +19,7 @@ from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk, Vehicle  # n
 from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.offboard import Offboard, PositionNedYaw  # noqa: E402
 from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
-from qnav.sim.protocol import RoverMode  # noqa: E402
+from qnav.link.protocol import RoverMode  # noqa: E402
 from qnav.sim.scenario import Scenario  # noqa: E402
 from qnav.sim.sitl import SimConfig, VehicleSim  # noqa: E402
 

@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 from _sim_client import SimClient
 from conftest import ref_ray_reading
-from qnav.runtime.frames import MapFrame
-from qnav.sim import model, protocol
-from qnav.sim.maps import load_map
+from qnav.core import model
+from qnav.core.frames import MapFrame
+from qnav.core.maps import load_map
+from qnav.link import protocol
+from qnav.link.protocol import mavlink
 from qnav.sim.perception import PerceptionConfig, PerceptionSim
-from qnav.sim.protocol import mavlink
 from qnav.sim.scenario import Scenario
 from qnav.sim.sitl import SimConfig, VehicleSim
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from qnav.runtime.errors import QnavError
-from qnav.runtime.frames import MapFrame
-from qnav.sim import model, protocol
+from qnav.core import model
+from qnav.core.errors import QnavError
+from qnav.core.frames import MapFrame
+from qnav.link import protocol
+from qnav.link.endpoint import LinkError, parse_endpoint
+from qnav.link.protocol import EventKind, mavlink
 from qnav.sim.clock import RealTimePacer, SimClock
-from qnav.sim.mavlink_frontend import EndpointError, parse_endpoint
-from qnav.sim.protocol import EventKind, mavlink
 
 
 @pytest.mark.parametrize("mask", [0x0DF8, 0x09F8, 0x0DFC, 0x05F8])
@@ -125,8 +126,8 @@ def test_endpoint_strings(text, kind, host, port):
     ["", "serial:/dev/tty", "udpin:127.0.0.1", "udpin:127.0.0.1:x", "udpout:h:0", "udpin:127.0.0.1:70000"],
 )
 def test_bad_endpoint_strings_are_one_line_errors(text):
-    with pytest.raises(EndpointError) as err:
-        parse_endpoint(text)
+    with pytest.raises(LinkError) as err:
+        parse_endpoint(text, serial=False)
     assert "\n" not in str(err.value)
 
 

@@ -16,7 +16,7 @@ import struct
 import numpy as np
 import pytest
 from _sim_client import SimClient
-from qnav.sim.protocol import mavlink
+from qnav.link.protocol import mavlink
 from qnav.sim.scenario import Scenario
 from qnav.sim.sitl import SimConfig, VehicleSim
 

@@ -6,10 +6,10 @@ import os
 
 import pytest
 from _sim_client import SimClient
-from qnav.sim import signing
-from qnav.sim.protocol import mavlink
+from qnav.link import signing
+from qnav.link.protocol import mavlink
+from qnav.link.signing import SignatureVerifier, SigningKeyError, Verdict
 from qnav.sim.scenario import Scenario
-from qnav.sim.signing import SignatureVerifier, SigningKeyError, Verdict
 from qnav.sim.sitl import SimConfig, VehicleSim
 
 KEY = bytes(range(32))

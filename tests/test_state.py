@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from qnav.runtime import state
+from qnav.core import state
 
 coord = st.floats(min_value=0.0, max_value=600.0, allow_nan=False, width=32)
 #: A coarse grid makes equal distances (ties) common.

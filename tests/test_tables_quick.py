@@ -16,7 +16,7 @@ MODEL = REPO / "models" / "qnav-default.onnx"
 @pytest.mark.skipif(not MODEL.is_file(), reason="no shipped model")
 def test_quick_tables_with_the_shipped_model(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "qnav.runtime.cli", "bench", "tables", "--quick", "--model", str(MODEL),
+        [sys.executable, "-m", "qnav.cli.main", "bench", "tables", "--quick", "--model", str(MODEL),
          "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=900,
     )

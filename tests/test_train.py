@@ -263,7 +263,7 @@ def test_cli_errors_are_one_line(tmp_path):
     for argv in (["train", "--config", str(bad), "--out", str(tmp_path / "r")],
                  ["eval", "--model", str(tmp_path / "missing.pt")],
                  ["train", "--config", str(tmp_path / "none.toml"), "--out", str(tmp_path / "r")]):
-        proc = subprocess.run([sys.executable, "-m", "qnav.runtime.cli", *argv], capture_output=True, text=True)
+        proc = subprocess.run([sys.executable, "-m", "qnav.cli.main", *argv], capture_output=True, text=True)
         assert proc.returncode != 0
         assert "Traceback" not in proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
@@ -271,8 +271,8 @@ def test_cli_errors_are_one_line(tmp_path):
 
 def test_training_reward_terms_by_hand():
     """World reward + length/distance costs of the nominal move + γΦ(s') − Φ(s) (Φ = 0 when terminal)."""
-    from qnav.runtime import state as S
-    from qnav.sim import model
+    from qnav.core import model
+    from qnav.core import state as S
 
     cfg = TrainConfig(length_cost=0.1, distance_cost=0.2, shaping=1.0, gamma=0.99)
     obs = np.zeros((2, S.STATE_DIM), dtype=np.float32)

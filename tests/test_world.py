@@ -7,12 +7,13 @@ import math
 
 import numpy as np
 import pytest
-from qnav.runtime import state as state_layout
-from qnav.runtime.errors import QnavError
-from qnav.sim import geometry, model
+from qnav.core import model
+from qnav.core import state as state_layout
+from qnav.core.errors import QnavError
+from qnav.core.maps import MapError
+from qnav.core.model import Outcome
+from qnav.sim import geometry
 from qnav.sim.lattice import lattice_shortest_path
-from qnav.sim.maps import MapError
-from qnav.sim.model import Outcome
 from qnav.sim.world import BatchWorld, StepResult, WorldConfig, WorldConfigError
 
 #: The polygon of the hand-made scenarios: x ∈ [310, 350], y ∈ [280, 320].

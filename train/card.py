@@ -32,9 +32,9 @@ def add_card_arguments(p: argparse.ArgumentParser) -> None:
 
 def cmd_card(args: argparse.Namespace) -> int:
     import torch
+    from qnav.core import model as M
+    from qnav.core.fileio import machine_description
     from qnav.export.onnx_export import export_checkpoint
-    from qnav.runtime.fileio import machine_description
-    from qnav.sim import model as M
     from qnav.train import evaluate as ev
     from qnav.train.checkpoint import load_checkpoint, save_checkpoint
     from qnav.train.dqn import TorchPolicy, network_from_checkpoint
@@ -100,7 +100,7 @@ def evaluate_card(policy, map_name: str, episodes: int, exact=None) -> dict:
     """The card's evaluations, ``episodes`` held-out episodes each, with and without the loop guard: the
     three scenarios at the paper's six balls (static also against the lattice and, with ``exact``, the
     exact optimum), and every ball count 0..6 in each scenario."""
-    from qnav.sim import model as M
+    from qnav.core import model as M
     from qnav.sim.world import WorldConfig
     from qnav.train import evaluate as ev
 
@@ -211,6 +211,6 @@ def _trained_counts(cfg: dict) -> list[int]:
 
 
 def _write(path: Path, text: str) -> None:
-    from qnav.runtime.fileio import atomic_write_text
+    from qnav.core.fileio import atomic_write_text
 
     atomic_write_text(path, text)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from qnav.runtime.errors import QnavError
+from qnav.core.errors import QnavError
 
 CHECKPOINT_FORMAT = "qnav-dqn-checkpoint"
 CHECKPOINT_VERSION = 1

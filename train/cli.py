@@ -8,7 +8,7 @@ import math
 import sys
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
+from qnav.core.errors import QnavError
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
@@ -97,7 +97,7 @@ def model_world_defaults(path: str, policy=None) -> dict:
         from qnav.runtime.policy import OnnxPolicy
 
         meta = (policy if isinstance(policy, OnnxPolicy) else OnnxPolicy(p)).metadata
-        from qnav.sim.maps import builtin_map_names, load_map
+        from qnav.core.maps import builtin_map_names, load_map
 
         name = meta.map_name if meta.map_name in builtin_map_names() else "default"
         if load_map(name).hash != meta.map_hash:
@@ -127,7 +127,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise QnavError("--episodes must be ≥ 1")
     policy = load_policy(args.model)
     defaults = model_world_defaults(args.model, policy)
-    from qnav.sim import model as M
+    from qnav.core import model as M
 
     wc = WorldConfig(
         map=args.map or defaults["map"],
@@ -189,7 +189,7 @@ def format_summary(s: dict) -> str:
 
 
 def _write_json(path: str, data) -> None:
-    from qnav.runtime.fileio import atomic_write_json
+    from qnav.core.fileio import atomic_write_json
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(path, data)

@@ -20,8 +20,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from qnav.runtime.errors import QnavError
-from qnav.sim import model
+from qnav.core import model
+from qnav.core.errors import QnavError
 
 
 class ConfigError(QnavError):

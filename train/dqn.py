@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from qnav.runtime import state as S
-from qnav.runtime.errors import QnavError
-from qnav.runtime.fileio import atomic_write_text, machine_description
-from qnav.sim import model
+from qnav.core import model
+from qnav.core import state as S
+from qnav.core.errors import QnavError
+from qnav.core.fileio import atomic_write_text, machine_description
 from qnav.sim.world import BatchWorld, WorldConfig
 from qnav.train import evaluate as ev
 from qnav.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint

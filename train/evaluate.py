@@ -12,8 +12,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from qnav.core.model import Outcome
 from qnav.sim import lattice
-from qnav.sim.model import Outcome
 from qnav.sim.world import BatchWorld, WorldConfig
 
 #: Default seed base of `qnav eval`: far from the training seeds (seed·2²⁰ + env) and the periodic
@@ -30,8 +30,8 @@ ExactFn = Callable[[BatchWorld, int, np.ndarray], tuple[float, float]]
 
 def guarded(policy, n: int):
     """The deployed planner for n parallel episodes: ``policy``'s Q-values with the loop guard."""
+    from qnav.core import model
     from qnav.runtime.loop_guard import GuardedPolicy
-    from qnav.sim import model
 
     return GuardedPolicy(policy, n, model.ACTIONS, model.B_GAIN)
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from qnav.runtime import state as S
-from qnav.sim import model
+from qnav.core import model
+from qnav.core import state as S
 from torch import nn
 
 

@@ -10,8 +10,8 @@ import math
 from pathlib import Path
 
 import numpy as np
-from qnav.runtime.errors import QnavError
-from qnav.runtime.fileio import atomic_write_bytes
+from qnav.core.errors import QnavError
+from qnav.core.fileio import atomic_write_bytes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -131,9 +131,10 @@ def _run_model_plot(args: argparse.Namespace) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from qnav.core import model
+    from qnav.core.state import build_states
     from qnav.runtime.policy import load_policy
-    from qnav.runtime.state import build_states
-    from qnav.sim import geometry, model
+    from qnav.sim import geometry
     from qnav.sim.world import BatchWorld, WorldConfig
     from qnav.train import evaluate as ev
     from qnav.train.cli import model_world_defaults

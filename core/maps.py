@@ -21,7 +21,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from qnav.runtime.errors import QnavError
+from qnav.core.errors import QnavError
 
 MAP_FORMAT_VERSION = 1
 #: Vertices closer than this (px) count as repeated; cross products below it as collinear.
@@ -141,7 +141,7 @@ def parse_map(data: object, source: str = "map") -> Map:
 
 def builtin_map_names() -> list[str]:
     """Names of the maps that ship with qnav."""
-    folder = resources.files("qnav.sim") / "maps"
+    folder = resources.files("qnav.core") / "maps"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
 
 
@@ -164,7 +164,7 @@ def load_map(name_or_path: str | Path | Map = "default") -> Map:
         if text_name not in builtin_map_names():
             raise MapError(f"unknown map {text_name!r} (built-in maps: {', '.join(builtin_map_names())})")
         source = f"{text_name}.json"
-        text = (resources.files("qnav.sim") / "maps" / source).read_text()
+        text = (resources.files("qnav.core") / "maps" / source).read_text()
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:

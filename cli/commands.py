@@ -21,7 +21,7 @@ def _lazy(module: str, attr: str) -> Callable:
         try:
             mod = importlib.import_module(module)
         except ImportError as exc:
-            from qnav.runtime.errors import QnavError
+            from qnav.core.errors import QnavError
 
             missing = getattr(exc, "name", None) or str(exc)
             raise QnavError(f"this command needs {missing!r}: pip install 'qnav[train]'") from None
@@ -43,7 +43,8 @@ def register(commands: dict) -> None:
     commands["sim"] = ("run the SITL vehicle simulator: the paper's world as an ArduPilot-Rover-like MAVLink 2 "
                        "vehicle (or, with --perception, as virtual sensors beside another vehicle)",
                        sim_cli.add_arguments, _run_sim)
-    from qnav.runtime import demo, run_cli  # import-light: they only declare arguments
+    from qnav.cli import demo  # import-light: they only declare arguments
+    from qnav.runtime import run_cli
 
     commands["run"] = ("the companion-computer runtime: drive a MAVLink vehicle with an exported .onnx model "
                        "(torch-free)", run_cli.add_arguments, run_cli.run)

@@ -26,8 +26,8 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from qnav.runtime import state as S
-from qnav.runtime.errors import QnavError
+from qnav.core import state as S
+from qnav.core.errors import QnavError
 
 METADATA_KEY = "qnav"
 METADATA_SCHEMA = 1

@@ -13,7 +13,7 @@ import platform
 import tempfile
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
+from qnav.core.errors import QnavError
 
 _FILE_MODE = 0o644
 

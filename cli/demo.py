@@ -29,7 +29,7 @@ import time
 import zlib
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
+from qnav.core.errors import QnavError
 
 SHIPPED_MODEL = Path("models") / "qnav-default.onnx"
 DEFAULT_OUT = Path("runs") / "demo"
@@ -152,8 +152,9 @@ def _ring(img, centre, radius: float, width: float, color) -> None:
 def render_path_png(sim_summary: dict, world_map, path: Path, episode: int = -1) -> None:
     """Draw one episode of a sim summary on its map and write a PNG (atomically)."""
     import numpy as np
-    from qnav.sim import geometry, model
-    from qnav.sim.tlog import atomic_write_bytes
+    from qnav.core import model
+    from qnav.link.tlog import atomic_write_bytes
+    from qnav.sim import geometry
 
     ep = sim_summary["episodes"][episode]
     w, h = round(world_map.width), round(world_map.height)
@@ -213,9 +214,9 @@ def encode_png(rgb) -> bytes:
 # ------------------------------------------------------------------------------------------ handler
 def run(args: argparse.Namespace) -> int:
     """Handler of ``qnav demo``: 0 when the robot reached the goal."""
+    from qnav.link.tlog import prepare_log_dir
     from qnav.runtime.run_cli import drive, format_result, load_onnx_policy, progress_printer
     from qnav.sim.scenario import load_scenario
-    from qnav.sim.tlog import prepare_log_dir
 
     model = Path(args.model) if args.model else shipped_model_path()
     if model is None:

@@ -16,8 +16,8 @@ import threading
 import time
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
-from qnav.runtime.fileio import atomic_write_bytes, atomic_write_json
+from qnav.core.errors import QnavError
+from qnav.core.fileio import atomic_write_bytes, atomic_write_json
 
 _TS = struct.Struct(">Q")
 

@@ -27,8 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from qnav.runtime.errors import QnavError
-from qnav.sim.mavwire import CHECKSUM_LEN, HEADER_V2_LEN, IFLAG_SIGNED, MAGIC_V2, SIGNATURE_LEN
+from qnav.core.errors import QnavError
+from qnav.link.mavwire import CHECKSUM_LEN, HEADER_V2_LEN, IFLAG_SIGNED, MAGIC_V2, SIGNATURE_LEN
 
 KEY_LEN = 32
 #: Signing timestamps count 10 µs ticks since 2015-01-01 00:00:00 UTC.

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from importlib import metadata
 
-from qnav.runtime.errors import QnavError
+from qnav.core.errors import QnavError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -36,7 +36,7 @@ def _cmd_version(args: argparse.Namespace) -> int:
 
 
 def _cmd_maps(args: argparse.Namespace) -> int:
-    from qnav.sim.maps import builtin_map_names, load_map
+    from qnav.core.maps import builtin_map_names, load_map
 
     names = [args.map] if args.map else builtin_map_names()
     for name in names:
@@ -55,7 +55,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
 
 def _register_optional() -> None:
     """Subcommands living in other subpackages register themselves here (lazy, import-light)."""
-    from qnav.runtime import commands
+    from qnav.cli import commands
 
     commands.register(COMMANDS)
 

@@ -8,7 +8,7 @@ by side so that the sim and the runtime cannot disagree on units or axes.
 Per-step telemetry (one world step, all with the same ``time_boot_ms`` T from the sim clock), in order:
 
 1. 8 × DISTANCE_SENSOR: ``id`` i = 0..7, ``orientation`` MAV_SENSOR_ROTATION_YAW_{45·i} (sensor i at
-   compass bearing 45·i°, :data:`qnav.sim.model.SENSOR_DIRECTIONS`), distances in cm;
+   compass bearing 45·i°, :data:`qnav.core.model.SENSOR_DIRECTIONS`), distances in cm;
    ``max_distance`` = d_max, ``current_distance`` = d_max when nothing is in range;
 2. one OBSTACLE_DISTANCE_3D per dynamic ball (``obstacle_id`` = ball index, MAV_FRAME_LOCAL_NED,
    x = north, y = east, z = down in metres);
@@ -32,9 +32,9 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from qnav.runtime.frames import MapFrame
-from qnav.sim import model
-from qnav.sim.fastpack import MessagePacker
+from qnav.core import model
+from qnav.core.frames import MapFrame
+from qnav.link.packers import MessagePacker
 
 # ------------------------------------------------------------------------------------------- identities
 #: The simulated vehicle: system 1, autopilot component 1 (ArduPilot Rover look).
@@ -163,7 +163,7 @@ def encode_world_set(
     """The world set of one step: 8 DISTANCE_SENSOR, OBSTACLE_DISTANCE_3D per ball, DEBUG_VECT GOAL.
 
     ``streams`` limits the set to those message ids (None: all three). The messages are
-    :class:`~qnav.sim.fastpack.Packed` stand-ins, packed by pre-built packers (``mav`` is not used to
+    :class:`~qnav.link.packers.Packed` stand-ins, packed by pre-built packers (``mav`` is not used to
     build them; the link's encoder packs them).
     """
     out: list = []
@@ -334,7 +334,7 @@ CAPABILITIES = (
 
 
 #: AUTOPILOT_VERSION.uid2 of qnav sim: this ASCII tag, then the first 8 bytes of the map's sha256 content
-#: hash (:attr:`qnav.sim.maps.Map.hash`), zero padded to 18 bytes. A vehicle without the tag (a real
+#: hash (:attr:`qnav.core.maps.Map.hash`), zero padded to 18 bytes. A vehicle without the tag (a real
 #: autopilot: uid2 is zeros or the board's id) says nothing about its map.
 MAP_UID2_TAG = b"QNAVMAP1"
 MAP_UID2_HASH_BYTES = 8

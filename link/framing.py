@@ -1,0 +1,165 @@
+"""Frames out of untrusted bytes: the one scanner every qnav MAVLink endpoint reads with, and its counters.
+
+A candidate frame starts at a magic byte (``FD`` MAVLink 2, ``FE`` MAVLink 1) and is as long as its header
+says (:func:`qnav.link.mavwire.frame_length`). Before anything is decoded its X.25 CRC (with the message's
+CRC_EXTRA) is checked in C; a candidate that fails, or that pymavlink then refuses, is not a frame, and the
+scan resumes at the next magic byte after its first byte — never by decoding again at every offset — so a
+datagram costs time linear in its length whatever it holds. Unknown message ids (no CRC_EXTRA to check) are
+counted and skipped whole. With a ``wanted`` set, a frame whose id is not in it but whose CRC is good is
+counted as ``skipped`` and never decoded. With a :class:`~qnav.link.signing.SignatureVerifier` a frame is
+delivered only if its signature is accepted; it is logged (``.tlog``) before that check, as received.
+
+:class:`LinkStats` counts, per link:
+
+* ``datagrams`` reads (UDP datagrams or TCP chunks), ``bytes_in`` their bytes;
+* ``frames_in`` frames delivered (decoded, signature accepted), ``skipped`` good frames not wanted;
+* ``junk_bytes`` bytes that were no part of a good frame, ``bad_frames`` candidates that failed their CRC or
+  decode, ``truncated`` datagrams that ended inside a frame, ``oversize`` stream buffers dropped for
+  holding more than any frame needs, ``unknown_ids`` frames of ids outside the dialect,
+  ``rejected_signing`` frames the verifier refused;
+* ``frames_out`` frames sent, ``send_errors`` failed sends.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from qnav.link import signing
+from qnav.link.mavwire import (
+    CHECKSUM_LEN,
+    IFLAG_SIGNED,
+    MAGIC_V2,
+    SIGNATURE_LEN,
+    frame_length,
+    next_magic,
+    x25_crc,
+)
+from qnav.link.tlog import TlogWriter
+
+#: A stream buffer never needs more than this to hold one frame (a frame is at most 280 bytes); a peer that
+#: leaves more undecodable bytes pending has them dropped (counted as ``oversize`` and junk).
+MAX_PENDING = 4096
+
+_CRC_EXTRA = {msgid: info.crc_extra for msgid, info in mavlink.mavlink_map.items()}
+
+
+@dataclass
+class LinkStats:
+    """Receive and send counters of one link (the run and episode summaries carry them)."""
+
+    datagrams: int = 0
+    bytes_in: int = 0
+    frames_in: int = 0
+    skipped: int = 0
+    junk_bytes: int = 0
+    bad_frames: int = 0
+    truncated: int = 0
+    oversize: int = 0
+    unknown_ids: int = 0
+    rejected_signing: int = 0
+    frames_out: int = 0
+    send_errors: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+def message_id(frame: bytes) -> int:
+    """The message id of a complete frame (MAVLink 1 or 2)."""
+    if frame[0] == MAGIC_V2:
+        return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    return frame[5]
+
+
+def crc_ok(frame: bytes, msgid: int) -> bool | None:
+    """Whether the frame's checksum is right; None when the id is unknown (no CRC_EXTRA to check with)."""
+    extra = _CRC_EXTRA.get(msgid)
+    if extra is None:
+        return None
+    end = len(frame) - (SIGNATURE_LEN if frame[0] == MAGIC_V2 and frame[2] & IFLAG_SIGNED else 0)
+    start = end - CHECKSUM_LEN
+    return x25_crc(frame[1:start] + bytes((extra,))) == int.from_bytes(frame[start:end], "little")
+
+
+#: What the scanner hands on: (decoded message, its raw frame).
+Deliver = Callable[[object, bytes], None]
+
+
+class FrameScanner:
+    """Cuts frames out of bytes, checks, decodes, verifies and logs them, counting into ``stats``."""
+
+    def __init__(
+        self,
+        stats: LinkStats,
+        verifier: signing.SignatureVerifier | None = None,
+        tlog: TlogWriter | None = None,
+        wanted: frozenset[int] | None = None,
+    ):
+        self.stats = stats
+        self.verifier = verifier
+        self.tlog = tlog
+        self.wanted = wanted
+        self._decoder = mavlink.MAVLink(None)  # never given a key: signatures are the verifier's
+
+    def scan(self, buf: bytes | bytearray, deliver: Deliver, final: bool) -> int:
+        """Deliver every good frame of ``buf`` in order; returns the bytes consumed.
+
+        ``final``: ``buf`` is a whole datagram (whatever is left at its end is junk, and the datagram
+        counts as ``truncated``); otherwise an incomplete frame at the end stays for the next read.
+        """
+        stats = self.stats
+        i, n = 0, len(buf)
+        while i < n:
+            total = frame_length(buf, i)
+            if total < 0:
+                nxt = next_magic(buf, i + 1)
+                stats.junk_bytes += nxt - i
+                i = nxt
+                continue
+            if total == 0 or n - i < total:
+                break
+            frame = bytes(buf[i : i + total])
+            msgid = message_id(frame)
+            good = crc_ok(frame, msgid)
+            if good is None:
+                stats.unknown_ids += 1
+                i += total
+                continue
+            if not good:
+                stats.bad_frames += 1
+                nxt = next_magic(buf, i + 1)
+                stats.junk_bytes += nxt - i
+                i = nxt
+                continue
+            if self.wanted is not None and msgid not in self.wanted:
+                stats.skipped += 1
+                i += total
+                if self.tlog is not None:
+                    self.tlog.write(frame)
+                continue
+            try:
+                msg = self._decoder.decode(bytearray(frame))
+            except Exception:  # MAVError and anything else a hostile frame provokes
+                stats.bad_frames += 1
+                nxt = next_magic(buf, i + 1)
+                stats.junk_bytes += nxt - i
+                i = nxt
+                continue
+            i += total
+            if self.tlog is not None:
+                self.tlog.write(frame)
+            if self.verifier is not None and self.verifier.check(frame) is not signing.Verdict.ACCEPTED:
+                stats.rejected_signing += 1
+                continue
+            stats.frames_in += 1
+            deliver(msg, frame)
+        if final and i < n:
+            stats.truncated += 1
+            stats.junk_bytes += n - i
+            return n
+        return i

@@ -1,0 +1,227 @@
+"""One MAVLink endpoint: a transport, the frame scanner, an encoder, signing and a tlog.
+
+The sim's vehicle and perception front ends and the runtime's companion link are all a :class:`MavlinkLink`:
+the same connection strings (:mod:`qnav.link.endpoint`), the same defensive receive path
+(:class:`qnav.link.framing.FrameScanner`: CRC before decode, resync at the next magic byte, signature
+checked before any stream timestamp is recorded), the same counters (:class:`qnav.link.framing.LinkStats`).
+A UDP datagram is scanned on its own (a truncated frame cannot swallow the next datagram); a stream keeps
+at most :data:`qnav.link.framing.MAX_PENDING` bytes of an unfinished frame per peer.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import socket
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from qnav.link import signing
+from qnav.link.endpoint import EndpointSpec, open_transport, parse_endpoint
+from qnav.link.framing import MAX_PENDING, FrameScanner, LinkStats
+from qnav.link.tlog import TlogWriter
+
+
+@dataclass
+class Incoming:
+    """One accepted message: the decoded message, its raw frame, who sent it and when it was read."""
+
+    msg: object
+    frame: bytes
+    peer: object
+    t_ns: int = 0
+    link: MavlinkLink | None = field(default=None, repr=False)
+
+
+class MavlinkLink:
+    """One MAVLink endpoint speaking as (system_id, component_id).
+
+    ``tlog``: a :class:`TlogWriter` to share (the caller closes it) or a path (the link writes and closes
+    it). ``wanted``: message ids worth decoding (others with a good CRC are skipped undecoded).
+    ``serial``: whether a serial device is an acceptable endpoint.
+    """
+
+    def __init__(
+        self,
+        endpoint: str | EndpointSpec,
+        system_id: int,
+        component_id: int,
+        signing_key: bytes | None = None,
+        link_id: int = 0,
+        tlog: TlogWriter | str | Path | None = None,
+        wanted: frozenset[int] | None = None,
+        serial: bool = True,
+    ):
+        spec = endpoint if isinstance(endpoint, EndpointSpec) else parse_endpoint(endpoint, serial=serial)
+        self.system_id, self.component_id = system_id, component_id
+        self._own_tlog = tlog is not None and not isinstance(tlog, TlogWriter)
+        self.tlog = TlogWriter(tlog) if self._own_tlog else tlog  # type: ignore[arg-type]
+        self.transport = open_transport(spec)
+        self.encoder = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        if signing_key is not None:
+            signing.configure_outgoing(self.encoder, signing_key, link_id)
+        self.verifier = signing.SignatureVerifier(signing_key) if signing_key is not None else None
+        self.stats = LinkStats()
+        self.scanner = FrameScanner(self.stats, self.verifier, self.tlog, wanted)
+        self._pending: dict[object, bytearray] = {}
+        self._closed = False
+
+    @property
+    def url(self) -> str:
+        """The endpoint as opened (with the bound port where ``:0`` was asked for)."""
+        return self.transport.spec.url
+
+    @property
+    def peers(self) -> list:
+        return self.transport.peers
+
+    def sockets(self) -> list:
+        return self.transport.sockets()
+
+    # -------------------------------------------------------------------------------- receive
+    def receive(self, sock: object) -> list[Incoming]:
+        """Read what ``sock`` has and return the accepted messages in arrival order."""
+        out: list[Incoming] = []
+        for data, peer, t_ns in self.transport.read(sock):
+            self._take(data, peer, t_ns, out)
+        return out
+
+    def poll(self, timeout: float) -> list[Incoming]:
+        """Wait up to ``timeout`` s for data on this link, then receive what is there."""
+        try:
+            ready, _, _ = select.select(self.sockets(), [], [], max(0.0, timeout))
+        except (InterruptedError, ValueError, OSError):
+            return []
+        out: list[Incoming] = []
+        for sock in ready:
+            out += self.receive(sock)
+        return out
+
+    def decode(self, data: bytes, peer: object = None, t_ns: int = 0) -> list[Incoming]:
+        """The accepted messages of one datagram's worth of bytes (what a UDP read does with them)."""
+        out: list[Incoming] = []
+        self.stats.datagrams += 1
+        self.stats.bytes_in += len(data)
+        self.scanner.scan(data, lambda msg, frame: out.append(Incoming(msg, frame, peer, t_ns, self)), final=True)
+        return out
+
+    def _take(self, data: bytes, peer: object, t_ns: int, out: list[Incoming]) -> None:
+        stats = self.stats
+        stats.datagrams += 1
+        stats.bytes_in += len(data)
+        transport = self.transport
+
+        def deliver(msg: object, frame: bytes) -> None:
+            transport.confirm_peer(peer)
+            out.append(Incoming(msg, frame, peer, t_ns, self))
+
+        if not transport.stream:
+            self.scanner.scan(data, deliver, final=True)
+            return
+        buf = self._pending.setdefault(peer, bytearray())
+        buf += data
+        del buf[: self.scanner.scan(buf, deliver, final=False)]
+        if len(buf) > MAX_PENDING:
+            stats.oversize += 1
+            stats.junk_bytes += len(buf)
+            buf.clear()
+
+    # ----------------------------------------------------------------------------------- send
+    def pack(self, msg) -> bytes:
+        """Pack a message (pymavlink's or a :class:`qnav.link.packers.Packed`) with this link's identity,
+        sequence number and signing; the signing timestamp never lags the wall clock."""
+        enc = self.encoder
+        if enc.signing.sign_outgoing:
+            enc.signing.timestamp = max(enc.signing.timestamp, signing.timestamp_now())
+        frame = msg.pack(enc)
+        enc.seq = (enc.seq + 1) % 256
+        return frame
+
+    def send(self, msgs: Sequence) -> list[bytes]:
+        """Pack and send messages (coalesced into datagrams) and log them; returns the frames."""
+        frames = [self.pack(m) for m in msgs]
+        self.send_frames(frames)
+        return frames
+
+    def send_one(self, msg) -> bytes:
+        """:meth:`send` of one message; returns its frame."""
+        return self.send((msg,))[0]
+
+    def send_frames(self, frames: Sequence[bytes]) -> None:
+        """Send already packed frames (own or forwarded) and log them."""
+        if not frames:
+            return
+        self.stats.frames_out += len(frames)
+        self.stats.send_errors += self.transport.send(frames)
+        if self.tlog is not None:
+            self.tlog.write_many(list(frames))
+
+    def write(self, frame: bytes) -> None:
+        """Put one frame on the wire, not logged (the runtime's hot path logs after its timing)."""
+        self.stats.frames_out += 1
+        self.stats.send_errors += self.transport.send((frame,))
+
+    def log(self, frame: bytes) -> None:
+        if self.tlog is not None:
+            self.tlog.write(frame)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.transport.close()
+        if self._own_tlog and self.tlog is not None:
+            self.tlog.close()
+
+
+class Waker:
+    """A socket pair that interrupts :func:`wait_readable` from another thread."""
+
+    def __init__(self) -> None:
+        self._r, self._w = socket.socketpair()
+        self._r.setblocking(False)
+        self._w.setblocking(False)
+
+    @property
+    def socket(self) -> socket.socket:
+        return self._r
+
+    def wake(self) -> None:
+        with contextlib.suppress(OSError):
+            self._w.send(b"\0")
+
+    def drain(self) -> None:
+        try:
+            while self._r.recv(4096):
+                pass
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        self._r.close()
+        self._w.close()
+
+
+def wait_readable(
+    links: Sequence[MavlinkLink], timeout: float, waker: Waker | None = None
+) -> list[tuple[MavlinkLink, object]]:
+    """Block until a link socket is readable (or timeout / wake); returns (link, socket) pairs."""
+    owner: dict[object, MavlinkLink] = {}
+    for link in links:
+        for s in link.sockets():
+            owner[s] = link
+    rlist: list = list(owner)
+    if waker is not None:
+        rlist.append(waker.socket)
+    try:
+        ready, _, _ = select.select(rlist, [], [], max(0.0, timeout))
+    except (InterruptedError, ValueError, OSError):
+        return []
+    if waker is not None and waker.socket in ready:
+        waker.drain()
+    return [(owner[s], s) for s in ready if s in owner]
