@@ -479,8 +479,8 @@ def format_table(rows: list[dict], label: str) -> str:
 
 
 def default_model() -> Path:
-    from qnav.cli.demo import shipped_model_path
     from qnav.core.errors import QnavError
+    from qnav.core.shipped import shipped_model_path
 
     path = shipped_model_path()
     if path is None:
@@ -543,10 +543,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"results: {args.json}")
     return 0
 
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    from qnav.cli.main import main
-
-    sys.exit(main(["bench", "latency", *sys.argv[1:]]))

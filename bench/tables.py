@@ -224,7 +224,7 @@ def make_act(cfg: TablesConfig):
         policy = LatticePolicy(cfg.map)
         return policy.act, None, "DQN stand-in (lattice oracle)"
     try:
-        from qnav.runtime.policy import load_policy  # type: ignore[import-not-found]
+        from qnav.train.evaluate import load_policy  # type: ignore[import-not-found]
     except ImportError as exc:
         raise TablesError(f"cannot load the DQN: qnav.runtime.policy is not available ({exc})") from None
     import inspect

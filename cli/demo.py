@@ -30,19 +30,10 @@ import zlib
 from pathlib import Path
 
 from qnav.core.errors import QnavError
+from qnav.core.shipped import SHIPPED_MODEL, shipped_model_path
 
-SHIPPED_MODEL = Path("models") / "qnav-default.onnx"
 DEFAULT_OUT = Path("runs") / "demo"
 _ENDPOINT = re.compile(r"on (udpin:127\.0\.0\.1:(\d+))")
-
-
-def shipped_model_path() -> Path | None:
-    """The shipped model: ./models/qnav-default.onnx, else the one in the source tree of this package."""
-    for base in (Path.cwd(), Path(__file__).resolve().parents[1]):
-        candidate = base / SHIPPED_MODEL
-        if candidate.is_file():
-            return candidate
-    return None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

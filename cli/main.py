@@ -1,4 +1,9 @@
-"""The ``qnav`` command. Subcommands import their modules lazily so the runtime never pulls in torch."""
+"""The ``qnav`` command: a table of subcommands; only the one being run has its module imported.
+
+``qnav --help`` imports no subcommand module at all; ``qnav run …`` imports the runtime's argument module
+and nothing of training, planning or benchmarking (a test holds it to that). Each subcommand lives in the
+room that owns it (:data:`SUBCOMMANDS`); what a handler needs from another room is handed to it here.
+"""
 
 from __future__ import annotations
 
@@ -9,11 +14,13 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import importlib
 import sys
 from collections.abc import Callable, Sequence
-from importlib import metadata
+from dataclasses import dataclass
 
 from qnav.core.errors import QnavError
+from qnav.core.version import qnav_version
 
 
 class _Parser(argparse.ArgumentParser):
@@ -23,15 +30,57 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def qnav_version() -> str:
-    try:
-        return metadata.version("qnav")
-    except metadata.PackageNotFoundError:  # running from a source tree without installing
-        return "0+unknown"
+@dataclass(frozen=True)
+class Subcommand:
+    """Where a subcommand lives: its module, the function adding its arguments and its handler."""
+
+    help: str
+    module: str
+    add_arguments: str
+    handler: str
+    #: The extra this subcommand needs when its module cannot be imported.
+    extra: str = "train"
+
+
+SUBCOMMANDS: dict[str, Subcommand] = {
+    "train": Subcommand("train a Dueling Double DQN planner", "qnav.train.cli", "add_train_arguments", "cmd_train"),
+    "eval": Subcommand("evaluate a model (.pt or .onnx) on seeded episodes", "qnav.train.cli", "add_eval_arguments",
+                       "cmd_eval"),
+    "export": Subcommand("export a checkpoint to a verified, self-describing ONNX model", "qnav.export.cli",
+                         "add_export_arguments", "cmd_export"),
+    "card": Subcommand("build the shipped model (.pt, .onnx) and its model card from a training run",
+                       "qnav.export.card", "add_card_arguments", "cmd_card"),
+    "sim": Subcommand("run the SITL vehicle simulator: the paper's world as an ArduPilot-Rover-like MAVLink 2 "
+                      "vehicle (or, with --perception, as virtual sensors beside another vehicle)",
+                      "qnav.sim.cli", "add_arguments", "run_sim", extra="base"),
+    "run": Subcommand("the companion-computer runtime: drive a MAVLink vehicle with an exported .onnx model "
+                      "(torch-free)", "qnav.runtime.run_cli", "add_arguments", "run", extra="base"),
+    "demo": Subcommand("the whole system in one command: `qnav sim` + `qnav run` with the shipped model; writes "
+                       "runs/demo/", "qnav.cli.demo", "add_arguments", "run", extra="base"),
+    "plot": Subcommand("pictures: `policy` (greedy action quiver and max-Q), `episodes` (evaluated paths) and "
+                       "`training` (a run's curve)", "qnav.train.plot", "add_arguments", "run"),
+    "bench": Subcommand("benchmarks: `latency` (runtime step) and `tables` (the paper's comparison tables)",
+                        "qnav.bench.cli", "add_arguments", "run", extra="all"),
+    "maps": Subcommand("list the built-in maps (or check one map file) with their content hashes", "qnav.cli.main",
+                       "_maps_arguments", "_cmd_maps", extra="base"),
+    "version": Subcommand("print the qnav version (deprecated: use `qnav --version`)", "qnav.cli.main",
+                          "_no_arguments", "_cmd_version", extra="base"),
+}
+#: Handlers that take a planner from the planners room (the exact optimum): handed in here, the top.
+_WITH_EXACT = {"eval", "card"}
+
+
+def _no_arguments(p: argparse.ArgumentParser) -> None:
+    """No options."""
+
+
+def _maps_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("map", nargs="?", help="map name or path to validate")
 
 
 def _cmd_version(args: argparse.Namespace) -> int:
     print(f"qnav {qnav_version()}")
+    print("qnav: note: `qnav version` is deprecated, use `qnav --version`", file=sys.stderr)
     return 0
 
 
@@ -45,36 +94,63 @@ def _cmd_maps(args: argparse.Namespace) -> int:
     return 0
 
 
-#: Registry of subcommands: name → (help, add-arguments, handler). Later modules extend it.
-COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
-    "version": ("print the qnav version", lambda p: None, _cmd_version),
-    "maps": ("list the built-in maps (or check one map file) with their content hashes",
-             lambda p: p.add_argument("map", nargs="?", help="map name or path to validate"), _cmd_maps),
-}
+def _import(name: str, sub: Subcommand):
+    try:
+        return importlib.import_module(sub.module)
+    except ImportError as exc:
+        missing = getattr(exc, "name", None) or str(exc)
+        raise QnavError(f"`qnav {name}` needs {missing!r}: pip install 'qnav[{sub.extra}]'") from None
 
 
-def _register_optional() -> None:
-    """Subcommands living in other subpackages register themselves here (lazy, import-light)."""
-    from qnav.cli import commands
+def _exact_bound(args: argparse.Namespace):
+    """The exact-optimum comparison of ``qnav eval --exact`` and ``qnav card``: a planner (scipy)."""
+    if not getattr(args, "exact", True):
+        return None
+    from qnav.planners.bounds import against_exact
 
-    commands.register(COMMANDS)
+    return against_exact
 
 
-def build_parser() -> argparse.ArgumentParser:
-    _register_optional()
+def _handler(name: str, sub: Subcommand) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        fn = getattr(_import(name, sub), sub.handler)
+        if name in _WITH_EXACT:
+            return fn(args, exact=_exact_bound(args))
+        return fn(args)
+
+    return run
+
+
+def _chosen(argv: Sequence[str]) -> str | None:
+    """The subcommand named on the command line (the first word that is not an option), if any."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in SUBCOMMANDS else None
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; only the chosen subcommand (every one when ``argv`` is None) gets its arguments."""
+    chosen = None if argv is None else _chosen(argv)
     parser = _Parser(prog="qnav", description="Real-time DQN path planning: train, export, simulate, run.")
     parser.add_argument("--version", action="version", version=f"qnav {qnav_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for name, (help_text, add_args, handler) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        add_args(p)
-        p.set_defaults(handler=handler)
+    for name, spec in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=spec.help, description=spec.help)
+        if argv is None or name == chosen:
+            getattr(_import(name, spec), spec.add_arguments)(p)
+        p.set_defaults(handler=_handler(name, spec))
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        parser = build_parser(argv)
+    except QnavError as exc:
+        print(f"qnav: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     args = parser.parse_args(argv)
     try:
         return int(args.handler(args) or 0)

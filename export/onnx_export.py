@@ -127,14 +127,6 @@ class ExportReport:
     int8: dict | None = None
 
 
-def trained_ball_counts(cfg: dict) -> list[int]:
-    """The ball counts a training config's episodes had: those with a positive weight, else its n_balls."""
-    weights = cfg.get("ball_count_weights") or []
-    if weights:
-        return [c for c, w in enumerate(weights) if w > 0]
-    return [int(cfg.get("n_balls", 4))]
-
-
 def export_checkpoint(
     checkpoint: str | Path,
     out: str | Path,
@@ -147,11 +139,12 @@ def export_checkpoint(
     """Export ``checkpoint`` to ``out`` (atomically), after verifying ORT against torch."""
     import onnx
     import torch
-    from qnav.cli.main import qnav_version
     from qnav.core import model as M
     from qnav.core.frames import DEFAULT_SCALE_M_PER_PX
     from qnav.core.maps import load_map
+    from qnav.core.version import qnav_version
     from qnav.train.checkpoint import load_checkpoint
+    from qnav.train.config import trained_ball_counts
     from qnav.train.dqn import TorchPolicy, network_from_checkpoint
 
     out = Path(out)

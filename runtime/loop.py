@@ -1080,7 +1080,7 @@ class Companion:
 
     # --------------------------------------------------------------------------------- summary
     def summary(self) -> dict:
-        from qnav.cli.main import qnav_version
+        from qnav.core.version import qnav_version
 
         v = self.vehicle
         link = self.link

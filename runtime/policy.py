@@ -126,19 +126,3 @@ class SingleStateRunner:
                 self.state[:] = rows[i % len(rows)]
             self.run()
         self.state[:] = 0.0
-
-
-def load_policy(path: str | Path):
-    """Load an ``.onnx`` model (torch-free) or a ``.pt`` checkpoint (needs the train extra)."""
-    p = Path(path)
-    if p.suffix == ".onnx":
-        return OnnxPolicy(p)
-    if p.suffix == ".pt":
-        try:
-            from qnav.train.dqn import load_torch_policy
-        except ImportError:
-            raise ModelLoadError(f"{p}: torch checkpoints need the train extra (pip install 'qnav[train]')") from None
-        return load_torch_policy(p)[0]
-    if not p.exists():
-        raise ModelLoadError(f"model not found: {p}")
-    raise ModelLoadError(f"{p}: unknown model type (expected .onnx or .pt)")

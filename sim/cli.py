@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
 import threading
 
 from qnav.link.signing import add_signing_arguments
@@ -183,13 +182,3 @@ def run_sim(args: argparse.Namespace) -> int:
     print(service.farewell(), flush=True)
     return 0
 
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m qnav.sim.cli`` = ``qnav sim``."""
-    from qnav.cli.main import main as qnav_main
-
-    return qnav_main(["sim", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

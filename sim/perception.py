@@ -27,10 +27,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from qnav.cli.main import qnav_version
 from qnav.core import model
 from qnav.core.errors import QnavError
 from qnav.core.model import Outcome
+from qnav.core.version import qnav_version
 from qnav.link import protocol
 from qnav.link.link import Incoming, MavlinkLink
 from qnav.link.protocol import EventKind, mavlink

@@ -140,10 +140,17 @@ def test_unknown_subcommand_and_no_subcommand() -> None:
 
 
 def test_main_returns_exit_codes_in_process(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["version"]) == 0
+    assert cli.main(["maps"]) == 0
     assert cli.main(["maps", "atlantis"]) != 0
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "unknown map" in err
+
+
+def test_version_subcommand_is_a_deprecated_alias(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["version"]) == 0
+    out, err = capsys.readouterr()
+    assert out.strip() == f"qnav {cli.qnav_version()}"
+    assert "deprecated" in err and "qnav --version" in err
 
 
 @pytest.mark.parametrize(("balls", "noted"), [(10, True), (6, False)])

@@ -1,9 +1,8 @@
-"""Handlers of ``qnav train``, ``qnav eval`` and ``qnav plot`` (torch is imported only where needed)."""
+"""Arguments and handlers of ``qnav train`` and ``qnav eval`` (torch is imported only where needed)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -103,8 +102,8 @@ def model_world_defaults(path: str, policy=None) -> dict:
         if load_map(name).hash != meta.map_hash:
             raise QnavError(f"{p}: trained on map {meta.map_name!r} which is not available here")
         return {"map": name, "max_trained_balls": meta.max_trained_balls}
-    from qnav.export.onnx_export import trained_ball_counts
     from qnav.train.checkpoint import load_checkpoint
+    from qnav.train.config import trained_ball_counts
 
     cfg = load_checkpoint(p).get("config", {})
     return {"map": cfg.get("map", "default"), "max_trained_balls": max(trained_ball_counts(cfg))}
@@ -118,10 +117,12 @@ def more_balls_than_trained(n_balls: int, max_trained: int) -> str | None:
             "its obstacle slots beyond that never held a ball in training")
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from qnav.runtime.policy import load_policy
+def cmd_eval(args: argparse.Namespace, exact=None) -> int:
+    """``exact``: the exact-optimum comparison for ``--exact`` (:data:`qnav.train.evaluate.ExactFn`, a planner,
+    handed in by the CLI)."""
     from qnav.sim.world import WorldConfig
     from qnav.train import evaluate as ev
+    from qnav.train.evaluate import load_policy
 
     if args.episodes < 1:
         raise QnavError("--episodes must be ≥ 1")
@@ -141,11 +142,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     seed = ev.EVAL_SEED if args.seed is None else args.seed
     lattice = not args.no_lattice and not args.noise and args.kappa == 0
     act = policy.act if args.no_loop_guard else ev.guarded(policy, args.episodes).act
-    exact = None
-    if args.exact:
-        if args.noise or args.kappa:
-            raise QnavError("--exact compares static episodes without noise (drop --noise / --kappa)")
-        from qnav.planners.bounds import against_exact as exact
+    if args.exact and (args.noise or args.kappa):
+        raise QnavError("--exact compares static episodes without noise (drop --noise / --kappa)")
+    if not args.exact:
+        exact = None
     summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice, exact=exact)
     summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
                    map=wc.map, loop_guard=not args.no_loop_guard,
@@ -193,35 +193,3 @@ def _write_json(path: str, data) -> None:
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(path, data)
-
-
-def add_export_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("checkpoint", help="a .pt checkpoint written by `qnav train`")
-    p.add_argument("--out", required=True, help="output .onnx file")
-    p.add_argument("--opset", type=int, default=17)
-    p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 model")
-    p.add_argument("--verify-states", type=int, default=100_000, help="states to verify ORT against torch on")
-    p.add_argument("--card", help="model card JSON whose eval results go into the metadata")
-    p.add_argument("--save-optimized", metavar="FILE",
-                   help="also save onnxruntime's optimised graph (full optimisation, this machine's CPU)")
-
-
-def cmd_export(args: argparse.Namespace) -> int:
-    from qnav.export.onnx_export import export_checkpoint
-
-    if args.verify_states < 1000:
-        raise QnavError("--verify-states must be ≥ 1000")
-    card_eval = None
-    if args.card:
-        try:
-            card_eval = json.loads(Path(args.card).read_text()).get("eval", {})
-        except (OSError, json.JSONDecodeError) as exc:
-            raise QnavError(f"cannot read model card {args.card}: {exc}") from None
-    rep = export_checkpoint(args.checkpoint, args.out, args.opset, args.int8, args.verify_states, card_eval)
-    print(f"wrote {rep.out} (map {rep.metadata.map_name} {rep.metadata.map_hash[:16]}, opset {args.opset})")
-    if args.save_optimized:
-        from qnav.export.onnx_export import save_optimized
-
-        save_optimized(rep.out, args.save_optimized)
-        print(f"wrote {args.save_optimized} (onnxruntime-optimised graph)")
-    return 0

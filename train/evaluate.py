@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from qnav.core.model import Outcome
@@ -26,6 +27,24 @@ ActFn = Callable[[np.ndarray], np.ndarray]
 #: ``exact(world, env, path) -> (path cost to the goal ball, exact optimum)`` of one successful episode:
 #: the exact shortest path is a planner (``qnav.planners.bounds.against_exact``), handed in by the caller.
 ExactFn = Callable[[BatchWorld, int, np.ndarray], tuple[float, float]]
+
+
+def load_policy(path: str | Path):
+    """Load an ``.onnx`` model (torch-free) or a ``.pt`` checkpoint (needs the train extra)."""
+    from qnav.runtime.policy import ModelLoadError, OnnxPolicy
+
+    p = Path(path)
+    if p.suffix == ".onnx":
+        return OnnxPolicy(p)
+    if p.suffix == ".pt":
+        try:
+            from qnav.train.dqn import load_torch_policy
+        except ImportError:
+            raise ModelLoadError(f"{p}: torch checkpoints need the train extra (pip install 'qnav[train]')") from None
+        return load_torch_policy(p)[0]
+    if not p.exists():
+        raise ModelLoadError(f"model not found: {p}")
+    raise ModelLoadError(f"{p}: unknown model type (expected .onnx or .pt)")
 
 
 def guarded(policy, n: int):

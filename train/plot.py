@@ -133,11 +133,11 @@ def _run_model_plot(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
     from qnav.core import model
     from qnav.core.state import build_states
-    from qnav.runtime.policy import load_policy
     from qnav.sim import geometry
     from qnav.sim.world import BatchWorld, WorldConfig
     from qnav.train import evaluate as ev
     from qnav.train.cli import model_world_defaults
+    from qnav.train.evaluate import load_policy
 
     if args.plot == "episodes" and not 1 <= args.episodes <= 64:
         raise QnavError(f"--episodes must be in 1..64, got {args.episodes}")

@@ -30,13 +30,15 @@ def add_card_arguments(p: argparse.ArgumentParser) -> None:
                    help="checkpoint of the run to ship (default: the final one; best.pt: the best periodic eval)")
 
 
-def cmd_card(args: argparse.Namespace) -> int:
+def cmd_card(args: argparse.Namespace, exact=None) -> int:
+    """``exact``: the exact-optimum comparison (:data:`qnav.train.evaluate.ExactFn`), handed in by the CLI."""
     import torch
     from qnav.core import model as M
     from qnav.core.fileio import machine_description
     from qnav.export.onnx_export import export_checkpoint
     from qnav.train import evaluate as ev
     from qnav.train.checkpoint import load_checkpoint, save_checkpoint
+    from qnav.train.config import trained_ball_counts
     from qnav.train.dqn import TorchPolicy, network_from_checkpoint
 
     run = Path(args.run)
@@ -47,9 +49,7 @@ def cmd_card(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     policy = TorchPolicy(net)
-    from qnav.planners.bounds import against_exact
-
-    results = evaluate_card(policy, cfg["map"], args.episodes, against_exact)
+    results = evaluate_card(policy, cfg["map"], args.episodes, exact)
     counters = ck["counters"]
     evals_path = run / "eval.json"
     history = json.loads(evals_path.read_text()) if evals_path.is_file() else []
@@ -75,7 +75,7 @@ def cmd_card(args: argparse.Namespace) -> int:
         "torch": str(torch.__version__),
         "eval": {"episodes": args.episodes, "seed": ev.EVAL_SEED, "n_balls": M.DEFAULT_BALLS, **results},
         "training_evals": history,
-        "ball_counts": _trained_counts(cfg),
+        "ball_counts": trained_ball_counts(cfg),
     }
     slim = {k: ck[k] for k in ("arch", "model", "config", "config_hash", "map", "counters", "world_fingerprint")}
     slim["last_eval"] = ck.get("last_eval")
@@ -202,12 +202,6 @@ def render_markdown(card: dict) -> str:
             "",
         ]
     return "\n".join(lines)
-
-
-def _trained_counts(cfg: dict) -> list[int]:
-    from qnav.export.onnx_export import trained_ball_counts
-
-    return trained_ball_counts(cfg)
 
 
 def _write(path: Path, text: str) -> None:
