@@ -7,7 +7,7 @@ Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one
 * **inference** — onnxruntime through the runtime's IOBinding runner, onnxruntime ``session.run``, torch
   eager (the same three folded layers as the ONNX graph, ``inference_mode``), plain numpy matmuls
   (preallocated outputs), and the training module ``DuelingQNet`` in torch eager;
-* **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.loop.StepPlanner`: state,
+* **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.step.StepPlanner`: state,
   inference, loop guard, setpoint → LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED encode; no network) with
   each inference back end plugged in; the torch-eager step is the baseline of the ratios;
 * **cadence** — the runtime step and the torch-eager step again, timed at the live loop's 10 Hz (the
@@ -229,9 +229,10 @@ def build_cases(
     from qnav.core import state as S
     from qnav.core.frames import MapFrame
     from qnav.link.packers import SetpointPacker
-    from qnav.runtime.loop import ScalarFrame, StepPlanner
     from qnav.runtime.loop_guard import LoopGuard
     from qnav.runtime.policy import OnnxPolicy
+    from qnav.runtime.step import StepPlanner
+    from qnav.runtime.telemetry import ScalarFrame
 
     policy = OnnxPolicy(model_path)
     meta = policy.metadata
@@ -336,7 +337,7 @@ def _decode_case() -> Case:
     from qnav.core.frames import MapFrame
     from qnav.link import protocol
     from qnav.link.link import MavlinkLink
-    from qnav.runtime.loop import WANTED
+    from qnav.runtime.options import WANTED
 
     frame = MapFrame.for_map(600.0)
     scene = make_scene()

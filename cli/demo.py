@@ -54,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 # ----------------------------------------------------------------------------------------- the sim
 def _start_sim(args: argparse.Namespace, log_dir: Path) -> tuple[subprocess.Popen, int]:
-    cmd = [sys.executable, "-m", "qnav.sim.cli", "--mavlink", "udpin:127.0.0.1:0", "--log", str(log_dir)]
+    cmd = [sys.executable, "-m", "qnav.cli", "sim", "--mavlink", "udpin:127.0.0.1:0", "--log", str(log_dir)]
     if args.scenario:
         cmd += ["--scenario", args.scenario]
     if args.seed is not None:

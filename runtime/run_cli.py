@@ -137,7 +137,7 @@ def load_onnx_policy(path: str):
 
 
 def options_from_args(args: argparse.Namespace, progress=None):
-    from qnav.runtime.loop import RunOptions
+    from qnav.runtime.options import RunOptions
 
     return RunOptions(
         goal_px=args.goal,
@@ -206,12 +206,13 @@ def drive(
     tlog_path: str | Path | None = None,
     summary_path: str | Path | None = None,
 ) -> dict:
-    """Open the link, run one :class:`~qnav.runtime.loop.Companion`, close, write the summary JSON."""
+    """Open the link, run one :class:`~qnav.runtime.companion.Companion`, close, write the summary JSON."""
     from qnav.core.fileio import atomic_write_json
     from qnav.link.link import MavlinkLink
     from qnav.link.protocol import RUNTIME_COMPONENT_ID
     from qnav.link.signing import check_link_id
-    from qnav.runtime.loop import WANTED, Companion
+    from qnav.runtime.companion import Companion
+    from qnav.runtime.options import WANTED
 
     check_link_id(signing_link_id)
     if not 1 <= sysid <= 255:

@@ -23,7 +23,7 @@ from _runtime_helpers import (
 )
 from qnav.link import protocol
 from qnav.link.protocol import mavlink
-from qnav.runtime.loop import RunOptions
+from qnav.runtime.options import RunOptions
 from qnav.runtime.run_cli import drive, load_onnx_policy
 from qnav.sim.scenario import GoalChange, Scenario
 from qnav.train import evaluate as ev
@@ -134,7 +134,7 @@ def test_signed_link_reaches_the_goal(policy, episode, lockstep, tmp_path):
 
 
 def test_signed_runtime_does_not_talk_to_an_unsigned_vehicle(policy, episode):
-    from qnav.runtime.loop import RunError
+    from qnav.runtime.options import RunError
 
     sim = start_sim(episode)
     with pytest.raises(RunError, match="no vehicle heartbeat"):

@@ -24,8 +24,8 @@ from qnav.core.frames import MapFrame
 from qnav.link import signing
 from qnav.link.endpoint import LinkError, parse_endpoint
 from qnav.link.packers import SetpointPacker
-from qnav.runtime.loop import ScalarFrame
 from qnav.runtime.loop_guard import LoopGuard
+from qnav.runtime.telemetry import ScalarFrame
 
 coord = st.floats(min_value=-50.0, max_value=650.0, allow_nan=False, width=64)
 grid = st.integers(min_value=0, max_value=6).map(lambda i: 100.0 * i)  # ties are common on a grid

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 from _runtime_helpers import model_path, runtime_url, start_sim
-from qnav.runtime.loop import RunOptions
+from qnav.runtime.options import RunOptions
 from qnav.runtime.run_cli import drive, load_onnx_policy
 from qnav.sim.scenario import Scenario
 from qnav.sim.world import WorldConfig

@@ -33,7 +33,7 @@ import numpy, onnxruntime, pymavlink.mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 allowed = {m.split(".")[0] for m in sys.modules}
 import qnav.runtime
-import qnav.cli.main, qnav.cli.demo, qnav.link.link, qnav.runtime.loop, qnav.runtime.run_cli
+import qnav.cli.main, qnav.cli.demo, qnav.link.link, qnav.runtime.companion, qnav.runtime.run_cli
 from qnav.cli.main import build_parser
 build_parser()  # every subcommand's arguments (what `qnav run` builds before running)
 from qnav.runtime.policy import OnnxPolicy

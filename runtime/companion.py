@@ -1,0 +1,454 @@
+"""The companion loop of ``qnav run``: telemetry in, the DQN planner under a latency budget, setpoints out.
+
+Sequence (DESIGN.md §4–5, docs/runtime.md):
+
+1. **connect** — heartbeat as a companion computer (compid 191, MAV_TYPE_ONBOARD_CONTROLLER) and wait
+   for the vehicle's HEARTBEAT (the first one whose autopilot is not MAV_AUTOPILOT_INVALID);
+2. **check** — ask the vehicle's system for qnav sim's parameters (SIM_SCALE, SIM_D_MAX,
+   SIM_GOAL_RADIUS, SIM_LOCKSTEP; a real autopilot simply does not answer) and the vehicle for
+   AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE; qnav sim names its map in uid2,
+   :func:`qnav.link.protocol.decode_map_uid2`), and refuse a model whose metadata does not fit; nothing
+   is armed, switched or set before this passed;
+3. **ready** — wait for a position, the 8 range sensors and a goal (``--goal`` or the vehicle's
+   DEBUG_VECT "GOAL"); warm the ONNX session up;
+4. **engage** — ArduPilot: GUIDED, then arm (retried while the autopilot says it is not ready, e.g.
+   EKF still converging); PX4: stream hold setpoints for a second, OFFBOARD, arm;
+5. **loop** — per LOCAL_POSITION_NED (sent last in a step, so the step's sensor set is complete): the
+   state (:func:`qnav.core.state.fill_state`), Q-values (:class:`~qnav.runtime.policy.SingleStateRunner`),
+   the loop-guarded action (:meth:`~qnav.runtime.loop_guard.LoopGuard.choose_one`, the planner
+   ``qnav eval`` measures), setpoint ``q + B·a`` → LOCAL_NED → SET_POSITION_TARGET_LOCAL_NED
+   (:class:`~qnav.link.packers.SetpointPacker`); the setpoint is re-sent at ``resend_hz`` between steps
+   (not in the sim's lockstep mode, where every setpoint is a step);
+6. **stop** — at the goal (HOLD), at ``max_steps`` (HOLD), or when the vehicle ends it: left GUIDED
+   (pilot takeover: no more setpoints), disarmed, heartbeat lost, or the sim reported a collision or
+   timeout. A summary (steps, outcome, latency percentiles, misses, failsafes) is returned and written.
+
+Failsafes: telemetry older than ``telemetry_timeout_s`` → a hold setpoint (the last confirmed position)
+and a STATUSTEXT, repeated until fresh telemetry arrives; a failed or non-finite inference, or a step
+that is over budget when its action is chosen → a hold setpoint, counted; sensor values that are not
+finite or out of range are sanitised and counted; a setpoint is never non-finite.
+"""
+
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from qnav.core import state as S
+from qnav.core.frames import MapFrame
+from qnav.link import protocol
+from qnav.runtime.handshake import VehicleHandshake, VehicleState, obstacle_notice
+from qnav.runtime.loop_guard import LoopGuard
+from qnav.runtime.options import RUN_SUMMARY_FORMAT, Progress, RunError, RunOptions
+from qnav.runtime.policy import OnnxPolicy
+from qnav.runtime.step import StepPlanner
+from qnav.runtime.telemetry import LatencyRecorder, Telemetry, finite
+
+
+class Companion(VehicleHandshake):
+    """One run of the planner against one vehicle (see the module docstring)."""
+
+    def __init__(
+        self,
+        policy: OnnxPolicy,
+        link,
+        options: RunOptions | None = None,
+    ):
+        self.policy = policy
+        self.meta = policy.metadata
+        self.link = link
+        self.options = options = (options or RunOptions()).validate()
+        arch = self.meta.architecture or {}
+        arena = options.arena_px or (float(arch.get("width", 600.0)), float(arch.get("height", 600.0)))
+        self.frame = MapFrame.for_map(arena[1], scale=self.meta.px_to_m, offset_ne=tuple(options.map_origin_ned))
+        self.telemetry = Telemetry(self.frame, self.meta.d_max, arena, options.obstacle_max_age_ms)
+        self.runner = policy.single_state_runner()
+        self.guard = (
+            LoopGuard(1, np.asarray(self.meta.actions, dtype=np.float64), self.meta.b_px)
+            if options.loop_guard
+            else None
+        )
+        self.moves = (self.meta.b_px * np.asarray(self.meta.actions, dtype=np.float64)).tolist()
+        self.budget_ns = int(options.budget_ms * 1e6)
+        self.vehicle = VehicleState()
+        self.lockstep = bool(options.lockstep) if options.lockstep is not None else False
+        self.vehicle_params: dict[str, float] = {}
+        self.goal: tuple[float, float] | None = options.goal_px
+        self.goal_source = "--goal" if options.goal_px is not None else None
+        self.goal_radius = float(self.meta.goal_radius)
+        self.goals: list[list] = []
+        self.latency = LatencyRecorder()
+        self.path: list[list] = []
+        self.steps = 0
+        self.holds = {"budget": 0, "inference": 0, "stale": 0}
+        self.late = 0
+        #: The most obstacle tracks any step's state was built from.
+        self.max_tracked = 0
+        self.stale_events: list[dict] = []
+        self.engaged = False
+        self.outcome: str | None = None
+        self.outcome_detail = ""
+        self._packer = None
+        self.planner: StepPlanner | None = None
+        self._last_setpoint: tuple[int, float, float, float] | None = None
+        self._last_send = -math.inf
+        self._last_heartbeat_out = -math.inf
+        self._stepped_ms = -1
+        self._holding_stale = False
+        self._goal_event = False
+        self._end_events: list[tuple[str, str]] = []
+        self._left_mode = False
+        self._disarmed = False
+        self._pending_acks: dict[int, int] = {}
+        self.started_wall = time.time()
+
+    def run(self) -> dict:
+        """Connect, check, engage, drive until an outcome; returns the summary (also written to the log)."""
+        try:
+            self._connect()
+            self._query_vehicle()
+            self._wait_ready()
+            self._warm_up()
+            self._engage()
+            self._loop()
+        except KeyboardInterrupt:
+            self._end("interrupted")
+        finally:
+            if self.engaged and self.outcome in ("goal", "max_steps", "interrupted"):
+                self._command_hold()
+        return self.summary()
+
+    def _poll(self, timeout: float) -> None:
+        """Receive for up to ``timeout`` s and handle everything (stepping on a new position)."""
+        batch = self.link.poll(timeout)
+        if not batch:
+            return
+        if not self.vehicle.known:  # a greeting may carry the sensors before the vehicle's HEARTBEAT
+            for inc in batch:
+                if inc.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                    self._on_heartbeat(inc.msg)
+        last_lpn = -1
+        for k, inc in enumerate(batch):
+            if inc.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                last_lpn = k
+        fresh = False
+        for k, inc in enumerate(batch):
+            try:
+                fresh |= self._handle(inc.msg, inc.t_ns)
+            except Exception:  # a message no handler foresaw must never end the run
+                self.telemetry._count("message_handler_error")
+            if k == last_lpn and fresh and self.engaged and self.outcome is None:
+                decoded_ns = time.perf_counter_ns()
+                self._check_end()
+                if self.outcome is None:
+                    self._step(self.telemetry.position_rx_ns, decoded_ns)
+                fresh = False
+        if self.engaged and self.outcome is None:
+            self._check_end()
+
+    def _handle(self, msg, rx_ns: int) -> bool:
+        """Handle one message; True for a new position of the vehicle."""
+        mid = msg.get_msgId()
+        src_sys = msg.get_srcSystem()
+        v = self.vehicle
+        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            self._on_heartbeat(msg)
+            return False
+        if not v.known or src_sys != v.system_id:
+            if mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+                self._on_goal_message(msg)
+            return False
+        if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return self.telemetry.on_position(msg, rx_ns) and msg.time_boot_ms > self._stepped_ms
+        if mid == mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR:
+            self.telemetry.on_distance(msg)
+        elif mid == mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D:
+            self.telemetry.on_obstacle(msg)
+        elif mid == mavlink.MAVLINK_MSG_ID_DEBUG_VECT:
+            if self.telemetry.on_goal_vect(msg) and self.options.goal_px is None:
+                self._set_goal(self.telemetry.vehicle_goal, "vehicle")
+            elif self.telemetry.goal_radius is not None:
+                self.goal_radius = self.telemetry.goal_radius
+        elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+            self._on_statustext(msg)
+        elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
+            if protocol.targets_us(msg, self.link.system_id, self.link.component_id):
+                self._pending_acks[int(msg.command)] = int(msg.result)
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+            name = (
+                msg.param_id.rstrip("\x00")
+                if isinstance(msg.param_id, str)
+                else msg.param_id.decode(errors="replace").rstrip("\x00")
+            )
+            if finite(msg.param_value):
+                self.vehicle_params[name] = float(msg.param_value)
+        elif mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+            self._on_goal_message(msg)
+        elif mid == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+            v.ekf_flags = int(msg.flags)
+        elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION and msg.get_srcComponent() == v.component_id:
+            v.version_seen = True
+            v.map_hash = protocol.decode_map_uid2(msg.uid2)
+        return False
+
+    def _on_goal_message(self, msg) -> None:
+        """A goal from a GCS: SET_POSITION_TARGET_LOCAL_NED addressed to this companion (docs/runtime.md)."""
+        if msg.target_component != self.link.component_id or msg.target_system not in (
+            0,
+            self.link.system_id,
+        ):
+            return
+        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or not (finite(msg.x) and finite(msg.y)):
+            self.telemetry._count("goal_message_invalid")
+            return
+        x, y = self.telemetry.fast.to_px(float(msg.x), float(msg.y))
+        if not (0 <= x <= self.telemetry.width and 0 <= y <= self.telemetry.height):
+            self.telemetry._count("goal_message_outside_arena")
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, "qnav: goal outside the map, ignored")
+            return
+        self._set_goal((x, y), "gcs")
+        self._statustext(mavlink.MAV_SEVERITY_NOTICE, f"qnav: new goal N {msg.x:.1f} E {msg.y:.1f}")
+
+    def _set_goal(self, goal: tuple[float, float] | None, source: str) -> None:
+        if goal is None or goal == self.goal:
+            return
+        self.goal = (float(goal[0]), float(goal[1]))
+        self.goal_source = source
+        self._goal_event = False
+        self.goals.append([self.steps, round(self.goal[0], 4), round(self.goal[1], 4), source])
+
+    def _send_setpoint(self, time_ms: int, x: float, y: float) -> bytes | None:
+        """Pack and send a setpoint at map px (x, y) (not logged: callers log); never a non-finite one."""
+        down = self.telemetry.down
+        frame = self.planner.setpoint(time_ms, x, y, down)
+        if frame is None:
+            return None
+        self.link.write(frame)
+        self._last_setpoint = (time_ms, *self.planner.last_ned, down)
+        self._last_send = time.monotonic()
+        return frame
+
+    def _timers(self) -> None:
+        now = time.monotonic()
+        if now - self._last_heartbeat_out >= 1.0:
+            self._heartbeat()
+        if not self.engaged or self.outcome is not None:
+            return
+        opts = self.options
+        tel = self.telemetry
+        age = now - tel.position_wall
+        if age > opts.telemetry_timeout_s and not self._holding_stale:
+            self._holding_stale = True
+            self.holds["stale"] += 1
+            self.stale_events.append(
+                {"step": self.steps, "age_s": round(age, 4), "hold_px": [round(tel.x, 4), round(tel.y, 4)]}
+            )
+            frame = self._send_setpoint(tel.time_ms, tel.x, tel.y)
+            if frame is not None:
+                self.link.log(frame)
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"qnav: telemetry stale {age:.1f}s, holding")
+        if (
+            opts.resend_hz > 0
+            and not self.lockstep
+            and self._last_setpoint is not None
+            and now - self._last_send >= 1.0 / opts.resend_hz
+        ):
+            t, north, east, down = self._last_setpoint
+            frame = self._packer.pack(t, north, east, down)
+            self.link.write(frame)
+            self.link.log(frame)
+            self._last_send = now
+        if now - self.vehicle.heartbeat_wall > opts.heartbeat_timeout_s:
+            self._end("link_lost", f"no vehicle heartbeat for {opts.heartbeat_timeout_s:g} s")
+
+    def _next_timeout(self) -> float:
+        now = time.monotonic()
+        due = [self._last_heartbeat_out + 1.0]
+        if self.engaged:
+            opts = self.options
+            if opts.resend_hz > 0 and not self.lockstep and self._last_setpoint is not None:
+                due.append(self._last_send + 1.0 / opts.resend_hz)
+            if not self._holding_stale:
+                due.append(self.telemetry.position_wall + opts.telemetry_timeout_s)
+            due.append(self.vehicle.heartbeat_wall + opts.heartbeat_timeout_s)
+        return min(max(0.0, min(due) - now), 0.1)
+
+    def _wait_ready(self) -> None:
+        deadline = time.monotonic() + self.options.connect_timeout_s
+        tel = self.telemetry
+        while not (tel.have_position and tel.have_ranges and self.goal is not None):
+            if time.monotonic() > deadline:
+                missing = [
+                    w
+                    for w, ok in (
+                        ("LOCAL_POSITION_NED", tel.have_position),
+                        ("8 DISTANCE_SENSOR (orientations yaw 0..315)", tel.have_ranges),
+                        ("a goal (--goal X,Y or the vehicle's DEBUG_VECT GOAL)", self.goal is not None),
+                    )
+                    if not ok
+                ]
+                raise RunError(
+                    f"vehicle {self.vehicle.system_id} sent no {', no '.join(missing)} within "
+                    f"{self.options.connect_timeout_s:g} s"
+                )
+            self._timers()
+            self._poll(min(0.1, max(0.0, deadline - time.monotonic())))
+        if self.goal_source is not None and not self.goals:
+            self.goals.append([0, round(self.goal[0], 4), round(self.goal[1], 4), self.goal_source])
+
+    def _warm_up(self) -> None:
+        """Run the ONNX session on states like the real ones before anything is armed."""
+        tel = self.telemetry
+        S.fill_state(self.runner.state, tel.x, tel.y, tel.ranges, tel.obstacles(), *self.goal)
+        current = self.runner.state.copy()
+        self.runner.warm_up(current, rounds=300)
+        self._timers()
+
+    def _loop(self) -> None:
+        while self.outcome is None:
+            self._poll(self._next_timeout())
+            self._timers()
+
+    def _end(self, outcome: str, detail: str = "") -> None:
+        if self.outcome is None:
+            self.outcome, self.outcome_detail = outcome, detail
+
+    def _check_end(self) -> None:
+        """Decide whether the vehicle or the sim ended the run (after a batch of messages)."""
+        if self.outcome is not None:
+            return
+        tel = self.telemetry
+        if (
+            self.goal is not None
+            and tel.have_position
+            and math.hypot(tel.x - self.goal[0], tel.y - self.goal[1]) <= self.goal_radius
+        ):
+            self._end("goal")
+        elif self._goal_event:
+            self._end("goal", "reported by the vehicle")
+        elif self._end_events:
+            self._end(*self._end_events[0])
+        elif self._left_mode:
+            self._end(
+                "takeover",
+                f"vehicle left {'OFFBOARD' if self.vehicle.is_px4 else 'GUIDED'} "
+                f"(custom mode {self.vehicle.custom_mode})",
+            )
+        elif self._disarmed:
+            self._end("disarmed")
+        elif self.options.max_steps is not None and self.steps >= self.options.max_steps:
+            self._end("max_steps", f"{self.options.max_steps} steps")
+
+    def _step(self, rx_ns: int, decoded_ns: int) -> None:
+        """One planner step on the current telemetry and its bookkeeping (the hot path is in StepPlanner)."""
+        tel = self.telemetry
+        x, y = tel.x, tel.y
+        t_ms = tel.time_ms
+        self._stepped_ms = t_ms
+        planner = self.planner
+        if tel.sensors_fresh(self.options.telemetry_timeout_s * 1000.0):
+            obstacles = tel.obstacles()
+            if len(obstacles) > self.max_tracked:
+                self._more_tracked(len(obstacles))
+            tx, ty, action = planner.plan(x, y, tel.ranges, obstacles, self.goal[0], self.goal[1], rx_ns)
+            if action < 0:
+                self.holds[planner.hold_reason] += 1
+        else:
+            tx, ty, action = x, y, -1
+            planner.inference_ns = 0
+            self.holds["stale"] += 1
+        frame = planner.setpoint(t_ms, tx, ty, tel.down)
+        if frame is not None:
+            self.link.write(frame)
+            self._last_setpoint = (t_ms, *planner.last_ned, tel.down)
+            self._last_send = time.monotonic()
+        t_out = time.perf_counter_ns()
+        self._holding_stale = False
+        self.steps += 1
+        step_ns = t_out - rx_ns
+        if step_ns > self.budget_ns:
+            self.late += 1
+        self.latency.record(step_ns, t_out - decoded_ns, planner.inference_ns)
+        if frame is not None:
+            self.link.log(frame)
+        self.path.append([self.steps, t_ms, round(x, 4), round(y, 4), action])
+        if self.options.progress is not None:
+            g = self.goal
+            dist = math.hypot(x - g[0], y - g[1])
+            self.options.progress(Progress(self.steps, t_ms, (x, y), g, dist, action, step_ns / 1000.0))
+
+    def _more_tracked(self, n: int) -> None:
+        """A step saw ``n`` tracks, more than any before: the notice, once, when it exceeds training's."""
+        trained = self.meta.max_trained_balls
+        if self.max_tracked <= trained < n and self.options.notice is not None:
+            self.options.notice(obstacle_notice(n, trained))
+        self.max_tracked = n
+
+    def summary(self) -> dict:
+        from qnav.core.version import qnav_version
+
+        v = self.vehicle
+        link = self.link
+        tlog = getattr(link, "tlog", None)
+        return {
+            "format": RUN_SUMMARY_FORMAT,
+            "qnav_version": qnav_version(),
+            "model": {
+                "path": str(self.policy.path),
+                "map_name": self.meta.map_name,
+                "map_hash": self.meta.map_hash,
+                "train_config_hash": self.meta.train_config_hash,
+            },
+            "connection": link.url,
+            "vehicle": {
+                "system_id": v.system_id,
+                "component_id": v.component_id,
+                "autopilot": v.autopilot,
+                "type": v.mav_type,
+                "heartbeats": v.heartbeats,
+                "map_hash": v.map_hash,
+                "params": self.vehicle_params,
+            },
+            "lockstep": self.lockstep,
+            "loop_guard": self.guard is not None,
+            "outcome": self.outcome,
+            "outcome_detail": self.outcome_detail,
+            "steps": self.steps,
+            "start_px": self.path[0][2:4] if self.path else None,
+            "final_px": [round(self.telemetry.x, 4), round(self.telemetry.y, 4)]
+            if self.telemetry.have_position
+            else None,
+            "goal_px": None if self.goal is None else [round(self.goal[0], 4), round(self.goal[1], 4)],
+            "goal_radius_px": self.goal_radius,
+            "goals": self.goals,
+            "obstacles": {
+                "max_tracked": self.max_tracked,
+                "max_trained": self.meta.max_trained_balls,
+                "more_than_trained": self.max_tracked > self.meta.max_trained_balls,
+                "state_slots": S.N_OBSTACLE_SLOTS,
+            },
+            "budget_ms": self.options.budget_ms,
+            "latency_us": self.latency.summary(),
+            "misses": {
+                "hold_over_budget": self.holds["budget"],
+                "hold_inference_failed": self.holds["inference"],
+                "setpoint_after_budget": self.late,
+            },
+            "failsafes": {"stale_holds": self.holds["stale"], "stale_events": self.stale_events},
+            "sanitised": dict(self.telemetry.sanitised),
+            "link": link.stats.as_dict(),
+            "signing": None if getattr(link, "verifier", None) is None else dict(link.verifier.stats.counts),
+            "vehicle_events": [list(e) for e in v.events[-50:]],
+            "vehicle_texts": v.texts[-20:],
+            "path": self.path,
+            "tlog": None if tlog is None else tlog.path.name,
+            "started_unix": round(self.started_wall, 3),
+            "duration_s": round(time.time() - self.started_wall, 3),
+        }

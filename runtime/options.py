@@ -1,0 +1,113 @@
+"""Options, constants and errors of the companion loop (:mod:`qnav.runtime.companion`)."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from qnav.core.errors import QnavError
+
+RUN_SUMMARY_FORMAT = "qnav-run-summary/1"
+#: Message ids the loop decodes; everything else is skipped undecoded (after its CRC check).
+WANTED = frozenset(
+    getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+    for name in (
+        "HEARTBEAT",
+        "LOCAL_POSITION_NED",
+        "DISTANCE_SENSOR",
+        "OBSTACLE_DISTANCE_3D",
+        "DEBUG_VECT",
+        "STATUSTEXT",
+        "COMMAND_ACK",
+        "PARAM_VALUE",
+        "SET_POSITION_TARGET_LOCAL_NED",
+        "EKF_STATUS_REPORT",
+        "AUTOPILOT_VERSION",
+    )
+)
+#: PX4 custom modes (main mode in bits 16..23, sub mode in bits 24..31).
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_AUTO, PX4_SUB_LOITER = 4, 3
+#: qnav sim parameters the runtime reads (a real autopilot does not have them).
+SIM_PARAMS = ("SIM_SCALE", "SIM_D_MAX", "SIM_GOAL_RADIUS", "SIM_LOCKSTEP")
+#: Streams asked of an autopilot that is not qnav sim: (message id, interval µs).
+STREAM_REQUESTS = (
+    (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000),
+    (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1_000_000),
+)
+#: ArduPilot EKF_STATUS_REPORT flags that GUIDED position control needs.
+EKF_POSITION_FLAGS = mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS
+
+
+class RunError(QnavError):
+    """The run could not start (no vehicle, refused commands, no goal, ...)."""
+
+
+@dataclass
+class RunOptions:
+    """Options of :class:`Companion` (the ``qnav run`` flags)."""
+
+    goal_px: tuple[float, float] | None = None
+    budget_ms: float = 10.0
+    max_steps: int | None = None
+    telemetry_timeout_s: float = 0.5
+    heartbeat_timeout_s: float = 3.0
+    connect_timeout_s: float = 10.0
+    command_timeout_s: float = 1.0
+    arm_timeout_s: float = 30.0
+    param_timeout_s: float = 0.5
+    resend_hz: float = 20.0
+    #: None: ask the vehicle (qnav sim's SIM_LOCKSTEP); True: one setpoint per step, no re-sends.
+    lockstep: bool | None = None
+    loop_guard: bool = True
+    #: LOCAL_NED (north, east) in metres of the map's bottom-left corner.
+    map_origin_ned: tuple[float, float] = (0.0, 0.0)
+    #: Arena (width, height) in px; None: the model's (metadata architecture), else 600 × 600.
+    arena_px: tuple[float, float] | None = None
+    #: Obstacle tracks older than this (vehicle ms) are dropped.
+    obstacle_max_age_ms: int = 500
+    #: Map content hash the vehicle's map must have (from ``--map``), checked before connecting.
+    map_hash: str | None = None
+    #: Called after every step with a :class:`Progress`.
+    progress: Callable[[Progress], None] | None = None
+    #: Called once with a one-line notice when the vehicle tracks more obstacles than the model was
+    #: trained with (the run goes on: the nearest six fill the state's slots).
+    notice: Callable[[str], None] | None = None
+
+    def validate(self) -> RunOptions:
+        def positive(name: str, value: float, allow_zero: bool = False) -> None:
+            ok = isinstance(value, int | float) and math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
+            if not ok:
+                raise QnavError(
+                    f"{name} must be a {'non-negative' if allow_zero else 'positive'} number, got {value!r}"
+                )
+
+        positive("--budget-ms", self.budget_ms)
+        positive("--telemetry-timeout", self.telemetry_timeout_s)
+        positive("--heartbeat-timeout", self.heartbeat_timeout_s)
+        positive("--connect-timeout", self.connect_timeout_s)
+        positive("--arm-timeout", self.arm_timeout_s)
+        positive("--resend-hz", self.resend_hz, allow_zero=True)
+        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
+            raise QnavError(f"--max-steps must be a positive integer, got {self.max_steps!r}")
+        if self.goal_px is not None and not all(math.isfinite(v) for v in self.goal_px):
+            raise QnavError(f"--goal must be two finite numbers X,Y in map px, got {self.goal_px!r}")
+        return self
+
+
+@dataclass
+class Progress:
+    """What :attr:`RunOptions.progress` receives after each step."""
+
+    step: int
+    time_boot_ms: int
+    position_px: tuple[float, float]
+    goal_px: tuple[float, float]
+    distance_px: float
+    action: int  # −1: a hold setpoint
+    latency_us: float

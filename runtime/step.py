@@ -1,0 +1,83 @@
+"""The hot path of one runtime step: state, inference, loop guard, setpoint frame (:class:`StepPlanner`)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from qnav.core import state as S
+from qnav.runtime.loop_guard import LoopGuard
+from qnav.runtime.telemetry import ScalarFrame
+
+
+# ------------------------------------------------------------------------------------- the hot path
+class StepPlanner:
+    """The per-step hot path: telemetry values → state → Q-values → action → setpoint frame.
+
+    ``runner`` is anything with a ``state`` (24,) float32 buffer, a ``q`` (8,) output and ``run()``
+    (:class:`~qnav.runtime.policy.SingleStateRunner` in the runtime; the benchmarks plug torch and numpy
+    runners into the same step). No numpy array is allocated per step.
+    """
+
+    def __init__(
+        self,
+        runner,
+        guard: LoopGuard | None,
+        moves: list[list[float]],
+        frame: ScalarFrame,
+        packer,
+        budget_ns: int,
+    ):
+        self.runner, self.guard, self.moves, self.frame, self.packer = runner, guard, moves, frame, packer
+        self.budget_ns = budget_ns
+        self.inference_ns = 0
+        self.hold_reason = ""
+        self.last_ned = (0.0, 0.0)
+
+    def plan(
+        self,
+        x: float,
+        y: float,
+        ranges: list[float],
+        obstacles: list[tuple[float, float]],
+        goal_x: float,
+        goal_y: float,
+        rx_ns: int,
+    ) -> tuple[float, float, int]:
+        """Target (x, y) px and the action (−1: hold at (x, y), see :attr:`hold_reason`)."""
+        runner = self.runner
+        S.fill_state(runner.state, x, y, ranges, obstacles, goal_x, goal_y)
+        t0 = time.perf_counter_ns()
+        try:
+            runner.run()
+            q = runner.q.tolist()
+            total = sum(q)  # NaN or ±inf if any value is (8 float32 values cannot overflow a float64)
+            ok = total - total == 0.0
+        except Exception:  # any failure of the session is a hold, not a crash
+            ok = False
+        t1 = time.perf_counter_ns()
+        self.inference_ns = t1 - t0
+        if not ok:
+            self.hold_reason = "inference"
+            return x, y, -1
+        if t1 - rx_ns > self.budget_ns:
+            self.hold_reason = "budget"
+            return x, y, -1
+        if self.guard is not None:
+            state = runner.state
+            sx, sy = state.item(0), state.item(1)  # the position as the state holds it (float32), as in eval
+            action = self.guard.choose_one(q, sx, sy)
+        else:
+            action = max(range(len(q)), key=q.__getitem__)
+        mx, my = self.moves[action]
+        return x + mx, y + my, action
+
+    def setpoint(self, time_ms: int, x: float, y: float, down: float) -> bytes | None:
+        """The SET_POSITION_TARGET_LOCAL_NED frame of target (x, y) px; None if it would not be finite."""
+        north, east = self.frame.to_ned(x, y)
+        if not (north - north == 0.0 and east - east == 0.0):
+            return None
+        self.last_ned = (north, east)
+        return self.packer.pack(time_ms, north, east, down)
