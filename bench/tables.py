@@ -1126,7 +1126,7 @@ def _quiver_figure(cfg: TablesConfig, env: dict, world_map, dqn_label: str):
     import numpy as np
     from qnav.core import model
     from qnav.core import state as state_layout
-    from qnav.sim import geometry
+    from qnav.sim import geometry, raycast
 
     act, q_fn, _ = make_act(cfg)
     xs = np.arange(15.0, world_map.width, 30.0)
@@ -1136,7 +1136,7 @@ def _quiver_figure(cfg: TablesConfig, env: dict, world_map, dqn_label: str):
     balls = np.asarray(env["balls"], dtype=np.float64)
     free = ~geometry.segments_hit_static(grid, grid, polys, world_map.width, world_map.height, balls, model.BALL_RADIUS)
     pts = grid[free]
-    caster = geometry.RayCaster(polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, model.D_MAX)
+    caster = raycast.RayCaster(polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, model.D_MAX)
     ball_rep = np.broadcast_to(balls, (len(pts), *balls.shape))
     ranges = caster.cast(pts, ball_rep, model.BALL_RADIUS)
     goals = np.broadcast_to(np.asarray(env["goal"], dtype=np.float64), pts.shape)

@@ -145,7 +145,7 @@ def render_path_png(sim_summary: dict, world_map, path: Path, episode: int = -1)
     import numpy as np
     from qnav.core import model
     from qnav.link.tlog import atomic_write_bytes
-    from qnav.sim import geometry
+    from qnav.sim import clearance, geometry
 
     ep = sim_summary["episodes"][episode]
     w, h = round(world_map.width), round(world_map.height)
@@ -155,7 +155,7 @@ def render_path_png(sim_summary: dict, world_map, path: Path, episode: int = -1)
     centres = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
     polys = geometry.PolygonSet.from_map(world_map)
     if polys.n_polygons:
-        inside = (geometry.point_polygon_distance(centres, polys) <= 0.0).any(axis=1)
+        inside = (clearance.point_polygon_distance(centres, polys) <= 0.0).any(axis=1)
         img.reshape(-1, 3)[inside] = _POLYGON
     radius = model.BALL_RADIUS
     for track in ep.get("obstacle_tracks", []):

@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from qnav.planners import circles
 from qnav.planners.problem import PlanResult, Problem, Termination, compute_clock, goal_cost
 from qnav.sim import geometry
 from qnav.sim.lattice import Lattice
@@ -152,7 +153,7 @@ def visibility_graph_shortest_path(problem: Problem) -> PlanResult:
     # Tangents from the fixed points (and the goal centre, for the final approach) to every disc.
     sources = np.vstack([fixed, goal[None]])
     for k, c in enumerate(balls):
-        tan = geometry.point_circle_tangents(sources, c, radius)  # (S, 2, 2)
+        tan = circles.point_circle_tangents(sources, c, radius)  # (S, 2, 2)
         for side in range(2):
             t_pts = tan[:, side]
             valid = np.isfinite(t_pts).all(axis=1)
@@ -174,7 +175,7 @@ def visibility_graph_shortest_path(problem: Problem) -> PlanResult:
     # Common tangents between discs.
     for i in range(len(balls)):
         for j in range(i + 1, len(balls)):
-            bt = geometry.circle_bitangents(balls[i], radius, balls[j], radius)
+            bt = circles.circle_bitangents(balls[i], radius, balls[j], radius)
             for pair in bt:
                 if not np.isfinite(pair).all() or not vis.points(pair).all():
                     continue
@@ -282,7 +283,7 @@ def _goal_crossings(problem: Problem, vis: _Visibility) -> np.ndarray:
             ok = np.isfinite(t[:, col])
             pts.append(s[ok] + t[ok, col][:, None] * (e[ok] - s[ok]))
     if len(problem.balls):
-        cc = geometry.circle_circle_crossings(goal, r, problem.balls, problem.planning_radius).reshape(-1, 2)
+        cc = circles.circle_circle_crossings(goal, r, problem.balls, problem.planning_radius).reshape(-1, 2)
         pts.append(cc[np.isfinite(cc).all(axis=1)])
     w, h = problem.width, problem.height
     corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float64)

@@ -18,7 +18,7 @@ from qnav.core import state as state_layout
 from qnav.core.frames import MapFrame
 from qnav.core.model import Outcome
 from qnav.link.protocol import WorldSample, collision_detail, encode_world_set
-from qnav.sim import geometry
+from qnav.sim import clearance
 from qnav.sim.scenario import GoalChange, Scenario, ScenarioError
 from qnav.sim.world import BatchWorld, StepResult
 
@@ -214,7 +214,7 @@ class SimEnvironment:
             gap = np.minimum(np.linalg.norm(balls_before - p, axis=1), np.linalg.norm(after - p, axis=1))
             return collision_detail("ball", int(np.argmin(gap)))
         if outcome == Outcome.POLYGON:
-            d = geometry.point_polygon_distance(p.reshape(1, 2), self.world.polys)[0]
+            d = clearance.point_polygon_distance(p.reshape(1, 2), self.world.polys)[0]
             j = int(np.argmin(d))
             return collision_detail("polygon", j, self.map.polygon_names[j])
         return collision_detail("wall")

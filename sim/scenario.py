@@ -32,7 +32,7 @@ import numpy as np
 from qnav.core import model
 from qnav.core.errors import QnavError
 from qnav.core.maps import Map, load_map
-from qnav.sim import geometry
+from qnav.sim import clearance, geometry
 from qnav.sim.world import WorldConfig
 
 #: The world's own step limit is disabled in the sim (the scenario's ``max_steps`` applies instead).
@@ -110,11 +110,11 @@ class Scenario:
 
         def check_free(label: str, xy: tuple[float, float]) -> None:
             p = np.asarray(xy, dtype=np.float64).reshape(1, 2)
-            clearance = geometry.static_clearance(p, polys, world_map.width, world_map.height)[0]
-            if clearance <= 0:
+            gap = clearance.static_clearance(p, polys, world_map.width, world_map.height)[0]
+            if gap <= 0:
                 where = (
                     "outside the arena"
-                    if geometry.point_wall_clearance(p, world_map.width, world_map.height)[0] <= 0
+                    if clearance.point_wall_clearance(p, world_map.width, world_map.height)[0] <= 0
                     else "inside a polygon"
                 )
                 raise ScenarioError(

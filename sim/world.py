@@ -30,10 +30,10 @@ from qnav.core import state as state_layout
 from qnav.core.errors import QnavError
 from qnav.core.maps import Map, load_map
 from qnav.core.model import Outcome
-from qnav.sim import geometry, rng
+from qnav.sim import clearance, geometry, raycast, rng
 
 #: Candidates proposed per env in one rejection-sampling attempt. Balls and starts are drawn from the
-#: cells of the clearance grid that can be clear (see :meth:`geometry.ClearanceGrid.sample`), so most
+#: cells of the clearance grid that can be clear (see :meth:`clearance.ClearanceGrid.sample`), so most
 #: candidates are accepted and a few per attempt suffice.
 CANDIDATES = 8
 #: Attempts of one sampling stage (one ball, the start or the goal) before the env's whole episode is
@@ -70,8 +70,8 @@ def _all_far(centres: np.ndarray, points: np.ndarray, min_dist: float) -> np.nda
 
 
 @functools.lru_cache(maxsize=8)
-def _clearance_grid(world_map: Map) -> geometry.ClearanceGrid:
-    return geometry.ClearanceGrid(geometry.PolygonSet.from_map(world_map), world_map.width, world_map.height)
+def _clearance_grid(world_map: Map) -> clearance.ClearanceGrid:
+    return clearance.ClearanceGrid(geometry.PolygonSet.from_map(world_map), world_map.width, world_map.height)
 
 
 class WorldConfigError(QnavError):
@@ -195,7 +195,7 @@ class BatchWorld:
         self.polys = geometry.PolygonSet.from_map(self.map)
         self.clearance = _clearance_grid(self.map)
         self.size = np.array([self.map.width, self.map.height])
-        self.caster = geometry.RayCaster(
+        self.caster = raycast.RayCaster(
             self.polys, self.map.width, self.map.height, model.SENSOR_DIRECTIONS, self.config.d_max
         )
         self.autoreset = autoreset

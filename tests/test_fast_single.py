@@ -9,7 +9,7 @@ import pytest
 from qnav.core import model
 from qnav.core.maps import load_map
 from qnav.core.model import Outcome
-from qnav.sim import geometry, rng
+from qnav.sim import geometry, raycast, rng
 from qnav.sim.world import BatchWorld, StepResult, WorldConfig
 
 
@@ -119,7 +119,7 @@ def test_step_one_without_balls_and_on_boundaries() -> None:
 def test_cast_one_equals_cast_batch(map_name: str) -> None:
     world_map = load_map(map_name)
     polys = geometry.PolygonSet.from_map(world_map)
-    caster = geometry.RayCaster(polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, model.D_MAX)
+    caster = raycast.RayCaster(polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, model.D_MAX)
     g = np.random.default_rng(1)
     origins = g.uniform(0.0, 600.0, size=(3000, 2))
     origins[:200] = np.round(origins[:200] / 50.0) * 50.0  # on grid lines: walls, shared coordinates

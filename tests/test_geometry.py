@@ -14,20 +14,20 @@ from conftest import (
 )
 from qnav.core import model
 from qnav.core.maps import load_map, parse_map
-from qnav.sim import geometry
+from qnav.sim import clearance, geometry, raycast
 
 SQRT2 = math.sqrt(2.0)
 D_MAX = model.D_MAX
 
 
-def caster_for(polygons: list, width: float = 600, height: float = 600) -> geometry.RayCaster:
+def caster_for(polygons: list, width: float = 600, height: float = 600) -> raycast.RayCaster:
     m = parse_map(map_doc(polygons, width, height))
-    return geometry.RayCaster(
+    return raycast.RayCaster(
         geometry.PolygonSet.from_map(m), m.width, m.height, model.SENSOR_DIRECTIONS, D_MAX
     )
 
 
-def read(caster: geometry.RayCaster, origin, discs=None, radius: float = model.BALL_RADIUS) -> np.ndarray:
+def read(caster: raycast.RayCaster, origin, discs=None, radius: float = model.BALL_RADIUS) -> np.ndarray:
     d = None if discs is None else np.asarray(discs, dtype=np.float64).reshape(1, -1, 2)
     return caster.cast(np.array([origin], dtype=np.float64), d, radius)[0]
 
@@ -146,7 +146,7 @@ def _random_origins(rng: np.random.Generator, world_map, n: int) -> np.ndarray:
 def test_raycaster_matches_brute_force(map_name: str) -> None:
     world_map = load_map(map_name)
     polys = geometry.PolygonSet.from_map(world_map)
-    caster = geometry.RayCaster(polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, D_MAX)
+    caster = raycast.RayCaster(polys, world_map.width, world_map.height, model.SENSOR_DIRECTIONS, D_MAX)
     rng = np.random.default_rng(11 if map_name == "default" else 12)
     origins = _random_origins(rng, world_map, 1200)
     assert len(origins) > 2500
@@ -177,7 +177,7 @@ def test_raycaster_is_independent_of_the_batch() -> None:
     BLAS matmul): bit-identical one by one and in a batch, including origins on polygon boundaries."""
     world_map = load_map("default")
     polys = geometry.PolygonSet.from_map(world_map)
-    caster = geometry.RayCaster(polys, 600, 600, model.SENSOR_DIRECTIONS, D_MAX)
+    caster = raycast.RayCaster(polys, 600, 600, model.SENSOR_DIRECTIONS, D_MAX)
     rng = np.random.default_rng(8)
     p0 = rng.uniform(0, 600, (300, 2))
     p1 = p0 + rng.uniform(-60, 60, (300, 2))
@@ -195,8 +195,8 @@ def test_raycaster_is_independent_of_the_batch() -> None:
 def test_raycaster_float32_is_close() -> None:
     world_map = load_map("default")
     polys = geometry.PolygonSet.from_map(world_map)
-    exact = geometry.RayCaster(polys, 600, 600, model.SENSOR_DIRECTIONS, D_MAX)
-    fast = geometry.RayCaster(polys, 600, 600, model.SENSOR_DIRECTIONS, D_MAX, dtype=np.float32)
+    exact = raycast.RayCaster(polys, 600, 600, model.SENSOR_DIRECTIONS, D_MAX)
+    fast = raycast.RayCaster(polys, 600, 600, model.SENSOR_DIRECTIONS, D_MAX, dtype=np.float32)
     origins = np.random.default_rng(3).uniform(0, 600, (2000, 2))
     np.testing.assert_allclose(fast.cast(origins), exact.cast(origins), atol=1e-3)
 
@@ -217,7 +217,7 @@ def test_diagonal_step_cutting_a_corner_is_a_collision() -> None:
     assert t[0] == pytest.approx(1 / 3, abs=1e-12)
     assert idx[0] == 0
     # Neither endpoint is inside: a point check alone would miss it.
-    assert (geometry.point_polygon_distance(np.concatenate([p0, p1]), polys) > 0).all()
+    assert (clearance.point_polygon_distance(np.concatenate([p0, p1]), polys) > 0).all()
     assert geometry.segments_hit_static(p0, p1, polys, 600, 600).tolist() == [True]
 
 
@@ -346,7 +346,7 @@ def test_polygon_set_normals_are_outward_for_either_orientation() -> None:
 def test_point_polygon_distance_hand_cases() -> None:
     polys = geometry.PolygonSet.from_vertices([np.array(CORNER_SQUARE, dtype=float)])
     pts = np.array([[330.0, 330.0], [330.0, 290.0], [290.0, 290.0], [300.0, 330.0], [363.0, 364.0]])
-    d = geometry.point_polygon_distance(pts, polys)[:, 0]
+    d = clearance.point_polygon_distance(pts, polys)[:, 0]
     np.testing.assert_allclose(d, [0.0, 10.0, 10 * SQRT2, 0.0, 5.0])
 
 
@@ -355,7 +355,7 @@ def test_distances_match_brute_force(map_name: str) -> None:
     world_map = load_map(map_name)
     polys = geometry.PolygonSet.from_map(world_map)
     pts = np.random.default_rng(4).uniform(-5, 605, (1500, 2))
-    d = geometry.point_polygon_distance(pts, polys)
+    d = clearance.point_polygon_distance(pts, polys)
     for i, p in enumerate(pts):
         for j, verts in enumerate(world_map.polygons):
             assert d[i, j] == pytest.approx(
@@ -363,20 +363,19 @@ def test_distances_match_brute_force(map_name: str) -> None:
             )
     wall = np.minimum(np.minimum(pts[:, 0], 600 - pts[:, 0]), np.minimum(pts[:, 1], 600 - pts[:, 1]))
     np.testing.assert_allclose(
-        geometry.static_clearance(pts, polys, 600, 600), np.minimum(wall, d.min(axis=1))
+        clearance.static_clearance(pts, polys, 600, 600), np.minimum(wall, d.min(axis=1))
     )
 
 
 @pytest.mark.parametrize("margin", [5.0, 22.0, 60.0])
 def test_clearance_queries_agree(margin: float) -> None:
-    """clear_of_static and ClearanceGrid.clear answer exactly ``static_clearance ≥ margin``."""
+    """ClearanceGrid.clear answers exactly ``static_clearance ≥ margin``."""
     world_map = load_map("default")
     polys = geometry.PolygonSet.from_map(world_map)
     rng = np.random.default_rng(int(margin))
     pts = rng.uniform(0, 600, (20_000, 2))
-    want = geometry.static_clearance(pts, polys, 600, 600) >= margin
-    grid = geometry.ClearanceGrid(polys, 600, 600)
-    assert np.array_equal(geometry.clear_of_static(pts, polys, 600, 600, margin), want)
+    want = clearance.static_clearance(pts, polys, 600, 600) >= margin
+    grid = clearance.ClearanceGrid(polys, 600, 600)
     assert np.array_equal(grid.clear(pts, margin), want)
     # Points on the margin's level set (outward from every edge midpoint): the answers may only differ
     # where the clearance is within rounding (1e-9 px) of the margin.
@@ -390,11 +389,10 @@ def test_clearance_queries_agree(margin: float) -> None:
         0.5 * (starts + ends)[real]
         + (margin + rng.uniform(-1e-6, 1e-6, (int(real.sum()), 1))) * normals[real]
     )
-    clearance = geometry.static_clearance(level, polys, 600, 600)
-    decided = np.abs(clearance - margin) > 1e-9
-    want = clearance >= margin
-    for got in (geometry.clear_of_static(level, polys, 600, 600, margin), grid.clear(level, margin)):
-        assert np.array_equal(got[decided], want[decided])
+    gap = clearance.static_clearance(level, polys, 600, 600)
+    decided = np.abs(gap - margin) > 1e-9
+    want = gap >= margin
+    assert np.array_equal(grid.clear(level, margin)[decided], want[decided])
 
 
 @pytest.mark.parametrize("map_name", ["default", "corridor"])
@@ -403,7 +401,7 @@ def test_clear_exact_culled_path_equals_the_plain_one(map_name: str, monkeypatch
     answers bit for bit as the plain one, also for points within rounding of the margin."""
     world_map = load_map(map_name)
     polys = geometry.PolygonSet.from_map(world_map)
-    grid = geometry.ClearanceGrid(polys, 600, 600)
+    grid = clearance.ClearanceGrid(polys, 600, 600)
     rng = np.random.default_rng(3)
     verts = polys.starts.reshape(-1, 2)
     mid = 0.5 * (polys.starts + polys.ends).reshape(-1, 2)
@@ -414,9 +412,9 @@ def test_clear_exact_culled_path_equals_the_plain_one(map_name: str, monkeypatch
         pts += [mid + (margin + e) * nrm for e in (0.0, 1e-12, -1e-12, 1e-9, -1e-9)]
     pts = np.concatenate(pts)
     for margin in (0.5, 5.0, 22.0, 60.0, 300.0):
-        monkeypatch.setattr(geometry, "_CULL_POINTS", 10**9)
+        monkeypatch.setattr(clearance, "_CULL_POINTS", 10**9)
         plain = grid.clear_exact(pts, margin)
-        monkeypatch.setattr(geometry, "_CULL_POINTS", 1)
+        monkeypatch.setattr(clearance, "_CULL_POINTS", 1)
         assert np.array_equal(grid.clear_exact(pts, margin), plain)
 
 
@@ -430,11 +428,10 @@ def test_clearance_is_closed_at_exact_distances(margin: float) -> None:
     # Below the upper wall's bottom edge y = 215; diagonal off its corner (440, 215); left of x = 160.
     exact = np.array([[100.0, 215.0 + margin], [440.0 + 3 * k, 215.0 + 4 * k], [160.0 - margin, 400.0]])
     closer = exact + np.array([[0.0, -1e-7], [-1e-7, 0.0], [1e-7, 0.0]])
-    np.testing.assert_array_equal(geometry.static_clearance(exact, polys, 600, 600), margin)
-    grid = geometry.ClearanceGrid(polys, 600, 600)
+    np.testing.assert_array_equal(clearance.static_clearance(exact, polys, 600, 600), margin)
+    grid = clearance.ClearanceGrid(polys, 600, 600)
     for query in (
-        lambda x: geometry.clear_of_static(x, polys, 600, 600, margin),
-        lambda x: geometry.static_clearance(x, polys, 600, 600) >= margin,
+        lambda x: clearance.static_clearance(x, polys, 600, 600) >= margin,
         lambda x: grid.clear(x, margin),
     ):
         assert query(exact).tolist() == [True] * 3
@@ -447,19 +444,19 @@ def test_clearance_grid_sampling(margin: float) -> None:
     sample_classified's statuses agree with classify, and clear_exact with static_clearance."""
     world_map = load_map("default")
     polys = geometry.PolygonSet.from_map(world_map)
-    grid = geometry.ClearanceGrid(polys, 600, 600)
+    grid = clearance.ClearanceGrid(polys, 600, 600)
     u = np.random.default_rng(int(margin)).uniform(0, 1, (20_000, 2))
     pts, status = grid.sample_classified(u, margin)
     assert np.array_equal(status, grid.classify(pts, margin))
     assert (status != grid.BLOCKED).all()
     assert np.array_equal(grid.sample(u, margin), pts)
-    truth = geometry.static_clearance(pts, polys, 600, 600) >= margin
+    truth = clearance.static_clearance(pts, polys, 600, 600) >= margin
     assert np.array_equal(grid.clear_exact(pts, margin), truth)
     assert np.array_equal(grid.clear(pts, margin), truth)
     assert truth.mean() > 0.5  # most candidates are usable
     # Every clear point of the arena lies in a cell sample() can return.
     probe = np.random.default_rng(1).uniform(0, 600, (20_000, 2))
-    clear = geometry.static_clearance(probe, polys, 600, 600) >= margin
+    clear = clearance.static_clearance(probe, polys, 600, 600) >= margin
     assert (grid.classify(probe[clear], margin) != grid.BLOCKED).all()
 
 
@@ -467,7 +464,7 @@ def test_clearance_grid_without_free_cells() -> None:
     polys = geometry.PolygonSet.from_vertices(
         [np.array([(0, 0), (600, 0), (600, 590), (0, 590)], dtype=float)]
     )
-    grid = geometry.ClearanceGrid(polys, 600, 600)
+    grid = clearance.ClearanceGrid(polys, 600, 600)
     pts, status = grid.sample_classified(np.full((5, 2), 0.5), 60.0)
     assert (status == grid.BLOCKED).all() and not grid.clear(pts, 60.0).any()
 

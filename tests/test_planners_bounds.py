@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from qnav.core.maps import parse_map
 from qnav.core.model import ACTIONS, B_GAIN
-from qnav.planners import Problem, goal_cost, lattice_bound, visibility_graph_shortest_path
+from qnav.planners import Problem, circles, goal_cost, lattice_bound, visibility_graph_shortest_path
 from qnav.sim import geometry
 from qnav.sim.lattice import Lattice, lattice_shortest_path
 from qnav.sim.world import BatchWorld, WorldConfig
@@ -32,19 +32,19 @@ SQUARE = make_map([[250, 250], [350, 250], [350, 350], [250, 350]], name="square
 def test_point_circle_tangents_touch_the_circle_at_right_angles():
     c = np.array([300.0, 300.0])
     pts = np.array([[100.0, 300.0], [300.0, 500.0], [420.0, 170.0]])
-    tan = geometry.point_circle_tangents(pts, c, 50.0)
+    tan = circles.point_circle_tangents(pts, c, 50.0)
     for p, pair in zip(pts, tan, strict=True):
         for t in pair:
             assert np.hypot(*(t - c)) == pytest.approx(50.0)
             assert np.dot(t - c, p - t) == pytest.approx(0.0, abs=1e-7)  # radius ⟂ tangent
         assert not np.allclose(pair[0], pair[1])
-    inside = geometry.point_circle_tangents(np.array([[310.0, 300.0]]), c, 50.0)
+    inside = circles.point_circle_tangents(np.array([[310.0, 300.0]]), c, 50.0)
     assert np.isnan(inside).all()
 
 
 def test_circle_bitangents_outer_and_inner():
     c0, c1 = np.array([100.0, 300.0]), np.array([400.0, 300.0])
-    bt = geometry.circle_bitangents(c0, 30.0, c1, 30.0)
+    bt = circles.circle_bitangents(c0, 30.0, c1, 30.0)
     outer = bt[:2]
     # Equal radii: the outer tangents are parallel to the centre line, at ±r.
     assert sorted(outer[:, 0, 1].tolist()) == pytest.approx([270.0, 330.0])
@@ -56,7 +56,7 @@ def test_circle_bitangents_outer_and_inner():
         assert np.dot(t1 - c1, u) == pytest.approx(0.0, abs=1e-7)
         assert np.hypot(*(t0 - c0)) == pytest.approx(30.0)
         assert np.hypot(*(t1 - c1)) == pytest.approx(30.0)
-    overlapping = geometry.circle_bitangents(c0, 30.0, c0 + np.array([40.0, 0.0]), 30.0)
+    overlapping = circles.circle_bitangents(c0, 30.0, c0 + np.array([40.0, 0.0]), 30.0)
     assert np.isfinite(overlapping[:2]).all() and np.isnan(overlapping[2:]).all()
 
 
@@ -65,7 +65,7 @@ def test_segment_and_circle_crossings():
     assert t[0] == pytest.approx([0.3, 0.7])
     miss = geometry.segment_circle_crossings(np.array([[0.0, 5.0]]), np.array([[10.0, 5.0]]), np.array([5.0, 0.0]), 2.0)
     assert np.isnan(miss).all()
-    cc = geometry.circle_circle_crossings(np.array([0.0, 0.0]), 5.0, np.array([[8.0, 0.0], [20.0, 0.0]]), 5.0)
+    cc = circles.circle_circle_crossings(np.array([0.0, 0.0]), 5.0, np.array([[8.0, 0.0], [20.0, 0.0]]), 5.0)
     assert sorted(cc[0, :, 1].tolist()) == pytest.approx([-3.0, 3.0])
     assert np.allclose(cc[0, :, 0], 4.0)
     assert np.isnan(cc[1]).all()

@@ -12,7 +12,7 @@ from qnav.core import state as state_layout
 from qnav.core.errors import QnavError
 from qnav.core.maps import MapError
 from qnav.core.model import Outcome
-from qnav.sim import geometry
+from qnav.sim import clearance
 from qnav.sim.lattice import lattice_shortest_path
 from qnav.sim.world import BatchWorld, StepResult, WorldConfig, WorldConfigError
 
@@ -225,15 +225,15 @@ def _check_starts(world: BatchWorld, envs: np.ndarray | None = None) -> None:
     envs = np.arange(world.n) if envs is None else envs
     assert (world.steps[envs] == 0).all()
     q0, goal, balls = world.pos[envs], world.goal[envs], world.balls[envs]
-    clearance = lambda p: geometry.static_clearance(p, world.polys, world.map.width, world.map.height)  # noqa: E731
+    gap = lambda p: clearance.static_clearance(p, world.polys, world.map.width, world.map.height)  # noqa: E731
     dist = np.linalg.norm(q0 - goal, axis=1)
     assert (dist > model.MIN_START_GOAL).all()
     assert (dist < world.lam[envs]).all()
-    assert (clearance(q0) >= model.START_CLEARANCE).all()
-    assert (clearance(goal) >= model.GOAL_CLEARANCE).all()
+    assert (gap(q0) >= model.START_CLEARANCE).all()
+    assert (gap(goal) >= model.GOAL_CLEARANCE).all()
     k = cfg.n_balls
     if k:
-        assert (clearance(balls.reshape(-1, 2)) >= r + model.LAMBDA_MIN_GAP).all()
+        assert (gap(balls.reshape(-1, 2)) >= r + model.LAMBDA_MIN_GAP).all()
         pair = np.linalg.norm(balls[:, :, None] - balls[:, None], axis=-1) + np.eye(k) * 1e9
         assert (pair >= 2 * r + model.LAMBDA_MIN_GAP).all()
         assert (np.linalg.norm(balls - q0[:, None], axis=-1) >= r + model.START_BALL_GAP).all()
@@ -330,7 +330,7 @@ def _free_fractions(world: BatchWorld, margin: float, bins: int) -> np.ndarray:
     xs = np.arange(0.5, world.map.width, 1.0)
     pts = np.stack(np.meshgrid(xs, xs, indexing="ij"), axis=-1).reshape(-1, 2)
     free = np.concatenate(
-        [geometry.static_clearance(c, world.polys, 600, 600) >= margin for c in np.array_split(pts, 20)]
+        [clearance.static_clearance(c, world.polys, 600, 600) >= margin for c in np.array_split(pts, 20)]
     )
     counts = np.histogram2d(pts[free, 0], pts[free, 1], bins=bins, range=[[0, 600], [0, 600]])[0]
     return counts.reshape(-1) / counts.sum()

@@ -133,7 +133,7 @@ def _run_model_plot(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
     from qnav.core import model
     from qnav.core.state import build_states
-    from qnav.sim import geometry
+    from qnav.sim import clearance
     from qnav.sim.world import BatchWorld, WorldConfig
     from qnav.train import evaluate as ev
     from qnav.train.cli import model_world_defaults
@@ -153,7 +153,7 @@ def _run_model_plot(args: argparse.Namespace) -> int:
         ys = np.arange(args.spacing / 2, world.map.height, args.spacing)
         gx, gy = np.meshgrid(xs, ys)
         pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
-        free = geometry.static_clearance(pts, world.polys, world.map.width, world.map.height) > 0
+        free = clearance.static_clearance(pts, world.polys, world.map.width, world.map.height) > 0
         if len(balls):
             free &= (np.linalg.norm(pts[:, None] - balls[None], axis=-1) > world.config.ball_radius).all(axis=1)
         pts = pts[free]
