@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 from qnav.bench import tables
+from qnav.bench.tables import runner
 from qnav.cli.main import main
 
 TINY = [
@@ -95,12 +96,12 @@ def test_dqn_rows_come_from_any_act_callable():
 
     cfg = tiny_config(envs=1)
     env = tables.sample_environments(cfg)[0]
-    original = tables.make_act
+    original = runner.make_act
     try:
-        tables.make_act = lambda c: (always_right, None, "DQN")  # type: ignore[assignment]
+        runner.make_act = lambda c: (always_right, None, "DQN")  # type: ignore[assignment]
         out = tables.run_environment(cfg, env)
     finally:
-        tables.make_act = original  # type: ignore[assignment]
+        runner.make_act = original  # type: ignore[assignment]
     assert calls and all(shape == (1, 24) for shape in calls)
     dqn = [r for r in out["records"] if r["planner"] == "DQN"]
     assert len(dqn) == 3 and all(math.isfinite(r["time"]) for r in dqn)
@@ -160,7 +161,7 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path, monkeypatch):
         ran.append(env["env"])
         return real(c, env, want_paths)
 
-    monkeypatch.setattr(tables, "run_environment", counting)
+    monkeypatch.setattr(runner, "run_environment", counting)
     second = tables.measure(cfg, partial=tables.PartialResults(folder, cfg, resume=True))
     assert ran == [1]
     assert second["resumed_envs"] == 1

@@ -1,0 +1,338 @@
+"""Running the comparison: the DQN's policy, the sampled environments, every planner on one environment
+(:func:`run_environment`), and the whole run over processes (:func:`measure`)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+from qnav.bench.tables.config import TablesConfig, limit_threads
+from qnav.bench.tables.policy import make_act
+from qnav.bench.tables.report import machine_info, render_markdown, summarise
+from qnav.bench.tables.store import PartialResults, loaded_code, source_snapshot
+
+
+def sample_environments(cfg: TablesConfig) -> list[dict]:
+    """Start, goal and balls of every environment, from BatchWorld seeds (env e ≡ a world seeded e)."""
+    import numpy as np
+    from qnav.sim.world import BatchWorld, WorldConfig
+
+    world = BatchWorld(
+        cfg.envs,
+        WorldConfig(map=cfg.map, n_balls=cfg.n_balls),
+        seeds=[cfg.env_seed(e) for e in range(cfg.envs)],
+    )
+    return [
+        {
+            "env": e,
+            "start": np.array(world.pos[e]),
+            "goal": np.array(world.goal[e]),
+            "balls": np.array(world.balls[e]),
+        }
+        for e in range(cfg.envs)
+    ]
+
+
+@dataclass
+
+
+class _Rec:
+    table: str
+    planner: str
+    env: int
+    trial: int
+    solved: bool
+    cost: float = math.inf
+    time: float = math.nan
+    step_time: float = math.nan
+    steps: int = 0
+    collided: bool = False
+    max_risk: float = math.nan
+    acc_risk: float = math.nan
+    valid: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+def run_environment(cfg: TablesConfig, env: dict, want_paths: bool = False) -> dict:
+    """All planners on one environment: records, lower bounds, and (optionally) paths for the figure."""
+    import numpy as np
+    from qnav.planners import (
+        CCRRTStar,
+        FMTStar,
+        NoiseModel,
+        Problem,
+        RobustFMTStar,
+        RRTStar,
+        Termination,
+        goal_cost,
+        lattice_bound,
+        visibility_graph_shortest_path,
+    )
+    from qnav.planners.risk import RiskModel
+    from qnav.planners.rollout import ReplanAgent, RTRRTAgent, online_rollouts, policy_rollouts
+    from qnav.sim.world import WorldConfig
+
+    act, _, _ = make_act(cfg)
+    e = env["env"]
+    start, goal, balls = env["start"], env["goal"], env["balls"]
+    seeds = [cfg.trial_seed(e, t) for t in range(cfg.trials)]
+    recs: list[_Rec] = []
+    paths: dict[str, object] = {}
+    problem = Problem(cfg.map, start, goal, balls)
+    noisy = problem.with_changes(noise=NoiseModel(), risk_budget=cfg.risk_budget)
+    risk = RiskModel(noisy)
+
+    vg = visibility_graph_shortest_path(problem)
+    lat = lattice_bound(problem)
+    bounds = {
+        "env": e,
+        "visibility_graph": vg.cost,
+        "lattice": lat.cost,
+        "lattice_to_inside": lat.info.get("to_inside_cost", math.inf),
+    }
+    if want_paths:
+        paths["Visibility graph (exact)"] = vg.path
+        paths["Lattice (8 actions)"] = lat.path
+
+    def one_shot(table: str, name: str, planner, term, prob, n_trials: int, with_risk: bool = False) -> None:
+        for t in range(n_trials):
+            pl = planner(seeds[t])
+            res = pl.setup(prob).solve(term)
+            valid = (not res.solved) or prob.path_free(res.path)
+            rec = _Rec(table, name, e, t, bool(res.solved and valid), time=res.compute_time, valid=valid)
+            if rec.solved:
+                rec.cost = goal_cost(res.path, prob.goal, prob.goal_radius)
+                if with_risk:
+                    rep = risk.path_risk(res.path)
+                    rec.max_risk, rec.acc_risk, rec.steps = rep.maximum, rep.accumulated, rep.n_steps
+                if want_paths and t == 0:
+                    paths[f"{table}:{name}"] = res.path
+            recs.append(rec)
+
+    def episodes(table: str, name: str, eps, with_risk: bool = False) -> None:
+        for t, ep in enumerate(eps):
+            rec = _Rec(
+                table,
+                name,
+                e,
+                t,
+                ep.success,
+                cost=ep.cost,
+                time=ep.total_compute,
+                step_time=ep.mean_step_compute,
+                steps=ep.steps,
+                collided=ep.collided,
+            )
+            rec.extra["outcome"] = int(ep.outcome)
+            if with_risk and ep.success:
+                rep = risk.steps_risk(ep.points)
+                rec.max_risk, rec.acc_risk = rep.maximum, rep.accumulated
+            if want_paths and t == 0:
+                paths[f"{table}:{name}"] = ep.points
+            recs.append(rec)
+
+    per_step = Termination(time_s=cfg.step_budget_s)
+    replan_term = Termination(time_s=cfg.step_budget_s, iterations=cfg.replan_iterations)
+
+    # Table 1: static, no noise.
+    static = WorldConfig(map=cfg.map, n_balls=len(balls), kappa=0.0, noise=False)
+    one_shot(
+        "1",
+        "RRT*",
+        lambda s: RRTStar(seed=s),
+        Termination(iterations=cfg.rrt_iterations),
+        problem,
+        cfg.trials,
+    )
+    one_shot(
+        "1",
+        "FMT*",
+        lambda s: FMTStar(seed=s, n_samples=cfg.fmt_samples),
+        Termination(iterations=10**9),
+        problem,
+        cfg.trials,
+    )
+    if cfg.ompl and cfg.ompl_trials:
+        from qnav.planners.ompl_planners import OMPL_AVAILABLE, OMPLFMTStar, OMPLRRTStar
+
+        if OMPL_AVAILABLE:
+            n_ompl = min(cfg.ompl_trials, cfg.trials)
+            one_shot(
+                "1",
+                "RRT* (OMPL)",
+                lambda s: OMPLRRTStar(seed=s),
+                Termination(iterations=cfg.rrt_iterations),
+                problem,
+                n_ompl,
+            )
+            one_shot(
+                "1",
+                "FMT* (OMPL)",
+                lambda s: OMPLFMTStar(seed=s, n_samples=cfg.fmt_samples),
+                Termination(time_s=3600.0),
+                problem,
+                n_ompl,
+            )
+    episodes(
+        "1",
+        "RT-RRT*",
+        online_rollouts(lambda s: RTRRTAgent(per_step, seed=s), static, start, goal, balls, seeds),
+    )
+    episodes("1", "DQN", policy_rollouts(act, static, start, goal, balls, seeds))
+
+    # Table 2: noise, static balls.
+    noise_cfg = static.replace(noise=True)
+    one_shot(
+        "2",
+        "CC-RRT*",
+        lambda s: CCRRTStar(seed=s),
+        Termination(iterations=cfg.cc_iterations),
+        noisy,
+        cfg.trials,
+        with_risk=True,
+    )
+    one_shot(
+        "2",
+        "Robust-FMT*",
+        lambda s: RobustFMTStar(seed=s, n_samples=cfg.fmt_samples),
+        Termination(iterations=10**9),
+        noisy,
+        cfg.trials,
+        with_risk=True,
+    )
+    episodes("2", "DQN", policy_rollouts(act, noise_cfg, start, goal, balls, seeds), with_risk=True)
+
+    # Table 3: moving balls with noise, re-planning every step.
+    moving = static.replace(noise=True, kappa=cfg.kappa)
+    episodes("3", "DQN", policy_rollouts(act, moving, start, goal, balls, seeds))
+    episodes(
+        "3",
+        "RT-RRT*",
+        online_rollouts(
+            lambda s: RTRRTAgent(per_step, seed=s, ball_clearance=cfg.ball_clearance),
+            moving,
+            start,
+            goal,
+            balls,
+            seeds,
+        ),
+    )
+    episodes(
+        "3",
+        "CC-RRT* (re-plan)",
+        online_rollouts(
+            lambda s: ReplanAgent(
+                lambda k: CCRRTStar(seed=k),
+                replan_term,
+                seed=s,
+                ball_clearance=cfg.ball_clearance,
+                risk_budget=cfg.risk_budget,
+                name="CC-RRT* (re-plan)",
+            ),
+            moving,
+            start,
+            goal,
+            balls,
+            seeds,
+        ),
+    )
+    out = {"records": [asdict(r) for r in recs], "bounds": bounds}
+    if want_paths:
+        out["paths"] = {k: np.asarray(v).tolist() for k, v in paths.items()}
+        out["env"] = {"start": start.tolist(), "goal": goal.tolist(), "balls": balls.tolist()}
+        out["env_index"] = e
+    return out
+
+
+def _run_env_job(payload: tuple[dict, dict, bool, dict]) -> dict:
+    cfg_dict, env, want_paths, snapshot = payload
+    limit_threads()
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = run_environment(TablesConfig(**cfg_dict), env, want_paths)
+    res["env_index"] = env["env"]
+    res["code"] = loaded_code(snapshot)
+    res["env_wall_s"] = time.perf_counter() - t0
+    res["env_cpu_s"] = time.process_time() - c0
+    return res
+
+
+def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: PartialResults | None = None) -> dict:
+    """Run every environment (in ``cfg.jobs`` processes) and build the report (tables, ratios, JSON).
+
+    With ``isolate`` even a single job runs in a fresh worker process, so the one-thread limits of
+    :func:`limit_threads` hold for libraries that the calling process had already imported. With
+    ``partial`` every finished environment is saved at once, and environments it already holds are not
+    run again.
+    """
+    import numpy as np
+
+    cfg.validate()
+    _, _, dqn_label = make_act(cfg)  # fail early on a bad model, before any worker starts
+    envs = sample_environments(cfg)
+    t_start = time.perf_counter()
+    # The figure shows the environment with the longest start–goal distance (the most to look at).
+    fig_env = max(envs, key=lambda env: float(np.hypot(*(env["goal"] - env["start"]))))["env"]
+    done: dict[int, dict] = {}
+    if partial is not None:
+        for env in envs:
+            res = partial.load(env["env"])
+            if res is not None and (env["env"] != fig_env or "paths" in res):
+                done[env["env"]] = res
+        if done and progress is not None:
+            progress(f"resuming: {len(done)} of {len(envs)} environments already done")
+    snapshot = source_snapshot()
+    payloads = [(asdict(cfg), env, env["env"] == fig_env, snapshot) for env in envs if env["env"] not in done]
+    finished = resumed = len(done)
+
+    def collect(res: dict) -> None:
+        nonlocal finished
+        changed = res["code"].get("changed_during_run")
+        if changed and progress is not None:
+            progress(
+                f"environment {res['env_index']}: qnav source changed during the run ({', '.join(changed)}); "
+                "it is run again on --resume"
+            )
+        if partial is not None:
+            partial.save(res)
+        done[int(res["env_index"])] = res
+        finished += 1
+        _progress(progress, finished, len(envs), t_start, resumed)
+
+    if cfg.jobs == 1 and not isolate:
+        for p in payloads:
+            collect(_run_env_job(p))
+    elif payloads:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=mp.get_context("spawn")) as pool:
+            # Saved as each finishes (not in order), so that a stop loses only the environments in flight.
+            for future in as_completed([pool.submit(_run_env_job, p) for p in payloads]):
+                collect(future.result())
+    results = [done[env["env"]] for env in envs]
+    wall = time.perf_counter() - t_start
+    records = [r for res in results for r in res["records"]]
+    bounds = [res["bounds"] for res in results]
+    report = summarise(records, bounds, cfg, dqn_label)
+    report["wall_time_s"] = wall
+    # Summed over the environments (a resumed run's chunks included): what the whole run cost.
+    report["env_wall_s_total"] = float(sum(res.get("env_wall_s", 0.0) for res in results))
+    report["env_cpu_s_total"] = float(sum(res.get("env_cpu_s", 0.0) for res in results))
+    report["resumed_envs"] = len(envs) - len(payloads)
+    report["machine"] = machine_info()
+    report["config"] = asdict(cfg)
+    report["figure_env"] = next((res for res in results if "paths" in res), None)
+    report["markdown"] = render_markdown(report, cfg)
+    report["records"] = records
+    report["bounds"] = bounds
+    return report
+
+
+def _progress(progress, done: int, total: int, t_start: float, resumed: int = 0) -> None:
+    """``done`` of ``total`` environments finished, ``resumed`` of them read back (they took no time now)."""
+    if progress is None:
+        return
+    elapsed = time.perf_counter() - t_start
+    eta = elapsed / (done - resumed) * (total - done)
+    progress(f"environment {done}/{total} done ({elapsed:.0f} s elapsed, about {eta:.0f} s left)")
