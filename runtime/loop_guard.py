@@ -1,100 +1,158 @@
-"""Loop guard: the greedy action, unless it leads back to where the robot just was.
+"""The guard of the deployed planner: the greedy action, unless it leads back to where the robot just was
+(the loop guard) or, in a world that has shown it is not deterministic, unless it moves too close to an
+obstacle (the margin guard).
 
-A deterministic greedy Q-policy in a deterministic world can fall into a cycle (the paper reports the
-same, §6.5): the failures of a well-trained model are cycles that run into the step limit, not
-collisions. The guard keeps the last ``horizon`` positions of each episode and picks the best-Q action
-whose nominal next position ``q + B·a`` is more than ``radius`` px from all of them; when every action is
-tabu it falls back to the plain argmax. It is part of the deployed planner: `qnav eval`, the SITL
-experiments and `qnav run` all use it (no train/serve skew), and `--no-loop-guard` turns it off.
+**Loop guard.** A deterministic greedy Q-policy in a deterministic world can fall into a cycle (the paper
+reports the same, §6.5): the failures of a well-trained model are cycles that run into the step limit, not
+collisions. The guard keeps the last ``horizon`` positions of each episode; an action whose nominal next
+position ``q + B·a`` is within ``radius`` px of one of them is *tabu*.
+
+**Margin guard.** With process noise a move that grazes an obstacle collides a good share of the time, and a
+ball that moves can step into a path that was clear. The network cannot tell a noisy or moving world from
+the state alone, so it plans the shortest, grazing paths that a deterministic world rewards. The guard can
+tell: once a position arrives that is not the nominal result of the last move (``> 1e-3`` px off: noise or
+a vehicle that does not land exactly), or a ball is not where any ball was a step before, the episode is
+*uncertain* for good, and an action is *unsafe* when
+
+* the range sensor pointing along the move reads less than the move's length plus ``margin`` px (the 8
+  actions point along the 8 sensors), or
+* its nominal next position is within the ball radius plus ``ball_margin`` px of a ball.
+
+The defaults, 6 px (≈ 2.7 σ of the per-axis noise of P_w = 5 I) and 10 px (one κ = 5 ball step and 2.2 σ),
+are measured in docs/runtime.md. In a deterministic world nothing is ever unsafe, so static paths are the
+network's own.
+
+**Choice.** The best-Q action of the most preferred class: not tabu and safe, then not tabu, then (all
+tabu) safe, then the plain argmax — that is, the least ``(tabu, unsafe)`` and, among those, the highest Q
+(ties: the lowest index, like argmax). Only the state and the guard's memory of the last step are used,
+so the guard is the same in `qnav eval`, the SITL experiments and `qnav run` (no train/serve skew);
+`--no-loop-guard` evaluates the bare network. :meth:`LoopGuard.choose` serves N episodes with numpy (the
+evaluation), :meth:`LoopGuard.choose_one` one episode in Python floats (the runtime's step); a test holds
+them to the same choices.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from qnav.core import model
 from qnav.core import state as S
 
 DEFAULT_HORIZON = 8
 DEFAULT_RADIUS = 10.0
+DEFAULT_MARGIN = 6.0
+DEFAULT_BALL_MARGIN = 10.0
+#: A position further than this (px, per axis) from the nominal result of the last move makes the world
+#: uncertain: far above float32 rounding of the state (≤ 6e-5 px on a 600 px map).
+DEVIATION_PX = 1e-3
+#: Obstacle slots with x below this hold the padding point, not a ball.
+_REAL_SLOT_X = S.PAD_POINT[0] / 2
+
+
+def _sensor_of(actions: np.ndarray) -> list[int]:
+    """For each action, the range sensor whose bearing is the action's direction."""
+    unit = actions / np.linalg.norm(actions, axis=1, keepdims=True)
+    return [int(np.argmax(model.SENSOR_DIRECTIONS @ u)) for u in unit]
 
 
 class LoopGuard:
-    """Tabu memory for N parallel episodes."""
+    """Tabu memory and margin guard for N parallel episodes (see the module docstring)."""
 
     def __init__(self, n: int, actions: np.ndarray, b_px: float, horizon: int = DEFAULT_HORIZON,
-                 radius: float = DEFAULT_RADIUS):
+                 radius: float = DEFAULT_RADIUS, margin: float = DEFAULT_MARGIN,
+                 ball_margin: float = DEFAULT_BALL_MARGIN, ball_radius: float = model.BALL_RADIUS):
         self.n, self.horizon, self.radius2 = n, horizon, radius * radius
         self.moves = b_px * np.asarray(actions, dtype=np.float64)  # (8, 2)
-        self._move_list = self.moves.tolist()  # for choose_one
-        self._history = np.full((n, horizon, 2), np.nan)
+        self.reach = np.hypot(self.moves[:, 0], self.moves[:, 1]) + margin  # range needed along each move
+        self.ball_reach = ball_radius + ball_margin
+        self._ball_reach2 = self.ball_reach * self.ball_reach
+        self.sensor = _sensor_of(np.asarray(actions, dtype=np.float64))
+        self._move_list = self.moves.tolist()
+        self._reach_list = self.reach.tolist()
+        self.history = np.full((n, horizon, 2), np.nan)
         self.head = 0
-        # choose_one's copy of history[0] as (x, y) floats, NaN for an empty slot. Exactly one of the two
-        # copies may be ahead of the other: the list after choose_one (written back on the next read of
-        # `history`), the array after choose / reset (the list is then rebuilt).
-        self._mirror: list[tuple[float, float]] = []
-        self._mirror_valid = False
-        self._array_stale = False
-
-    @property
-    def history(self) -> np.ndarray:
-        """The last ``horizon`` positions of each episode (N, horizon, 2), NaN where none yet."""
-        if self._array_stale:
-            self._history[0] = self._mirror
-            self._array_stale = False
-        return self._history
+        self.uncertain = np.zeros(n, dtype=bool)
+        self._last_pos = np.full((n, 2), np.nan)  # NaN: no step yet
+        self._last_action = np.zeros(n, dtype=np.int64)
+        self._last_balls = np.zeros((n, S.N_OBSTACLE_SLOTS, 2))
+        self._one: _OneEpisode | None = None
 
     def reset(self, envs: np.ndarray | None = None) -> None:
-        """Forget the history of the given envs (all by default): a new episode starts there."""
-        history = self.history
-        if envs is None:
-            history[:] = np.nan
-        else:
-            history[envs] = np.nan
-        self._mirror_valid = False
+        """Forget the given envs (all by default): a new episode starts there."""
+        rows = slice(None) if envs is None else envs
+        self.history[rows] = np.nan
+        self.uncertain[rows] = False
+        self._last_pos[rows] = np.nan
+        self._one = None
 
-    def choose(self, q: np.ndarray, positions: np.ndarray) -> np.ndarray:
-        """Actions (N,) from Q-values (N, 8) and current positions (N, 2); records the positions."""
-        pos = np.asarray(positions, dtype=np.float64)
-        history = self.history
+    # ------------------------------------------------------------------------------ N episodes
+    def choose(self, q: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """Actions (N,) from Q-values (N, 8) and the states (N, 24) they were computed from."""
+        st = np.asarray(states, dtype=np.float32).astype(np.float64)
+        pos = st[:, S.ROBOT]
+        balls = st[:, S.OBSTACLES].reshape(self.n, -1, 2)
+        real = balls[:, :, 0] > _REAL_SLOT_X
+        stepped = ~np.isnan(self._last_pos[:, 0])
+        if stepped.any():
+            nominal = self._last_pos + self.moves[self._last_action]
+            off = (np.abs(pos - nominal) > DEVIATION_PX).any(axis=1)
+            seen = (balls[:, :, None, :] == self._last_balls[:, None, :, :]).all(axis=-1).any(axis=-1)
+            moved = (real & ~seen).any(axis=1)
+            self.uncertain |= stepped & (off | moved)
         cand = pos[:, None, :] + self.moves[None]  # (N, 8, 2)
-        diff = cand[:, :, None, :] - history[:, None, :, :]  # (N, 8, K, 2)
+        diff = cand[:, :, None, :] - self.history[:, None, :, :]  # (N, 8, K, 2)
         with np.errstate(invalid="ignore"):
             tabu = (np.sum(diff * diff, axis=-1) < self.radius2).any(axis=-1)  # NaN history → False
-        masked = np.where(tabu, -np.inf, q)
+        short = st[:, S.RANGES][:, self.sensor] < self.reach[None]
+        gap = cand[:, :, None, :] - balls[:, None, :, :]  # (N, 8, 6, 2)
+        near = ((np.sum(gap * gap, axis=-1) < self._ball_reach2) & real[:, None, :]).any(axis=-1)
+        unsafe = self.uncertain[:, None] & (short | near)
+        rank = 2 * tabu.astype(np.int64) + unsafe
+        masked = np.where(rank == rank.min(axis=1, keepdims=True), q, -np.inf)
         choice = np.argmax(masked, axis=1)
-        all_tabu = tabu.all(axis=1)
-        choice[all_tabu] = np.argmax(q[all_tabu], axis=1)
-        history[:, self.head % self.horizon] = pos
+        self.history[:, self.head % self.horizon] = pos
         self.head += 1
-        self._mirror_valid = False
+        self._last_pos, self._last_action, self._last_balls = pos, choice, balls
         return choice
 
-    def choose_one(self, q: list[float], x: float, y: float) -> int:
-        """:meth:`choose` for a guard of one episode (n = 1) without numpy: the runtime's step.
+    # ------------------------------------------------------------------------------ one episode
+    def choose_one(self, q: list[float], state: list[float]) -> int:
+        """:meth:`choose` of one episode (n = 1) in Python floats: the runtime's step.
 
-        ``q`` holds the 8 finite Q-values, (x, y) is the position. Same action and the same history
-        update as ``choose(q[None], [[x, y]])`` (a test proves it): actions are tried best Q first (ties
-        by index, like argmax), the first whose nominal next position is not tabu wins, all tabu → the
-        plain argmax; distances in the same float64 arithmetic as the vectorised version, an empty (NaN)
-        slot never tabu, as there. The history lives in a Python list while only this method runs; the
-        array :attr:`history` is brought up to date when something reads it.
+        ``q`` holds the 8 finite Q-values, ``state`` the 24 state values (as float32 gives them). The same
+        choice and memory as ``choose(q[None], state[None])`` on a guard that only ever runs this method
+        (a test proves it). Actions are tried best Q first; the first that is neither tabu nor unsafe wins
+        without the others being looked at.
         """
         if self.n != 1:
             raise ValueError("choose_one needs a guard of one episode (n = 1)")
-        if not self._mirror_valid:
-            self._mirror = [(hx, hy) for hx, hy in self._history[0].tolist()]
-            self._mirror_valid = True
-        history = self._mirror
-        best = q.index(max(q))  # the first of equal maxima, like argmax
-        choice = best
-        if self._tabu(best, x, y, history):
-            for a in sorted(range(len(q)), key=q.__getitem__, reverse=True)[1:]:  # stable on ties
-                if not self._tabu(a, x, y, history):
-                    choice = a
+        one = self._one
+        if one is None:
+            one = self._one = _OneEpisode(self.horizon)
+        x, y = state[0], state[1]
+        balls = [(state[k], state[k + 1]) for k in range(S.OBSTACLES.start, S.OBSTACLES.stop, 2)
+                 if state[k] > _REAL_SLOT_X]
+        if one.last is not None and not one.uncertain:
+            lx, ly, la = one.last
+            mx, my = self._move_list[la]
+            if abs(x - (lx + mx)) > DEVIATION_PX or abs(y - (ly + my)) > DEVIATION_PX:
+                one.uncertain = True
+            elif balls:
+                before = one.last_balls
+                one.uncertain = any(b not in before for b in balls)
+        order = sorted(range(8), key=q.__getitem__, reverse=True)  # best first; stable: ties by index
+        best, best_rank = order[0], 4
+        for a in order:
+            rank = 2 * self._tabu(a, x, y, one.history) + (one.uncertain and self._unsafe(a, x, y, state, balls))
+            if rank < best_rank:
+                best, best_rank = a, rank
+                if rank == 0:
                     break
-        history[self.head % self.horizon] = (x, y)
+        one.history[self.head % self.horizon] = (x, y)
         self.head += 1
-        self._array_stale = True
-        return choice
+        one.last, one.last_balls = (x, y, best), set(balls)
+        return best
 
     def _tabu(self, action: int, x: float, y: float, history: list[tuple[float, float]]) -> bool:
         mx, my = self._move_list[action]
@@ -105,6 +163,28 @@ class LoopGuard:
             if dx * dx + dy * dy < r2:  # False for an empty (NaN) slot
                 return True
         return False
+
+    def _unsafe(self, action: int, x: float, y: float, state: list[float], balls: list) -> bool:
+        if state[S.RANGES.start + self.sensor[action]] < self._reach_list[action]:
+            return True
+        mx, my = self._move_list[action]
+        cx, cy = x + mx, y + my
+        r2 = self._ball_reach2
+        for bx, by in balls:
+            dx, dy = cx - bx, cy - by
+            if dx * dx + dy * dy < r2:
+                return True
+        return False
+
+
+class _OneEpisode:
+    """:meth:`LoopGuard.choose_one`'s memory in Python objects (no numpy in the runtime's step)."""
+
+    def __init__(self, horizon: int):
+        self.history: list[tuple[float, float]] = [(math.nan, math.nan)] * horizon
+        self.last: tuple[float, float, int] | None = None
+        self.last_balls: set[tuple[float, float]] = set()
+        self.uncertain = False
 
 
 class GuardedPolicy:
@@ -118,7 +198,6 @@ class GuardedPolicy:
         self.guard.reset(envs)
 
     def act(self, states: np.ndarray) -> np.ndarray:
-        q = self.policy.q_values(states)
-        return self.guard.choose(q, np.asarray(states)[:, S.ROBOT])
+        return self.guard.choose(self.policy.q_values(states), states)
 
     __call__ = act

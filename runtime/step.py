@@ -66,9 +66,7 @@ class StepPlanner:
             self.hold_reason = "budget"
             return x, y, -1
         if self.guard is not None:
-            state = runner.state
-            sx, sy = state.item(0), state.item(1)  # the position as the state holds it (float32), as in eval
-            action = self.guard.choose_one(q, sx, sy)
+            action = self.guard.choose_one(q, runner.state.tolist())  # the state as float32 holds it, as in eval
         else:
             action = max(range(len(q)), key=q.__getitem__)
         mx, my = self.moves[action]

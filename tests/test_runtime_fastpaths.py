@@ -64,63 +64,88 @@ def test_fill_state_keeps_the_six_nearest_and_pads():
     assert out[state.OBSTACLES].reshape(-1, 2)[1:].tolist() == [list(state.PAD_POINT)] * 5
 
 
+def _guard_state(pos: tuple[float, float], ranges: list[float], balls: list[tuple[float, float]]) -> np.ndarray:
+    return state.build_state(np.array(pos), np.array(ranges), np.array(balls).reshape(-1, 2), np.array([500.0, 500.0]))
+
+
 @given(
     steps=st.lists(
         st.tuples(
             st.lists(st.floats(-5.0, 5.0, width=32), min_size=8, max_size=8),
+            st.sampled_from(["nominal", "lattice", "off", "reset"]),
             st.tuples(st.integers(0, 20), st.integers(0, 20)),
-        ),
-        min_size=1,
-        max_size=30,
-    )
-)
-def test_choose_one_equals_choose(steps):
-    """Positions on a coarse lattice revisit each other, so the tabu rule is exercised."""
-    vec = LoopGuard(1, model.ACTIONS, model.B_GAIN)
-    one = LoopGuard(1, model.ACTIONS, model.B_GAIN)
-    for q, (i, j) in steps:
-        qa = np.array([q], dtype=np.float32)
-        x, y = 30.0 * i, 30.0 * j
-        a_vec = int(vec.choose(qa, np.array([[x, y]]))[0])
-        a_one = one.choose_one(qa[0].tolist(), x, y)
-        assert a_one == a_vec
-    np.testing.assert_array_equal(vec.history, one.history)
-    assert vec.head == one.head
-
-
-@given(
-    steps=st.lists(
-        st.tuples(
-            st.lists(st.floats(-5.0, 5.0, width=32), min_size=8, max_size=8),
-            st.tuples(st.integers(0, 6), st.integers(0, 6)),
-            st.sampled_from(["one", "vectorised", "reset"]),
+            st.lists(st.sampled_from([10.0, 30.0, 35.0, 41.0, 49.0, 150.0]), min_size=8, max_size=8),
+            st.sampled_from(["same", "moved", "none"]),
         ),
         min_size=1,
         max_size=40,
     )
 )
-def test_choose_one_mixed_with_choose_and_reset(steps):
-    """choose_one's history mirror stays exact when choose and reset run in between."""
-    ref = LoopGuard(1, model.ACTIONS, model.B_GAIN)
-    mixed = LoopGuard(1, model.ACTIONS, model.B_GAIN)
-    for q, (i, j), how in steps:
+def test_choose_one_equals_choose(steps):
+    """Both paths of the guard on the same episodes: moves that land where they should (a deterministic
+    world), lattice jumps and off-lattice positions (noise), balls that stay, move or are absent, short and
+    long ranges; positions on a coarse lattice revisit each other, so the tabu rule is exercised."""
+    vec = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    one = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    pos, balls, action = (300.0, 300.0), [(340.0, 300.0), (300.0, 250.0)], None
+    for q, how, (i, j), ranges, ball_how in steps:
         if how == "reset":
-            ref.reset()
-            mixed.reset(np.array([0]))
-        qa = np.array([q], dtype=np.float32)
-        x, y = 30.0 * i, 30.0 * j
-        expected = int(ref.choose(qa, np.array([[x, y]]))[0])
-        if how == "vectorised":
-            got = int(mixed.choose(qa, np.array([[x, y]]))[0])
+            vec.reset()
+            one.reset()
+            action = None
+        elif how == "nominal" and action is not None:
+            pos = (pos[0] + 30.0 * model.ACTIONS[action][0], pos[1] + 30.0 * model.ACTIONS[action][1])
+        elif how == "lattice":
+            pos = (30.0 * i, 30.0 * j)
         else:
-            got = mixed.choose_one(qa[0].tolist(), x, y)
-        assert got == expected
-    np.testing.assert_array_equal(ref.history, mixed.history)
+            pos = (30.0 * i + 0.37, 30.0 * j - 1.9)
+        if ball_how == "moved":
+            balls = [(bx + 5.0, by) for bx, by in balls] or [(pos[0] + 45.0, pos[1])]
+        elif ball_how == "none":
+            balls = []
+        s = _guard_state(pos, ranges, balls)
+        qa = np.array([q], dtype=np.float32)
+        a_vec = int(vec.choose(qa, s[None])[0])
+        a_one = one.choose_one(qa[0].tolist(), s.tolist())
+        assert a_one == a_vec
+        assert bool(vec.uncertain[0]) == one._one.uncertain
+        action = a_vec
+    assert vec.head == one.head
+
+
+def test_margin_guard_only_once_the_world_is_uncertain():
+    """A move the range sensor says ends 4 px short of a wall: taken in a deterministic world, refused once
+    a position lands off its nominal point (noise), and the next-best safe action is taken instead."""
+    guard = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    right = 2  # (1, 0): sensor 2 (bearing 90°)
+    q = [0.0] * 8
+    q[right], q[0] = 1.0, 0.5
+    ranges = [150.0] * 8
+    ranges[2] = 34.0  # a wall 34 px to the right: the 30 px move keeps only 4 px
+    assert guard.choose_one(q, _guard_state((100.0, 100.0), ranges, []).tolist()) == right
+    # the move landed exactly: still deterministic, the same choice
+    assert guard.choose_one(q, _guard_state((130.0, 100.0), ranges, []).tolist()) == right
+    assert not guard._one.uncertain
+    # this one lands 1.5 px off the nominal (160, 100): uncertain from now on, the short move is unsafe
+    assert guard.choose_one(q, _guard_state((160.0, 101.5), ranges, []).tolist()) == 0
+    assert guard._one.uncertain
+
+
+def test_margin_guard_keeps_clear_of_balls_that_move():
+    guard = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    q = [0.0] * 8
+    q[2], q[3] = 1.0, 0.5  # right is best, down-right second
+    ranges = [150.0] * 8
+    ball = (175.0, 95.0)  # 37 px from (140, 100), the nominal end of the move right: inside 30 + 10
+    assert guard.choose_one(q, _guard_state((110.0, 100.0), ranges, [ball]).tolist()) == 2
+    moved = (ball[0] + 5.0, ball[1])
+    assert guard.choose_one(q, _guard_state((140.0, 100.0), ranges, [moved]).tolist()) in (3, 4, 0, 1)
+    assert guard._one.uncertain
 
 
 def test_choose_one_needs_a_single_episode():
     with pytest.raises(ValueError):
-        LoopGuard(2, model.ACTIONS, model.B_GAIN).choose_one([0.0] * 8, 0.0, 0.0)
+        LoopGuard(2, model.ACTIONS, model.B_GAIN).choose_one([0.0] * 8, [0.0] * 24)
 
 
 def test_single_state_runner_equals_q_values():
