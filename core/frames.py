@@ -1,4 +1,4 @@
-"""The one transform between map pixels and MAVLink LOCAL_NED metres (DESIGN.md §5).
+"""The one transform between map pixels and MAVLink LOCAL_NED metres (docs/model.md, "Frames and MAVLink").
 
 Map px have x to the right (East) and y down (South). With scale s m/px and the NED origin at map
 point ``origin_px`` (default: the arena's bottom-left corner, so the whole map has north, east ≥ 0)::

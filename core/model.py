@@ -1,4 +1,4 @@
-"""The paper's world model: every constant of ../shared/DESIGN.md §1–2 lives here, once.
+"""The paper's world model: every constant of docs/model.md lives here, once.
 
 Coordinates are map pixels: origin at the arena's top-left corner, x to the right, y down.
 """
@@ -31,7 +31,7 @@ SENSOR_BEARINGS_DEG = np.arange(N_SENSORS) * 45.0
 _theta = np.deg2rad(SENSOR_BEARINGS_DEG)
 SENSOR_DIRECTIONS = np.stack([np.sin(_theta), -np.cos(_theta)], axis=1)
 SENSOR_DIRECTIONS[np.abs(SENSOR_DIRECTIONS) < 1e-15] = 0.0
-#: Maximum sensor range d_max in px (paper silent; DESIGN.md proposes 150).
+#: Maximum sensor range d_max in px (paper silent; 150 proposed).
 D_MAX = 150.0
 
 #: Dynamic ball obstacles (Q_obs1): fixed radius in px (paper silent; proposed 30).

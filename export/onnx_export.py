@@ -22,7 +22,7 @@ from qnav.core.fileio import FileWriteError, atomic_write_bytes
 from qnav.core.model_metadata import ACTION_OUTPUT, INPUT_NAME, METADATA_KEY, Q_OUTPUT, ModelMetadata
 
 DEFAULT_OPSET = 17
-#: Verification bounds (issue 4): max |ΔQ| and the top-2 gap below which an argmax tie may flip.
+#: Verification bounds: max |ΔQ| and the top-2 gap below which an argmax tie may flip.
 MAX_ABS_DQ = 1e-4
 TIE_GAP = 1e-5
 

@@ -43,7 +43,7 @@ VEHICLE_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 #: The perception component (virtual range sensors + obstacle tracks beside another vehicle): a sensor
 #: peripheral of the vehicle's system, so it shares the vehicle's system id.
 PERCEPTION_COMPONENT_ID = mavlink.MAV_COMP_ID_PERIPHERAL
-#: The runtime is a companion computer (DESIGN.md §5).
+#: The runtime is a companion computer (docs/model.md, "Frames and MAVLink").
 RUNTIME_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
 VEHICLE_TYPE = mavlink.MAV_TYPE_GROUND_ROVER
@@ -64,7 +64,7 @@ SUPPORTED_MODES = frozenset({RoverMode.HOLD, RoverMode.GUIDED})
 FORCE_ARM_MAGIC = 21196.0
 
 # ------------------------------------------------------------------------------------------- setpoints
-#: The position-only type_mask the runtime sends (DESIGN.md §5): velocity, acceleration, yaw and yaw
+#: The position-only type_mask the runtime sends (docs/model.md): velocity, acceleration, yaw and yaw
 #: rate ignored. MAVSDK's ``set_position_ned`` sends 0x09F8 (yaw used); both are accepted.
 SETPOINT_TYPE_MASK = 0x0DF8
 _POS_BITS = mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE

@@ -12,7 +12,7 @@
 One expansion checks all of its candidate edges in one batched exact ``segments_hit_static`` call.
 Robust-FMT* keeps the same search but an edge is admissible only if every execution sub-step stays
 within the per-step risk budget, with Σ fixed by the parent's step clock (the chance-constrained FMT*
-of the paper's comparison; DESIGN.md §6).
+of the paper's comparison; docs/model.md).
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ class PlanningError(QnavError):
 
 @dataclass(frozen=True)
 class NoiseModel:
-    """Linear Gaussian process model ``q[t+1] = A q[t] + B a[t] + w``, ``w ~ N(0, P_w)`` (DESIGN.md §1).
+    """Linear Gaussian process model ``q[t+1] = A q[t] + B a[t] + w``, ``w ~ N(0, P_w)`` (docs/model.md).
 
     ``step`` is the largest per-axis displacement of one step (B = 30 px): a planned path is executed
     in steps of at most ``step`` px per axis along it (see :func:`qnav.planners.risk.execution_points`).

@@ -2,7 +2,7 @@
 
 A path (a planner's polyline or the DQN's executed steps) is executed open loop as a sequence of steps
 whose means are the path's step points μ[0..T]. The state distribution is propagated with
-``Σ[t+1] = A Σ[t] Aᵀ + P_w`` from ``Σ[0] = 0`` (DESIGN.md §6). At every step t ≥ 1 the probability of
+``Σ[t+1] = A Σ[t] Aᵀ + P_w`` from ``Σ[0] = 0`` (docs/model.md, "Baselines"). At every step t ≥ 1 the probability of
 being inside an obstacle is bounded, per obstacle, by a single half-plane that contains it:
 
 * polygon ``{x : a_f·x ≤ b_f ∀ f}`` → the tightest face, ``min_f Φ((b_f − a_f·μ)/√(a_fᵀ Σ a_f))``;

@@ -1,6 +1,6 @@
 """The companion loop of ``qnav run``: telemetry in, the DQN planner under a latency budget, setpoints out.
 
-Sequence (DESIGN.md §4–5, docs/runtime.md):
+Sequence (docs/model.md, "Export and runtime"; docs/runtime.md):
 
 1. **connect** — heartbeat as a companion computer (compid 191, MAV_TYPE_ONBOARD_CONTROLLER) and wait
    for the vehicle's HEARTBEAT (the first one whose autopilot is not MAV_AUTOPILOT_INVALID);

@@ -1,4 +1,4 @@
-"""The paper's constants and the dynamics they define (DESIGN.md §1): action table, B, P_w, ball steps."""
+"""The paper's constants and the dynamics they define (docs/model.md): action table, B, P_w, ball steps."""
 
 from __future__ import annotations
 

@@ -30,7 +30,7 @@ class ConfigError(QnavError):
 
 @dataclass
 class TrainConfig:
-    """Dueling Double DQN with prioritized replay and a λ curriculum (paper §4, DESIGN.md §3)."""
+    """Dueling Double DQN with prioritized replay and a λ curriculum (the paper's Sec. 4; docs/model.md)."""
 
     # --- environment -----------------------------------------------------------------------------
     map: str = "default"

@@ -84,7 +84,7 @@ def training_reward(
     next_obs: np.ndarray,
     terminated: np.ndarray,
 ) -> np.ndarray:
-    """The reward the learner sees: the world's (DESIGN.md) plus the preset's training-only terms — the
+    """The reward the learner sees: the world's (docs/model.md) plus the preset's training-only terms — the
     length and distance costs of the nominal move, and the potential-based shaping γΦ(s') − Φ(s) with
     Φ = 0 at terminal states."""
     reward = np.asarray(env_reward, dtype=np.float64)
