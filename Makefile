@@ -28,11 +28,11 @@ lint: setup
 
 model: setup          ## regenerate the shipped model from the committed config and seed (~30-40 min on 2 cores)
 	rm -rf runs/default
-	$(QNAV) train --config train/configs/fast.toml --out runs/default
-	$(QNAV) card runs/default --out models --name qnav-default --checkpoint best.pt
+	$(QNAV) train --config train/configs/fast.toml --out-dir runs/default
+	$(QNAV) card --run runs/default --out-dir models --name qnav-default --checkpoint best.pt
 
 tables: setup         ## the paper's comparison tables, full run (resumable: run again to continue)
-	$(QNAV) bench tables --resume --jobs 2 --out runs/tables-full
+	$(QNAV) bench tables --resume --jobs 2 --out-dir runs/tables-full
 
 clean:
 	rm -rf runs/demo .pytest_cache .benchmarks

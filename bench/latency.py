@@ -32,6 +32,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from qnav.core.cliargs import add_switch
+
 DEFAULT_STEPS = 20_000
 DEFAULT_WARMUP = 2_000
 RRT_ITERATIONS = 20
@@ -53,11 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help=f"untimed calls first ({DEFAULT_WARMUP})",
     )
-    p.add_argument("--no-torch", action="store_true", help="skip the torch rows (and the ratios)")
-    p.add_argument("--no-rrt", action="store_true", help="skip the RT-RRT* row")
-    p.add_argument(
-        "--no-cadence", action="store_true", help=f"skip the rows timed at the live loop's {CADENCE_HZ:g} Hz (10 s)"
-    )
+    add_switch(p, "torch", True, "the torch-eager rows and the ratios against them (default on)")
+    add_switch(p, "rrt", True, "the RT-RRT* row (default on)")
+    add_switch(p, "cadence", True, f"the rows timed at the live loop's {CADENCE_HZ:g} Hz (10 s; default on)")
     p.add_argument(
         "--widths",
         metavar="H,H,...",
@@ -521,7 +521,7 @@ def run(args: argparse.Namespace) -> int:
     if not model_path.is_file():
         raise QnavError(f"model not found: {model_path}")
     widths = parse_widths(args.widths)
-    torch = not args.no_torch
+    torch = args.torch
     if widths:
         try:
             import onnx as _onnx
@@ -535,7 +535,7 @@ def run(args: argparse.Namespace) -> int:
             raise QnavError(
                 "the torch rows need the train extra (pip install 'qnav[train]'); or pass --no-torch"
             ) from None
-    result = measure(model_path, args.steps, args.warmup, torch, not args.no_rrt, not args.no_cadence, widths)
+    result = measure(model_path, args.steps, args.warmup, torch, args.rrt, args.cadence, widths)
     print(format_table(result["rows"], result["machine"]))
     if args.json:
         from qnav.link.tlog import atomic_write_json

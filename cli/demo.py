@@ -29,6 +29,7 @@ import time
 import zlib
 from pathlib import Path
 
+from qnav.core.cliargs import add_out_dir, add_quiet, add_switch
 from qnav.core.errors import QnavError
 from qnav.core.shipped import SHIPPED_MODEL, shipped_model_path
 
@@ -39,17 +40,15 @@ _ENDPOINT = re.compile(r"on (udpin:127\.0\.0\.1:(\d+))")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``qnav demo`` flags."""
     p.add_argument("--model", metavar="FILE", help=f"model to run (default: the shipped {SHIPPED_MODEL})")
-    p.add_argument(
-        "--out", metavar="DIR", default=str(DEFAULT_OUT), help=f"output folder (default {DEFAULT_OUT})"
-    )
+    add_out_dir(p, str(DEFAULT_OUT), "the demo's pictures, logs and summary")
     p.add_argument("--scenario", metavar="FILE", help="sim scenario (default: the built-in default scenario)")
     p.add_argument("--seed", type=int, help="world seed of the scenario")
     p.add_argument(
         "--speedup", type=float, default=1.0, metavar="X", help="sim real-time speed-up (default 1)"
     )
-    p.add_argument("--lockstep", action="store_true", help="run the sim in lockstep (as fast as possible)")
+    add_switch(p, "lockstep", False, "run the sim in lockstep, as fast as possible (default off: real time)")
     p.add_argument("--max-steps", type=int, default=300, metavar="N", help="runtime step limit (default 300)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_quiet(p, "progress lines")
 
 
 # ----------------------------------------------------------------------------------------- the sim
@@ -220,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     world_map = scenario.with_overrides(seed=args.seed).load_map()
     policy.metadata.check_fits(map_hash=world_map.hash, source=str(model))
-    out = prepare_log_dir(args.out)
+    out = prepare_log_dir(args.out_dir)
     work = Path(tempfile.mkdtemp(prefix=".demo-", dir=out))
     try:
         return _demo(args, policy, model, world_map, out, work, drive, format_result, progress_printer)

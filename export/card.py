@@ -14,6 +14,8 @@ import math
 import platform
 from pathlib import Path
 
+from qnav.core.cliargs import add_deprecated_positional, add_out_dir, take_positional
+
 SCENARIOS = {
     "static": {"noise": False, "kappa": 0.0},
     "noise": {"noise": True, "kappa": 0.0},
@@ -22,8 +24,9 @@ SCENARIOS = {
 
 
 def add_card_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", help="training run folder (holds best.pt, config.toml, eval.json)")
-    p.add_argument("--out", default="models", help="folder of the shipped model")
+    p.add_argument("--run", metavar="DIR", help="the training run (holds best.pt, config.toml, eval.json)")
+    add_deprecated_positional(p, "run", "--run")
+    add_out_dir(p, "models", "the shipped model and its card")
     p.add_argument("--name", default="qnav-default", help="file stem of the shipped model")
     p.add_argument("--episodes", type=int, default=1000, help="episodes per evaluation")
     p.add_argument("--checkpoint", default="checkpoint.pt",
@@ -41,12 +44,13 @@ def cmd_card(args: argparse.Namespace, exact=None) -> int:
     from qnav.train.config import trained_ball_counts
     from qnav.train.dqn import TorchPolicy, network_from_checkpoint
 
+    take_positional(args, "run")
     run = Path(args.run)
     src = run / args.checkpoint
     ck = load_checkpoint(src)
     net = network_from_checkpoint(ck, str(src))
     cfg = ck["config"]
-    out = Path(args.out)
+    out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     policy = TorchPolicy(net)
     results = evaluate_card(policy, cfg["map"], args.episodes, exact)
@@ -56,8 +60,8 @@ def cmd_card(args: argparse.Namespace, exact=None) -> int:
     wall = float(counters.get("wall_time", 0.0))
     card = {
         "name": args.name,
-        "produced_by": (f"make model: qnav train --config train/configs/fast.toml --out {run}; "
-                        f"qnav card {run} --checkpoint {args.checkpoint}"),
+        "produced_by": (f"make model: qnav train --config train/configs/fast.toml --out-dir {run}; "
+                        f"qnav card --run {run} --checkpoint {args.checkpoint}"),
         "config": cfg,
         "config_hash": ck.get("config_hash"),
         "world_fingerprint": ck.get("world_fingerprint"),

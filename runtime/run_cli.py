@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from qnav.core.cliargs import add_switch
 from qnav.core.errors import QnavError
 from qnav.link.signing import add_signing_arguments
 
@@ -111,11 +112,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="one setpoint per step, no re-sends (default: ask the vehicle, qnav sim's SIM_LOCKSTEP)",
     )
-    p.add_argument(
-        "--no-loop-guard",
-        action="store_true",
-        help="plain argmax instead of the deployed loop-guarded planner (runtime/loop_guard.py)",
-    )
+    add_switch(p, "loop-guard", True, "the deployed planner's guard (runtime/loop_guard.py; default on); "
+               "--no-loop-guard drives with the bare network")
     p.add_argument(
         "--sysid", type=int, default=1, metavar="N", help="own MAVLink system id (default 1, the vehicle's)"
     )
@@ -149,7 +147,7 @@ def options_from_args(args: argparse.Namespace, progress=None):
         arm_timeout_s=args.arm_timeout,
         resend_hz=args.resend_hz,
         lockstep=args.lockstep,
-        loop_guard=not args.no_loop_guard,
+        loop_guard=args.loop_guard,
         map_origin_ned=tuple(args.map_origin_ned),
         progress=progress,
         notice=print_notice,

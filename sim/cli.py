@@ -9,6 +9,7 @@ import argparse
 import signal
 import threading
 
+from qnav.core.cliargs import add_switch
 from qnav.link.signing import add_signing_arguments
 
 DEFAULT_ENDPOINT = "udpout:127.0.0.1:14550"
@@ -29,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="process noise w ~ N(0, 5 I) on every driven step",
     )
     w.add_argument("--kappa", type=float, metavar="K", help="ball step length in px per step (0: static)")
-    w.add_argument("--obstacles", type=int, metavar="N", help="number of dynamic balls (0..6)")
+    w.add_argument("--obstacles", type=int, metavar="N",
+                   help="number of dynamic balls (default 6, the paper's; up to 16: the state keeps the nearest six)")
     w.add_argument("--max-steps", type=int, metavar="N", help="episode step limit (0: none)")
     link = p.add_argument_group("MAVLink")
     link.add_argument(
@@ -44,8 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mode = clock.add_mutually_exclusive_group()
     mode.add_argument(
         "--lockstep",
-        action="store_true",
-        help="advance one step per setpoint (or after --lockstep-timeout): deterministic",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="advance one step per setpoint (or after --lockstep-timeout): deterministic (default off: real time)",
     )
     mode.add_argument("--speedup", type=float, default=1.0, metavar="X", help="real-time speed-up factor")
     clock.add_argument(
@@ -74,11 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument(
         "--log", metavar="DIR", help="write a .tlog and an episode summary JSON into DIR at exit"
     )
-    out.add_argument(
-        "--no-world",
-        action="store_true",
-        help="vehicle telemetry only (no sensors, obstacles, goal): a bare autopilot stand-in",
-    )
+    add_switch(out, "world", True, "publish the world (sensors, obstacles, goal; default on); --no-world: vehicle "
+               "telemetry only, a bare autopilot stand-in")
     per = p.add_argument_group("perception mode")
     per.add_argument(
         "--perception",
@@ -159,7 +159,7 @@ def run_sim(args: argparse.Namespace) -> int:
                 signing_key=key,
                 signing_link_id=link_id,
                 log_dir=args.log,
-                publish_world=not args.no_world,
+                publish_world=args.world,
             )
         )
     print(service.announce(), flush=True)

@@ -167,3 +167,41 @@ def test_eval_says_when_the_world_has_more_balls_than_trained(tmp_path: Path, ba
     assert len(notes) == (1 if balls > trained else 0)
     if noted:
         assert f"the world has {balls} balls, the model was trained with at most {trained}" in notes[0]
+
+
+def _all_options(parser, prefix=("qnav",)):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _all_options(sub, (*prefix, name))
+        elif action.dest != "help" and action.help != argparse.SUPPRESS:
+            yield " ".join(prefix), action
+
+
+def test_every_option_of_every_subcommand_has_help_text() -> None:
+    missing = [f"{where} {a.option_strings or a.dest}" for where, a in _all_options(cli.build_parser()) if not a.help]
+    assert missing == []
+
+
+def test_switches_follow_one_spelling() -> None:
+    """Every on/off option is --X / --no-X (README, "The command"); none is a bare --no-X flag."""
+    for where, a in _all_options(cli.build_parser()):
+        for s in a.option_strings:
+            if s.startswith("--no-") and s != "--no-progress":
+                assert f"--{s[5:]}" in a.option_strings, f"{where}: {s} has no positive form"
+
+
+def test_deprecated_spellings_still_work_and_say_so(capsys: pytest.CaptureFixture[str]) -> None:
+    args = cli.build_parser(["train"]).parse_args(
+        ["train", "--config", "c.toml", "--out", "runs/x", "--no-progress"])
+    assert args.out_dir == "runs/x" and args.quiet is True
+    err = capsys.readouterr().err
+    assert "--out is deprecated, use --out-dir" in err and "--no-progress is deprecated, use --quiet" in err
+    from qnav.core.cliargs import take_positional
+
+    args = cli.build_parser(["card"]).parse_args(["card", "runs/default"])
+    take_positional(args, "run")
+    assert args.run == "runs/default"
+    assert "positional RUN is deprecated, use --run runs/default" in capsys.readouterr().err

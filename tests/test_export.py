@@ -101,7 +101,7 @@ def test_bad_export_inputs_are_one_line_errors_and_leave_nothing(tmp_path, small
         ([str(small_checkpoint), "--out", str(tmp_path / "no" / "such" / "dir" / "d.onnx")], "does not exist"),
     ]
     for argv, needle in cases:
-        proc = _run_cli("export", *argv, "--verify-states", "2000")
+        proc = _run_cli("export", "--checkpoint", *argv, "--verify-states", "2000")
         assert proc.returncode != 0, argv
         assert "Traceback" not in proc.stderr
         lines = [ln for ln in proc.stderr.strip().splitlines() if not ln.startswith("WARNING")]

@@ -108,7 +108,7 @@ def test_dqn_rows_come_from_any_act_callable():
 
 
 def test_cli_prints_the_tables(tmp_path, capsys):
-    rc = main(["bench", "tables", *TINY, "--oracle", "--no-ompl", "--no-figures", "--out", str(tmp_path)])
+    rc = main(["bench", "tables", *TINY, "--oracle", "--no-ompl", "--no-figures", "--out-dir", str(tmp_path)])
     out = capsys.readouterr()
     assert rc == 0
     assert "Table 1" in out.out and "Table 2" in out.out and "Table 3" in out.out
@@ -116,7 +116,7 @@ def test_cli_prints_the_tables(tmp_path, capsys):
 
 
 def test_cli_missing_model_is_a_one_line_error(tmp_path, capsys):
-    rc = main(["bench", "tables", *TINY, "--model", str(tmp_path / "nope.onnx"), "--out", str(tmp_path)])
+    rc = main(["bench", "tables", *TINY, "--model", str(tmp_path / "nope.onnx"), "--out-dir", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert "model file not found" in err and "--oracle" in err
@@ -134,7 +134,7 @@ def test_cli_missing_model_is_a_one_line_error(tmp_path, capsys):
     ],
 )
 def test_cli_bad_numbers_are_one_line_errors(tmp_path, capsys, flag: str, value: str, message: str):
-    rc = main(["bench", "tables", "--oracle", flag, value, "--out", str(tmp_path)])
+    rc = main(["bench", "tables", "--oracle", flag, value, "--out-dir", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert message in err and len(err.splitlines()) == 1

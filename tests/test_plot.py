@@ -56,9 +56,10 @@ def test_training_curve_of_a_run(tmp_path: Path) -> None:
               "mean_path_cost_success": 400.0 - 5 * k} for k, s in enumerate([0.7, 0.9, 0.96, 0.99])]
     (run / "eval.json").write_text(json.dumps(evals))
     (run / "config.toml").write_text("n_balls = 6\n")
-    proc = run_qnav("plot", "training", str(run))
+    proc = run_qnav("plot", "training", "--run", str(run))
     assert proc.returncode == 0, proc.stderr
     assert (run / "training.png").read_bytes()[:8] == PNG_MAGIC
-    assert_one_line_error(run_qnav("plot", "training", str(tmp_path / "nowhere")), "no eval.json")
+    assert_one_line_error(run_qnav("plot", "training", "--run", str(tmp_path / "nowhere")), "no eval.json")
     (run / "eval.json").write_text("[{\"wall_time\": 1}]")
-    assert_one_line_error(run_qnav("plot", "training", str(run), "--out", str(tmp_path / "x.png")), "eval history")
+    bad = run_qnav("plot", "training", "--run", str(run), "--out", str(tmp_path / "x.png"))
+    assert_one_line_error(bad, "eval history")

@@ -239,7 +239,7 @@ def test_qnav_run_cli_in_its_own_process(episode, tmp_path):
 
 def test_qnav_demo_writes_runs_demo(tmp_path):
     out = tmp_path / "demo"
-    r = qnav("demo", "--model", str(model_path()), "--out", str(out), "--speedup", "4", timeout=180)
+    r = qnav("demo", "--model", str(model_path()), "--out-dir", str(out), "--speedup", "4", timeout=180)
     assert r.returncode == 0, r.stdout + r.stderr
     for name in ("path.png", "sim.tlog", "run.tlog", "summary.json", "sim.json"):
         assert (out / name).is_file(), name

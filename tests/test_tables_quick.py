@@ -17,7 +17,7 @@ MODEL = REPO / "models" / "qnav-default.onnx"
 def test_quick_tables_with_the_shipped_model(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "qnav.cli.main", "bench", "tables", "--quick", "--model", str(MODEL),
-         "--out", str(tmp_path)],
+         "--out-dir", str(tmp_path)],
         capture_output=True, text=True, timeout=900,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]

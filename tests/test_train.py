@@ -260,9 +260,9 @@ def test_interrupted_checkpoint_write_keeps_the_previous_one(tmp_path):
 def test_cli_errors_are_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("nonsense_key = 3\n")
-    for argv in (["train", "--config", str(bad), "--out", str(tmp_path / "r")],
+    for argv in (["train", "--config", str(bad), "--out-dir", str(tmp_path / "r")],
                  ["eval", "--model", str(tmp_path / "missing.pt")],
-                 ["train", "--config", str(tmp_path / "none.toml"), "--out", str(tmp_path / "r")]):
+                 ["train", "--config", str(tmp_path / "none.toml"), "--out-dir", str(tmp_path / "r")]):
         proc = subprocess.run([sys.executable, "-m", "qnav.cli.main", *argv], capture_output=True, text=True)
         assert proc.returncode != 0
         assert "Traceback" not in proc.stderr

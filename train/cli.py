@@ -7,12 +7,13 @@ import math
 import sys
 from pathlib import Path
 
+from qnav.core.cliargs import add_out_dir, add_quiet, add_switch
 from qnav.core.errors import QnavError
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="TOML config (e.g. train/configs/fast.toml)")
-    p.add_argument("--out", required=True, help="run folder, e.g. runs/NAME")
+    add_out_dir(p, None, "the run into (config, metrics, checkpoints, evaluations), e.g. runs/NAME")
     p.add_argument("--seed", type=int, help="override the config's seed")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--time-limit", type=float, help="override time_limit_s (seconds of wall time)")
@@ -20,7 +21,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", help="override the map (a built-in name or a map JSON file): train for your own map")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, VALUE in TOML syntax (e.g. --set n_envs=32); repeatable")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_quiet(p, "progress bar")
 
 
 def config_overrides(pairs: list[str]) -> dict:
@@ -46,6 +47,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from qnav.train.config import TrainConfig
     from qnav.train.dqn import train
 
+    if args.out_dir is None:
+        raise QnavError("--out-dir is required (the run folder, e.g. runs/NAME)")
     cfg = TrainConfig.load(args.config)
     overrides = config_overrides(args.set)
     if args.map is not None:
@@ -57,31 +60,30 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.steps is not None:
         overrides["total_env_steps"] = args.steps
     cfg = TrainConfig.from_dict(dataclasses.asdict(cfg) | overrides, "command line")
-    result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    result = train(cfg, args.out_dir, resume=args.resume, progress=not args.quiet)
     ev = result["final_eval"]
     print(f"done: {result['counters']['env_steps']} env steps, {result['counters']['updates']} updates, "
           f"{result['wall_time']:.0f} s; greedy success {ev['success']:.3f} on {ev['episodes']} held-out episodes")
-    print(f"checkpoints: {Path(args.out) / 'checkpoint.pt'}, {Path(args.out) / 'best.pt'}")
+    print(f"checkpoints: {Path(args.out_dir) / 'checkpoint.pt'}, {Path(args.out_dir) / 'best.pt'}")
     return 0
 
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="a .pt checkpoint or an exported .onnx model")
-    p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--noise", action="store_true", help="process noise P_w = 5 I")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes to evaluate (default 1000)")
+    add_switch(p, "noise", False, "process noise P_w = 5 I (default off)")
     p.add_argument("--kappa", type=float, default=0.0, help="ball step length κ in px (0: static)")
     p.add_argument("--obstacles", type=int, default=None,
                    help="number of balls, 0..6 (default: 6, the paper's; a count above the model's trained "
                         "maximum is reported)")
     p.add_argument("--seed", type=int, default=None, help="seed of episode 0 (episode i uses seed + i)")
     p.add_argument("--map", default=None, help="map (default: the model's)")
-    p.add_argument("--no-lattice", action="store_true", help="skip the lattice-optimum comparison")
+    add_switch(p, "lattice", True, "compare static episodes with the lattice optimum (default on)")
     p.add_argument("--exact", action="store_true",
                    help="also compare each successful static episode with the exact shortest path "
                         "(tangent visibility graph; needs scipy)")
-    p.add_argument("--no-loop-guard", action="store_true",
-                   help="plain argmax (the deployed planner avoids revisiting its last positions; "
-                        "runtime/loop_guard.py)")
+    add_switch(p, "loop-guard", True, "the deployed planner's guard (runtime/loop_guard.py; default on); "
+               "--no-loop-guard evaluates the bare network")
     p.add_argument("--json", help="also write the results as JSON to this file")
     p.add_argument("--episodes-json", help="write per-episode records as JSON to this file")
 
@@ -140,15 +142,15 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
     if notice:
         print(notice, file=sys.stderr)
     seed = ev.EVAL_SEED if args.seed is None else args.seed
-    lattice = not args.no_lattice and not args.noise and args.kappa == 0
-    act = policy.act if args.no_loop_guard else ev.guarded(policy, args.episodes).act
+    lattice = args.lattice and not args.noise and args.kappa == 0
+    act = ev.guarded(policy, args.episodes).act if args.loop_guard else policy.act
     if args.exact and (args.noise or args.kappa):
         raise QnavError("--exact compares static episodes without noise (drop --noise / --kappa)")
     if not args.exact:
         exact = None
     summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice, exact=exact)
     summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
-                   map=wc.map, loop_guard=not args.no_loop_guard,
+                   map=wc.map, loop_guard=args.loop_guard,
                    max_trained_balls=defaults["max_trained_balls"],
                    more_balls_than_trained=notice is not None)
     print(format_summary(summary))

@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from qnav.core.cliargs import add_switch
 from qnav.core.errors import QnavError
 from qnav.core.fileio import atomic_write_bytes
 
@@ -18,22 +19,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="plot", metavar="PLOT", parser_class=type(p))
     sub.required = True
     pol = sub.add_parser("policy", help="greedy action quiver and max-Q over the map for one goal (Fig. 2f/g)")
-    pol.add_argument("--model", required=True, help=".pt checkpoint or .onnx model")
-    pol.add_argument("--out", default="runs/plots/policy.png")
+    pol.add_argument("--model", required=True, metavar="FILE", help="a .pt checkpoint or .onnx model")
+    pol.add_argument("--out", default="runs/plots/policy.png", metavar="FILE",
+                     help="the PNG to write (default runs/plots/policy.png)")
     pol.add_argument("--goal", default="520,520", help="goal X,Y in px")
     pol.add_argument("--seed", type=int, default=0, help="seed of the ball layout")
     pol.add_argument("--spacing", type=float, default=15.0, help="grid spacing in px")
     eps = sub.add_parser("episodes", help="draw evaluated episodes on the map")
-    eps.add_argument("--model", required=True)
-    eps.add_argument("--out", default="runs/plots/episodes.png")
-    eps.add_argument("--episodes", type=int, default=12)
-    eps.add_argument("--seed", type=int, default=None)
-    eps.add_argument("--noise", action="store_true")
-    eps.add_argument("--kappa", type=float, default=0.0)
+    eps.add_argument("--model", required=True, metavar="FILE", help="a .pt checkpoint or .onnx model")
+    eps.add_argument("--out", default="runs/plots/episodes.png", metavar="FILE",
+                     help="the PNG to write (default runs/plots/episodes.png)")
+    eps.add_argument("--episodes", type=int, default=12, help="episodes to draw, 1..64 (default 12)")
+    eps.add_argument("--seed", type=int, default=None, help="seed of episode 0 (default: qnav eval's)")
+    add_switch(eps, "noise", False, "process noise P_w = 5 I (default off)")
+    eps.add_argument("--kappa", type=float, default=0.0, help="ball step length in px (default 0: static)")
     tr = sub.add_parser("training", help="a training run's curve: periodic-eval success and path cost vs wall "
                                          "time and env steps")
-    tr.add_argument("run", help="training run folder (reads eval.json)")
-    tr.add_argument("--out", help="PNG to write (default: RUN/training.png)")
+    tr.add_argument("--run", required=True, metavar="DIR", help="the training run folder (reads eval.json)")
+    tr.add_argument("--out", metavar="FILE", help="the PNG to write (default: DIR/training.png)")
 
 
 def run_training_plot(args: argparse.Namespace) -> int:

@@ -52,7 +52,7 @@ def run_tables(args: argparse.Namespace) -> int:
             f"model file not found: {cfg.model} (train and export one first, pass --model PATH, "
             "or use --oracle for the lattice stand-in policy)"
         )
-    out = Path(args.out)
+    out = Path(args.out_dir)
     # numpy is already imported by the CLI, so its thread limit only applies in fresh worker processes.
     report = measure(
         cfg,

@@ -8,6 +8,7 @@ import math
 import os
 from dataclasses import dataclass, replace
 
+from qnav.core.cliargs import add_out_dir, add_switch
 from qnav.core.errors import QnavError
 
 DEFAULT_MODEL = "models/qnav-default.onnx"
@@ -116,19 +117,19 @@ def add_tables_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", default="default", help="map name or file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the environment and trial streams")
     parser.add_argument("--balls", type=int, help="balls per environment (default 6, the paper's)")
-    parser.add_argument("--out", default="runs/tables", help="output folder (markdown, CSV, JSON, PNG)")
+    add_out_dir(parser, "runs/tables", "the tables (markdown, CSV, JSON, PNG) and the resumable partial results")
     parser.add_argument("--rrt-iterations", type=int, help="RRT* iterations (default 5000)")
     parser.add_argument("--fmt-samples", type=int, help="FMT* / Robust-FMT* samples (default 5000)")
     parser.add_argument("--cc-iterations", type=int, help="CC-RRT* iterations (default 5000)")
     parser.add_argument("--ompl-trials", type=int, help="OMPL reference trials per environment (default 2)")
-    parser.add_argument("--no-ompl", action="store_true", help="skip the OMPL reference rows")
+    add_switch(parser, "ompl", True, "OMPL's RRT* and FMT* as reference rows (default on)")
     parser.add_argument(
         "--step-budget-ms",
         type=float,
         help="per-step compute budget of RT-RRT* and re-planning CC-RRT* (default 50)",
     )
     parser.add_argument("--risk-budget", type=float, help="per-step risk budget of the chance-constrained planners")
-    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    add_switch(parser, "figures", True, "the PNG figures (default on)")
     parser.add_argument(
         "--resume",
         action="store_true",
@@ -144,8 +145,8 @@ def config_from_args(args: argparse.Namespace) -> TablesConfig:
         "oracle": args.oracle,
         "map": args.map,
         "seed": args.seed,
-        "figures": not args.no_figures,
-        "ompl": not args.no_ompl,
+        "figures": args.figures,
+        "ompl": args.ompl,
     }
     if args.balls is not None:
         changes["n_balls"] = args.balls
