@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import itertools
 import json
 import os
 import re
@@ -26,7 +25,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import zlib
 from pathlib import Path
 
 from qnav.core.cliargs import add_out_dir, add_quiet, add_switch
@@ -92,113 +90,50 @@ def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> None:
 
 
 # ------------------------------------------------------------------------------------- the picture
-_WHITE, _POLYGON, _BALL_TRACK, _BALL = (255, 255, 255), (120, 120, 130), (250, 190, 190), (215, 60, 60)
-_PATH, _START, _GOAL, _OLD_GOAL = (30, 90, 200), (30, 160, 60), (230, 140, 0), (200, 200, 120)
-
-
-def _stamp_points(img, points, radius: float, color) -> None:
-    """Paint discs of ``radius`` px around points (K, 2) (x, y)."""
-    import numpy as np
-
-    if len(points) == 0:
-        return
-    r = int(np.ceil(radius))
-    oy, ox = np.mgrid[-r : r + 1, -r : r + 1]
-    keep = ox * ox + oy * oy <= radius * radius
-    ox, oy = ox[keep], oy[keep]
-    p = np.rint(np.asarray(points, dtype=np.float64)).astype(np.int64)
-    xs = (p[:, 0:1] + ox[None]).ravel()
-    ys = (p[:, 1:2] + oy[None]).ravel()
-    h, w = img.shape[:2]
-    ok = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-    img[ys[ok], xs[ok]] = color
-
-
-def _polyline(img, points, width: float, color) -> None:
-    import numpy as np
-
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    if len(pts) == 1:
-        _stamp_points(img, pts, width, color)
-        return
-    samples = []
-    for a, b in itertools.pairwise(pts):
-        n = max(2, int(np.hypot(*(b - a)) * 2) + 1)
-        t = np.linspace(0.0, 1.0, n)[:, None]
-        samples.append(a + t * (b - a))
-    if samples:
-        _stamp_points(img, np.concatenate(samples), width, color)
-
-
-def _ring(img, centre, radius: float, width: float, color) -> None:
-    import numpy as np
-
-    n = max(16, int(2 * np.pi * radius * 2))
-    ang = np.linspace(0, 2 * np.pi, n)
-    pts = np.asarray(centre, dtype=np.float64) + radius * np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    _stamp_points(img, pts, width, color)
-
-
-def render_path_png(sim_summary: dict, world_map, path: Path, episode: int = -1) -> None:
-    """Draw one episode of a sim summary on its map and write a PNG (atomically)."""
-    import numpy as np
+def render_path_png(sim_summary: dict, world_map, path: Path, episode: int = -1, m_per_px: float = 0.1) -> None:
+    """Draw one episode of a sim summary on its map (path, ball tracks, goals, start, legend, scale bar and
+    the outcome) and write a PNG atomically."""
     from qnav.core import model
-    from qnav.link.tlog import atomic_write_bytes
-    from qnav.sim import clearance, geometry
+    from qnav.sim import render
+
+    plt = render.pyplot()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle
 
     ep = sim_summary["episodes"][episode]
-    w, h = round(world_map.width), round(world_map.height)
-    img = np.empty((h, w, 3), dtype=np.uint8)
-    img[:] = _WHITE
-    ys, xs = np.mgrid[0:h, 0:w]
-    centres = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
-    polys = geometry.PolygonSet.from_map(world_map)
-    if polys.n_polygons:
-        inside = (clearance.point_polygon_distance(centres, polys) <= 0.0).any(axis=1)
-        img.reshape(-1, 3)[inside] = _POLYGON
-    radius = model.BALL_RADIUS
+    fig, ax = plt.subplots(figsize=(6.4, 7.4))
+    render.draw_map(ax, world_map)
     for track in ep.get("obstacle_tracks", []):
         pts = track["track"]
         if pts:
-            _polyline(img, pts, 1.0, _BALL_TRACK)
-            _ring(img, pts[-1], radius, 1.2, _BALL)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "-", color=render.BALL_COLOR, lw=0.8, alpha=0.6, zorder=3)
+            ax.add_patch(Circle(pts[-1], model.BALL_RADIUS, color=render.BALL_COLOR, alpha=0.55, zorder=3))
     goals = ep.get("goals") or [[0, *ep["goal"]]]
-    goal_radius = model.GOAL_RADIUS
     for k, g in enumerate(goals):
-        _ring(img, g[1:3], goal_radius, 1.5, _GOAL if k == len(goals) - 1 else _OLD_GOAL)
-        _stamp_points(img, [g[1:3]], 3.0, _GOAL if k == len(goals) - 1 else _OLD_GOAL)
+        last = k == len(goals) - 1
+        render.draw_goal(ax, g[1:3], color=render.GOAL_COLOR if last else "0.6")
     traj = [row[2:4] for row in ep.get("trajectory", [])]
     if traj:
-        _polyline(img, traj, 1.6, _PATH)
-        _stamp_points(img, traj, 2.5, _PATH)
-        _stamp_points(img, [traj[0]], 6.0, _START)
-    atomic_write_bytes(path, encode_png(img))
-
-
-def encode_png(rgb) -> bytes:
-    """A minimal PNG encoder: 8-bit RGB, no interlace, filter 0 (numpy array (H, W, 3) uint8)."""
-    import struct
-
-    import numpy as np
-
-    h, w = rgb.shape[:2]
-    raw = np.concatenate([np.zeros((h, 1), dtype=np.uint8), np.ascontiguousarray(rgb).reshape(h, -1)], axis=1)
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return (
-            struct.pack(">I", len(data))
-            + kind
-            + data
-            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-        )
-
-    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + chunk(b"IHDR", header)
-        + chunk(b"IDAT", zlib.compress(raw.tobytes(), 9))
-        + chunk(b"IEND", b"")
-    )
+        ax.plot([p[0] for p in traj], [p[1] for p in traj], ".-", color=render.PATH_COLOR, lw=1.6, ms=4, zorder=5)
+        ax.plot(*traj[0], "o", color=render.PATH_COLOR, ms=8, zorder=6)
+    render.scale_bar(ax, world_map, m_per_px)
+    handles = [
+        Line2D([], [], color=render.PATH_COLOR, marker="o", lw=1.6, label="robot path (start: large dot)"),
+        Line2D([], [], color=render.GOAL_COLOR, marker="*", lw=0, ms=11, label="goal ball"),
+        Line2D([], [], color=render.BALL_COLOR, lw=0.8, label="ball tracks (discs: last position)"),
+        Line2D([], [], color=render.POLYGON_COLOR, lw=6, label="static polygons"),
+    ]
+    if len(goals) > 1:
+        handles.append(Line2D([], [], color="0.6", marker="*", lw=0, ms=11, label="earlier goals"))
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.07), ncol=2, fontsize=8, frameon=False)
+    ax.set_xlabel("x (px)", fontsize=8)
+    ax.set_ylabel("y (px, down)", fontsize=8)
+    detail = f" ({ep['outcome_detail']})" if ep.get("outcome_detail") else ""
+    steps = len(traj) - 1 if traj else 0
+    ax.set_title(f"qnav demo on map '{world_map.name}': {ep.get('outcome', '?')}{detail}, {steps} steps, "
+                 f"{len(ep.get('obstacle_tracks', []))} balls", fontsize=9)
+    fig.tight_layout()
+    render.save_png(fig, path)
 
 
 # ------------------------------------------------------------------------------------------ handler
@@ -252,7 +187,7 @@ def _demo(
         arm_timeout=10.0,
         resend_hz=20.0,
         lockstep=None,
-        no_loop_guard=False,
+        loop_guard=True,
         map_origin_ned=(0.0, 0.0),
     )
     options = options_from_args(run_args, None if quiet else progress_printer())

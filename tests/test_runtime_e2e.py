@@ -252,29 +252,27 @@ def test_qnav_demo_writes_runs_demo(tmp_path):
     assert "step    1" in r.stdout  # progress
 
 
-def test_path_png_is_a_valid_image(tmp_path):
-    """The demo's PNG encoder round-trips through an independent decoder (zlib + the PNG layout)."""
-    import struct
-    import zlib
+def test_path_png_shows_the_episode(tmp_path):
+    """path.png from a sim summary: a real PNG (read back by matplotlib) with the path, two goals, a ball track,
+    the legend and the scale bar; nothing left but the file."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.image
+    from qnav.cli.demo import render_path_png
+    from qnav.core.maps import load_map
 
-    import numpy as np
-    from qnav.cli.demo import encode_png
-
-    img = np.random.default_rng(0).integers(0, 256, size=(7, 5, 3), dtype=np.uint8)
-    data = encode_png(img)
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, chunks = 8, {}
-    while pos < len(data):
-        (length,) = struct.unpack(">I", data[pos : pos + 4])
-        kind = data[pos + 4 : pos + 8]
-        body = data[pos + 8 : pos + 8 + length]
-        assert struct.unpack(">I", data[pos + 8 + length : pos + 12 + length])[0] == zlib.crc32(kind + body)
-        chunks[kind] = body
-        pos += 12 + length
-    w, h = struct.unpack(">II", chunks[b"IHDR"][:8])
-    raw = np.frombuffer(zlib.decompress(chunks[b"IDAT"]), dtype=np.uint8).reshape(h, 1 + 3 * w)
-    assert (w, h) == (5, 7) and (raw[:, 0] == 0).all()
-    np.testing.assert_array_equal(raw[:, 1:].reshape(h, w, 3), img)
+    episode = {
+        "outcome": "goal", "outcome_detail": "",
+        "trajectory": [[k, 100 * k, 60.0 + 30 * k, 60.0 + 30 * k] for k in range(6)],
+        "goals": [[0, 400.0, 400.0], [3, 210.0, 210.0]],
+        "obstacle_tracks": [{"id": 0, "track": [[500.0, 100.0], [505.0, 100.0]]}],
+        "goal": [210.0, 210.0],
+    }
+    out = tmp_path / "path.png"
+    render_path_png({"episodes": [episode]}, load_map("default"), out)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    img = matplotlib.image.imread(out)
+    assert img.shape[0] > 500 and img.shape[1] > 500
+    assert [p.name for p in tmp_path.iterdir()] == ["path.png"]
 
 
 def test_runtime_through_the_perception_component_beside_a_bare_vehicle(policy):

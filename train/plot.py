@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import math
 from pathlib import Path
 
 import numpy as np
 from qnav.core.cliargs import add_switch
 from qnav.core.errors import QnavError
-from qnav.core.fileio import atomic_write_bytes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,10 +41,9 @@ def run_training_plot(args: argparse.Namespace) -> int:
     """``qnav plot training RUN``: success and mean path cost of the periodic evaluations."""
     import json
 
-    import matplotlib
+    from qnav.sim import render
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = render.pyplot()
 
     run_dir = Path(args.run)
     evals_path = run_dir / "eval.json"
@@ -92,12 +89,7 @@ def run_training_plot(args: argparse.Namespace) -> int:
     fig.suptitle(f"{run_dir.name}: periodic evaluation, {episodes} held-out episodes each ({balls} static balls, "
                  "full map, no noise, the deployed planner)")
     fig.tight_layout()
-    out = Path(args.out) if args.out else run_dir / "training.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(out, buf.getvalue())
+    out = render.save_png(fig, Path(args.out) if args.out else run_dir / "training.png")
     print(f"wrote {out}")
     return 0
 
@@ -110,19 +102,6 @@ def parse_point(text: str) -> np.ndarray:
     return np.array([x, y])
 
 
-def draw_map(ax, world_map, balls=None, ball_radius: float = 30.0) -> None:
-    from matplotlib.patches import Circle, Polygon
-
-    ax.set_xlim(0, world_map.width)
-    ax.set_ylim(world_map.height, 0)  # y down, like the map
-    ax.set_aspect("equal")
-    for poly in world_map.polygons:
-        ax.add_patch(Polygon(poly, closed=True, color="0.35", zorder=2))
-    if balls is not None:
-        for c in balls:
-            ax.add_patch(Circle(c, ball_radius, color="tab:orange", alpha=0.8, zorder=3))
-
-
 def run(args: argparse.Namespace) -> int:
     if args.plot == "training":
         return run_training_plot(args)
@@ -130,10 +109,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_model_plot(args: argparse.Namespace) -> int:
-    import matplotlib
+    from qnav.sim import render
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = render.pyplot()
     from qnav.core import model
     from qnav.core.state import build_states
     from qnav.sim import clearance
@@ -167,7 +145,7 @@ def _run_model_plot(args: argparse.Namespace) -> int:
         act = model.ACTIONS[q.argmax(axis=1)]
         fig, axes = plt.subplots(1, 2, figsize=(13, 6.2))
         for ax, title in zip(axes, ("greedy action", "max Q"), strict=True):
-            draw_map(ax, world.map, balls, world.config.ball_radius)
+            render.draw_map(ax, world.map, balls, world.config.ball_radius)
             ax.plot(*goal, "*", color="tab:green", markersize=18, zorder=5)
             ax.set_title(title)
         axes[0].quiver(pts[:, 0], pts[:, 1], act[:, 0], -act[:, 1], angles="xy", scale=60, width=0.002, zorder=4)
@@ -194,7 +172,7 @@ def _run_model_plot(args: argparse.Namespace) -> int:
                 continue
             rec, path = records[i], paths[i]
             c = colors.get(rec.outcome, "tab:red")
-            draw_map(ax, world.map, world.active_balls(i), world.config.ball_radius)
+            render.draw_map(ax, world.map, world.active_balls(i), world.config.ball_radius)
             ax.add_patch(Circle(rec.goal, world.config.goal_radius, fill=False, color=c, lw=1.0, zorder=4))
             ax.plot(path[:, 0], path[:, 1], "-", color=c, lw=1.4, zorder=5)
             ax.plot(*rec.start, "o", color=c, ms=4, zorder=6)
@@ -206,9 +184,6 @@ def _run_model_plot(args: argparse.Namespace) -> int:
         fig.suptitle(f"{Path(args.model).name}: {ok}/{len(records)} reached (noise={args.noise}, κ={args.kappa:g}; "
                      "balls at t = 0)")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(out, buf.getvalue())
+    render.save_png(fig, out)
     print(f"wrote {out}")
     return 0

@@ -11,28 +11,17 @@ from qnav.bench.tables.store import write_file
 
 
 def _draw_world(ax, world_map, env: dict, ball_radius: float, goal_radius: float) -> None:
-    from matplotlib.patches import Circle, Polygon
+    from qnav.sim import render
 
-    for verts in world_map.polygons:
-        ax.add_patch(Polygon(verts, closed=True, facecolor="0.6", edgecolor="0.3"))
-    for c in env["balls"]:
-        ax.add_patch(Circle(c, ball_radius, facecolor="tab:orange", alpha=0.5, edgecolor="tab:orange"))
-    ax.add_patch(Circle(env["goal"], goal_radius, facecolor="none", edgecolor="tab:green", linewidth=1.5))
-    ax.plot(*env["start"], "o", color="tab:blue", markersize=5)
-    ax.plot(*env["goal"], "*", color="tab:green", markersize=9)
-    ax.set_xlim(0, world_map.width)
-    ax.set_ylim(world_map.height, 0)  # map y points down
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
+    render.draw_map(ax, world_map, env["balls"], ball_radius, ticks=False)
+    render.draw_goal(ax, env["goal"], goal_radius)
+    ax.plot(*env["start"], "o", color=render.PATH_COLOR, markersize=5)
 
 
 def _save_png(fig, path: Path) -> None:
-    import io
+    from qnav.sim import render
 
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    write_file(path, buf.getvalue())
+    write_file(path, render.png_bytes(fig, tight=True))
 
 
 def draw_figures(report: dict, out: Path, cfg: TablesConfig) -> list[Path]:
