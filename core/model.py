@@ -94,5 +94,10 @@ class Outcome(enum.IntEnum):
     POLYGON_CONTINUE = 6
 
     @property
+    def label(self) -> str:
+        """The outcome as every record, summary and message spells it: lower case ("goal", "ball", …)."""
+        return self.name.lower()
+
+    @property
     def is_collision(self) -> bool:
         return self in (Outcome.BALL, Outcome.POLYGON, Outcome.WALL)

@@ -82,11 +82,11 @@ class PathPlanningEnv(gym.Env):
         elif self._started:
             self.world.reset_envs(np.array([0]))
         self._started = True
-        return self.world.obs[0].copy(), {"outcome": model.Outcome.RUNNING.name}
+        return self.world.obs[0].copy(), {"outcome": model.Outcome.RUNNING.label}
 
     def step(self, action):
         r = self.world.step(np.array([int(action)], dtype=np.int64))
-        info = {"outcome": model.Outcome(int(r.outcome[0])).name, "moved": float(r.moved[0])}
+        info = {"outcome": model.Outcome(int(r.outcome[0])).label, "moved": float(r.moved[0])}
         return r.obs[0].copy(), float(r.reward[0]), bool(r.terminated[0]), bool(r.truncated[0]), info
 
 

@@ -68,7 +68,7 @@ def test_options_reach_the_world() -> None:
 def test_observations_stay_in_the_space() -> None:
     env = make(**dict(OPTIONS, obstacles=6))
     obs, info = env.reset(seed=3)
-    assert info["outcome"] == "RUNNING"
+    assert info["outcome"] == "running"
     rng = np.random.default_rng(0)
     outcomes = set()
     for _ in range(400):
@@ -79,7 +79,7 @@ def test_observations_stay_in_the_space() -> None:
         if terminated or truncated:
             assert env.observation_space.contains(obs), obs
             obs, _ = env.reset()
-    assert {"RUNNING", "WALL"} <= outcomes
+    assert {"running", "wall"} <= outcomes
 
 
 def test_every_observation_is_in_the_space() -> None:
@@ -164,7 +164,7 @@ def test_vector_env_matches_single_envs_with_autoreset() -> None:
         for i, env in enumerate(singles):
             obs, rew, term, trunc, info = env.step(int(actions[i]))
             assert (rew, term, trunc) == (vrew[i], vterm[i], vtrunc[i])
-            assert info["outcome"] == gym_env.model.Outcome(int(infos["outcome"][i])).name
+            assert info["outcome"] == gym_env.model.Outcome(int(infos["outcome"][i])).label
             if term or trunc:
                 resets += 1
                 assert infos["_final_obs"][i]

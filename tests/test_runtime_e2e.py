@@ -98,7 +98,7 @@ def test_lockstep_reaches_the_goal_on_the_eval_episode_path(policy, episode):
     assert summary["outcome"] == "goal" and summary["lockstep"] is True
     assert sim.env.current.outcome == "goal"
     assert summary["vehicle"]["map_hash"] == sim.env.map.hash[:16]  # the sim named its map, the model fits
-    assert records[0].outcome == "GOAL" and summary["steps"] == records[0].steps
+    assert records[0].outcome == "goal" and summary["steps"] == records[0].steps
     # One setpoint per step, each accepted, none re-sent (re-sends would step a lockstep sim).
     assert sim.setpoints_received == summary["steps"] == sim.vehicle.setpoints_accepted
     assert summary["misses"] == {

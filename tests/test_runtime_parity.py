@@ -38,7 +38,7 @@ def test_success_rate_through_mavlink_matches_qnav_eval(kappa):
             sim.stop()
         outcomes.append(sim.env.current.outcome)
     success = sum(o == "goal" for o in outcomes) / EPISODES
-    agree = sum((o == "goal") == (r.outcome == "GOAL") for o, r in zip(outcomes, records, strict=True))
+    agree = sum((o == "goal") == (r.outcome == "goal") for o, r in zip(outcomes, records, strict=True))
     print(
         f"kappa {kappa}: eval success {eval_summary['success']:.2f}, through MAVLink {success:.2f}, "
         f"per-episode agreement {agree}/{EPISODES}"

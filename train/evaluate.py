@@ -94,7 +94,7 @@ def run_episodes(
         active &= ~finished
         obs = r.obs
     records = [
-        EpisodeRecord(seed + i, Outcome(int(outcome[i])).name, int(steps[i]), float(cost[i]),
+        EpisodeRecord(seed + i, Outcome(int(outcome[i])).label, int(steps[i]), float(cost[i]),
                       start[i].tolist(), goal[i].tolist())
         for i in range(episodes)
     ]
@@ -105,18 +105,18 @@ def run_episodes(
 
 def summarize(records: list[EpisodeRecord]) -> dict:
     n = len(records)
-    count = {o.name: sum(r.outcome == o.name for r in records) for o in Outcome}
-    success = [r for r in records if r.outcome == "GOAL"]
+    count = {o.label: sum(r.outcome == o.label for r in records) for o in Outcome}
+    success = [r for r in records if r.outcome == "goal"]
     compared = [r for r in success if r.lattice_cost and math.isfinite(r.lattice_cost)]
     ratios = [r.cost / r.lattice_cost for r in compared]
     return {
         "episodes": n,
-        "success": count["GOAL"] / n,
-        "collision": (count["BALL"] + count["POLYGON"] + count["WALL"]) / n,
-        "collision_ball": count["BALL"] / n,
-        "collision_polygon": count["POLYGON"] / n,
-        "collision_wall": count["WALL"] / n,
-        "timeout": count["TIMEOUT"] / n,
+        "success": count["goal"] / n,
+        "collision": (count["ball"] + count["polygon"] + count["wall"]) / n,
+        "collision_ball": count["ball"] / n,
+        "collision_polygon": count["polygon"] / n,
+        "collision_wall": count["wall"] / n,
+        "timeout": count["timeout"] / n,
         "mean_steps": float(np.mean([r.steps for r in records])),
         "mean_steps_success": float(np.mean([r.steps for r in success])) if success else None,
         "mean_path_cost_success": float(np.mean([r.cost for r in success])) if success else None,
@@ -153,11 +153,11 @@ def evaluate(
     records, paths, world = run_episodes(act, config, episodes, seed, record_paths=exact is not None)
     if exact is not None and paths is not None:
         for i, rec in enumerate(records):
-            if rec.outcome == "GOAL":
+            if rec.outcome == "goal":
                 rec.edge_cost, rec.exact_cost = exact(world, i, paths[i])
     if with_lattice:
         for i, rec in enumerate(records):
-            if rec.outcome == "GOAL":
+            if rec.outcome == "goal":
                 best = lattice.lattice_shortest_path(
                     world.pos[i], world.goal[i], world.polys, *world.size, world.active_balls(i),
                     config.ball_radius, config.goal_radius,

@@ -163,7 +163,7 @@ def _run_model_plot(args: argparse.Namespace) -> int:
         cols = min(4, len(records))
         rows = math.ceil(len(records) / cols)
         fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.4 * rows), squeeze=False)
-        colors = {"GOAL": "tab:green", "TIMEOUT": "tab:purple"}
+        colors = {"goal": "tab:green", "timeout": "tab:purple"}
         from matplotlib.patches import Circle
 
         for i, ax in enumerate(axes.flat):
@@ -177,10 +177,10 @@ def _run_model_plot(args: argparse.Namespace) -> int:
             ax.plot(path[:, 0], path[:, 1], "-", color=c, lw=1.4, zorder=5)
             ax.plot(*rec.start, "o", color=c, ms=4, zorder=6)
             ax.plot(*rec.goal, "*", color=c, ms=8, zorder=6)
-            ax.set_title(f"seed +{rec.seed - seed}: {rec.outcome.lower()}, {rec.steps} steps", fontsize=8)
+            ax.set_title(f"seed +{rec.seed - seed}: {rec.outcome}, {rec.steps} steps", fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
-        ok = sum(r.outcome == "GOAL" for r in records)
+        ok = sum(r.outcome == "goal" for r in records)
         fig.suptitle(f"{Path(args.model).name}: {ok}/{len(records)} reached (noise={args.noise}, κ={args.kappa:g}; "
                      "balls at t = 0)")
     fig.tight_layout()
