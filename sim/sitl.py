@@ -27,13 +27,14 @@ import numpy as np
 from qnav.core.errors import QnavError
 from qnav.core.version import qnav_version
 from qnav.link import protocol
-from qnav.link.link import Incoming, MavlinkLink
+from qnav.link.link import MavlinkLink
 from qnav.link.protocol import EventKind, RoverMode, mavlink
 from qnav.sim.clock import RealTimePacer, SimClock, check_step_period
 from qnav.sim.environment import SimEnvironment
 from qnav.sim.scenario import Scenario, load_scenario
 from qnav.sim.service import Param, ParamTable, SimService, finite_number, world_params
 from qnav.sim.vehicle import Event, PointVehicle
+from qnav.sim.vehicle_commands import VehicleCommands
 
 _ID = mavlink  # message-id constants: mavlink.MAVLINK_MSG_ID_*
 
@@ -72,7 +73,7 @@ class SimConfig:
         return self
 
 
-class VehicleSim(SimService):
+class VehicleSim(VehicleCommands, SimService):
     """The simulated ArduPilot Rover (sysid 1, compid 1) on one MAVLink endpoint."""
 
     kind = "sim"
@@ -436,174 +437,6 @@ class VehicleSim(SimService):
             list(uid2),
         )
 
-    # ----------------------------------------------------------------------------- receiving
-    def _handle(self, incoming: Incoming) -> None:
-        peers = len(self.link.transport.peers)
-        if peers > self._known_peers:
-            self._known_peers = peers
-            self._publish_step([], force=True)
-        self._known_peers = peers
-        msg = incoming.msg
-        kind = msg.get_type()
-        handler = _HANDLERS.get(kind)
-        if handler is not None:
-            handler(self, incoming)
-
-    def _on_setpoint(self, incoming: Incoming) -> None:
-        msg = incoming.msg
-        if not protocol.targets_us(msg, self.system_id, self.component_id):
-            return
-        self.setpoints_received += 1
-        problem = protocol.setpoint_problem(msg.coordinate_frame, msg.type_mask, msg.x, msg.y)
-        out = []
-        if problem is not None:
-            self.vehicle.reject(problem)
-            if self.notice_due(problem):
-                out.append(self.statustext(self.mav, EventKind.REJECTED, f"setpoint: {problem}"))
-            self.link.send(out)
-            return
-        reason = self.vehicle.offer_setpoint(float(msg.x), float(msg.y), self.clock.seconds)
-        if reason is not None and self.notice_due(reason):
-            self.link.send([self.statustext(self.mav, EventKind.REJECTED, f"setpoint ignored: {reason}")])
-        if self.lockstep:
-            self.step()
-
-    def _on_command(self, incoming: Incoming) -> None:
-        msg = incoming.msg
-        if not protocol.targets_us(msg, self.system_id, self.component_id):
-            return
-        params = [msg.param1, msg.param2, msg.param3, msg.param4]
-        result, extra, events, after = self._command(int(msg.command), params)
-        out = [self.command_ack(self.mav, incoming, int(msg.command), result)]
-        for kind, detail in events:
-            out.append(self.statustext(self.mav, kind, detail))
-            self.env.record_event(self.clock.time_boot_ms, kind.name, detail)
-        out += [m for m in extra if m is not None]
-        self.link.send(out)
-        if after is not None:
-            after()
-
-    def _command(self, command: int, p: list[float]) -> tuple[int, list, list[Event], object]:
-        """(result, messages to send after the ack, events, action after sending)."""
-        v = self.vehicle
-        now = self.clock.seconds
-        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] == 1.0:
-                r, ev = v.arm(force=p[1] == protocol.FORCE_ARM_MAGIC)
-                return r, [], ev, None
-            if p[0] == 0.0:
-                r, ev = v.disarm(force=p[1] == protocol.FORCE_ARM_MAGIC)
-                return r, [], ev, None
-            return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
-        if command == mavlink.MAV_CMD_DO_SET_MODE:
-            if not (finite_number(p[0]) and finite_number(p[1])) or p[1] != int(p[1]) or p[1] < 0:
-                return mavlink.MAV_RESULT_DENIED, [], [], None
-            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
-            r, ev = v.set_mode(int(p[1]), now)
-            return r, [], ev, None
-        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            if not (finite_number(p[0]) and finite_number(p[1])) or p[0] != int(p[0]):
-                return mavlink.MAV_RESULT_DENIED, [], [], None
-            msg_id = int(p[0])
-            if msg_id not in self.streams:
-                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
-            interval = int(p[1])
-            if interval == 0:
-                interval = protocol.DEFAULT_STREAM_INTERVALS_US[msg_id]
-            elif interval < 0:
-                interval = -1
-            self.streams[msg_id] = interval
-            self._last_sent_us.pop(msg_id, None)
-            return mavlink.MAV_RESULT_ACCEPTED, [], [], None
-        if command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
-            if not finite_number(p[0]) or int(p[0]) not in self.streams:
-                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
-            interval = self.streams[int(p[0])]
-            reported = self.clock.step_period_us if interval == 0 else interval
-            return (
-                mavlink.MAV_RESULT_ACCEPTED,
-                [self.mav.message_interval_encode(int(p[0]), reported)],
-                [],
-                None,
-            )
-        if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            if not finite_number(p[0]) or p[0] != int(p[0]):
-                return mavlink.MAV_RESULT_DENIED, [], [], None
-            reply = self._build(int(p[0]))
-            if reply is None:
-                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
-            return mavlink.MAV_RESULT_ACCEPTED, [reply], [], None
-        if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            if p[0] != 1.0:
-                return mavlink.MAV_RESULT_DENIED, [], [], None
-            return mavlink.MAV_RESULT_ACCEPTED, [self._autopilot_version()], [], None
-        if command == mavlink.MAV_CMD_GET_HOME_POSITION:
-            return mavlink.MAV_RESULT_ACCEPTED, [self._build(_ID.MAVLINK_MSG_ID_HOME_POSITION)], [], None
-        if command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
-            if p[0] != 1.0:
-                return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
-            if v.armed:
-                return mavlink.MAV_RESULT_DENIED, [], [(EventKind.REJECTED, "reboot: disarm first")], None
-            return mavlink.MAV_RESULT_ACCEPTED, [], [], self.reset_episode
-        return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
-
-    def reset_episode(self) -> None:
-        """Start the next episode (reboot command or in-process call) and publish it."""
-        with self.lock:
-            events = self.vehicle.reset(self.clock.seconds)
-            self.home_ne = self.env.frame.to_ned(self.env.pos)
-            self._velocity_ne = np.zeros(2)
-            self._publish_step(events, force=True)
-
-    def _on_set_mode(self, incoming: Incoming) -> None:
-        msg = incoming.msg
-        if msg.target_system not in (0, self.system_id):
-            return
-        if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            result, events = mavlink.MAV_RESULT_UNSUPPORTED, []
-        else:
-            result, events = self.vehicle.set_mode(int(msg.custom_mode), self.clock.seconds)
-        out = [self.command_ack(self.mav, incoming, mavlink.MAVLINK_MSG_ID_SET_MODE, result)]
-        out += [self.statustext(self.mav, k, d) for k, d in events]
-        for k, d in events:
-            self.env.record_event(self.clock.time_boot_ms, k.name, d)
-        self.link.send(out)
-
-    def _on_param(self, incoming: Incoming) -> None:
-        if protocol.targets_us(incoming.msg, self.system_id, self.component_id):
-            self.link.send(self.param_reply(self.link, incoming))
-
-    def _on_mission(self, incoming: Incoming) -> None:
-        msg = incoming.msg
-        if not protocol.targets_us(msg, self.system_id, self.component_id):
-            return
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        mission_type = getattr(msg, "mission_type", 0)
-        kind = msg.get_type()
-        if kind == "MISSION_REQUEST_LIST":
-            reply = self.mav.mission_count_encode(*src, 0, mission_type)
-        elif kind == "MISSION_COUNT":
-            result = mavlink.MAV_MISSION_ACCEPTED if msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED
-            reply = self.mav.mission_ack_encode(*src, result, mission_type)
-        elif kind == "MISSION_CLEAR_ALL":
-            reply = self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED, mission_type)
-        else:  # MISSION_REQUEST(_INT) of an item that does not exist
-            reply = self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)
-        self.link.send([reply])
-
-    def _on_timesync(self, incoming: Incoming) -> None:
-        msg = incoming.msg
-        if msg.tc1 == 0:
-            self.link.send([self.mav.timesync_encode(self.clock.elapsed_us * 1000, msg.ts1)])
-
-    def _on_ping(self, incoming: Incoming) -> None:
-        msg = incoming.msg
-        if msg.target_system == 0 and msg.target_component == 0:
-            self.link.send(
-                [self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())]
-            )
-
     # ------------------------------------------------------------------------------- summary
     def summary(self) -> dict:
         env, sc = self.env, self.env.scenario
@@ -652,21 +485,3 @@ class VehicleSim(SimService):
             },
             "tlog": None if self.tlog_path is None else self.tlog_path.name,
         }
-
-
-_HANDLERS = {
-    "SET_POSITION_TARGET_LOCAL_NED": VehicleSim._on_setpoint,
-    "COMMAND_LONG": VehicleSim._on_command,
-    "COMMAND_INT": VehicleSim._on_command,
-    "SET_MODE": VehicleSim._on_set_mode,
-    "PARAM_REQUEST_LIST": VehicleSim._on_param,
-    "PARAM_REQUEST_READ": VehicleSim._on_param,
-    "PARAM_SET": VehicleSim._on_param,
-    "MISSION_REQUEST_LIST": VehicleSim._on_mission,
-    "MISSION_COUNT": VehicleSim._on_mission,
-    "MISSION_CLEAR_ALL": VehicleSim._on_mission,
-    "MISSION_REQUEST_INT": VehicleSim._on_mission,
-    "MISSION_REQUEST": VehicleSim._on_mission,
-    "TIMESYNC": VehicleSim._on_timesync,
-    "PING": VehicleSim._on_ping,
-}
