@@ -95,13 +95,13 @@ def cmd_card(args: argparse.Namespace, exact=None) -> int:
     return 0
 
 
-#: What the card keeps of an evaluation without the loop guard, and of each ball count's evaluations.
+#: What the card keeps of an evaluation without the guard, and of each ball count's evaluations.
 _BRIEF = ("success", "collision", "collision_ball", "collision_polygon", "collision_wall", "timeout",
           "mean_cost_over_lattice", "cost_ratio_of_means")
 
 
 def evaluate_card(policy, map_name: str, episodes: int, exact=None) -> dict:
-    """The card's evaluations, ``episodes`` held-out episodes each, with and without the loop guard: the
+    """The card's evaluations, ``episodes`` held-out episodes each, with and without the guard: the
     three scenarios at the paper's six balls (static also against the lattice and, with ``exact``, the
     exact optimum), and every ball count 0..6 in each scenario."""
     from qnav.core import model as M
@@ -170,7 +170,8 @@ def render_markdown(card: dict) -> str:
         f"- config hash `{card['config_hash']}`, seed {card['seed']}, checkpoint `{card['checkpoint']}`",
         f"- {card['env_steps']:,} env steps, {card['updates']:,} updates, {card['episodes']:,} episodes, "
         f"{card['wall_time_s']:.0f} s wall time ({card['updates_per_s']} updates/s)",
-        f"- time to 95 % static success (periodic eval, {card['config'].get('eval_episodes', 500)} held-out episodes): "
+        f"- time to 95 % static success at {card['config'].get('n_balls', 6)} balls (periodic eval, "
+        f"{card['config'].get('eval_episodes', 500)} held-out episodes, full map): "
         f"{'not reached' if t95 is None else f'{t95:.0f} s'}",
         f"- machine: {card['machine']}; torch {card['torch']}",
         f"- ONNX: `{card['onnx']['file']}`, max |ΔQ| vs torch {card['onnx']['max_abs_dq']:.1e} over "
@@ -180,12 +181,13 @@ def render_markdown(card: dict) -> str:
         f"(weights {card['config'].get('ball_count_weights') or '-'})",
         "",
         f"Evaluation: `qnav eval`, {e['episodes']} episodes each, seeds {e['seed']} + i (disjoint from training), "
-        "full map (no λ bound), the deployed planner (Q-network + loop guard; the last column without it).",
+        "full map (no λ bound), the deployed planner (Q-network + guard, runtime/loop_guard.py; the last column the "
+        "bare network).",
         "",
         f"**Six balls** ({e.get('n_balls', 6)} balls of radius 30 px, the paper's setting):",
         "",
         "| scenario | success | collision | timeout | mean steps | cost / lattice (mean ratio / ratio of means) "
-        "| cost / exact optimum | success without the loop guard |",
+        "| cost / exact optimum | success without the guard |",
         "|---|---|---|---|---|---|---|---|",
         row("static", "static, no noise"),
         row("noise", "static, noise P_w = 5 I"),
@@ -197,8 +199,8 @@ def render_markdown(card: dict) -> str:
     ]
     if count_rows:
         lines += [
-            f"**Success by ball count** (0–6 balls, {e['episodes']} episodes per cell; in brackets: without "
-            "the loop guard):",
+            f"**Success by ball count** (default map, 0–6 balls, {e['episodes']} episodes per cell; in brackets: the "
+            "bare network):",
             "",
             "| balls | static | noise P_w = 5 I | moving κ = 5 + noise | static cost / lattice |",
             "|---|---|---|---|---|",
