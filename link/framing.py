@@ -4,8 +4,9 @@ A candidate frame starts at a magic byte (``FD`` MAVLink 2, ``FE`` MAVLink 1) an
 says (:func:`qnav.link.mavwire.frame_length`). Before anything is decoded its X.25 CRC (with the message's
 CRC_EXTRA) is checked in C; a candidate that fails, or that pymavlink then refuses, is not a frame, and the
 scan resumes at the next magic byte after its first byte — never by decoding again at every offset — so a
-datagram costs time linear in its length whatever it holds. Unknown message ids (no CRC_EXTRA to check) are
-counted and skipped whole. With a ``wanted`` set, a frame whose id is not in it but whose CRC is good is
+datagram costs time linear in its length whatever it holds. A candidate of a message id outside the dialect has
+no CRC_EXTRA to check it with: it is counted (``unknown_ids``) and scanned past like a bad one, so that no
+unverifiable header can swallow the good frame behind it. With a ``wanted`` set, a frame whose id is not in it but whose CRC is good is
 counted as ``skipped`` and never decoded. With a :class:`~qnav.link.signing.SignatureVerifier` a frame is
 delivered only if its signature is accepted; it is logged (``.tlog``) before that check, as received.
 
@@ -126,12 +127,11 @@ class FrameScanner:
             frame = bytes(buf[i : i + total])
             msgid = message_id(frame)
             good = crc_ok(frame, msgid)
-            if good is None:
-                stats.unknown_ids += 1
-                i += total
-                continue
-            if not good:
-                stats.bad_frames += 1
+            if not good:  # a wrong CRC, or an id outside the dialect (no CRC_EXTRA: nothing can vouch for it)
+                if good is None:
+                    stats.unknown_ids += 1
+                else:
+                    stats.bad_frames += 1
                 nxt = next_magic(buf, i + 1)
                 stats.junk_bytes += nxt - i
                 i = nxt

@@ -1,0 +1,90 @@
+"""The one frame scanner (link/framing.py) that every qnav endpoint reads with: good frames out of garbage,
+each candidate's CRC checked before anything is decoded, the scan resumed at the next magic byte."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from qnav.link import signing
+from qnav.link.framing import FrameScanner, LinkStats
+
+
+def _frames(n: int = 3, key: bytes | None = None) -> list[bytes]:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    if key is not None:
+        signing.configure_outgoing(mav, key)
+    out = []
+    for k in range(n):
+        out.append(mav.heartbeat_encode(10, 3, 0, k, 4).pack(mav))
+        mav.seq = (mav.seq + 1) % 256
+    return out
+
+
+class _CountingDecoder:
+    def __init__(self, real):
+        self.real, self.calls = real, 0
+
+    def decode(self, buf):
+        self.calls += 1
+        return self.real.decode(buf)
+
+
+def _scanner(**kw) -> tuple[FrameScanner, _CountingDecoder]:
+    scanner = FrameScanner(LinkStats(), **kw)
+    counting = _CountingDecoder(scanner._decoder)
+    scanner._decoder = counting
+    return scanner, counting
+
+
+def test_good_frames_come_out_of_garbage_in_order():
+    scanner, dec = _scanner()
+    frames = _frames(3)
+    junk = b"\x00\x01" + b"\xfe\x00" * 50 + b"\xfd\x09\x00"  # magic bytes that start no frame
+    got = []
+    used = scanner.scan(junk + frames[0] + junk + frames[1] + frames[2] + b"\xfd", lambda m, f: got.append(f), True)
+    assert got == frames and dec.calls == 3
+    s = scanner.stats
+    assert s.frames_in == 3 and s.truncated == 1 and s.junk_bytes == 2 * len(junk) + 1 and used > 0
+
+
+def test_a_flood_of_fe_00_is_never_decoded():
+    """64 KB of ``FE 00``: 32 768 candidate MAVLink 1 frames, each refused by its CRC without a decode, and the
+    scan moves from one magic byte to the next (cost linear in the datagram)."""
+    scanner, dec = _scanner()
+    flood = b"\xfe\x00" * 32_768
+    got = []
+    scanner.scan(flood + _frames(1)[0], lambda m, f: got.append(f), True)
+    assert dec.calls == 1 and len(got) == 1
+    assert scanner.stats.bad_frames == 32_767 and scanner.stats.junk_bytes == len(flood)
+
+
+def test_unwanted_frames_are_skipped_undecoded_and_unknown_ids_counted():
+    scanner, dec = _scanner(wanted=frozenset({mavlink.MAVLINK_MSG_ID_SYS_STATUS}))
+    frames = _frames(2)
+    unknown = bytearray(frames[0])
+    unknown[7:10] = (0xFF, 0xFF, 0x00)  # message id 65535: not in the dialect
+    got = []
+    scanner.scan(bytes(unknown) + frames[1], lambda m, f: got.append(f), True)
+    assert got == [] and dec.calls == 0
+    assert scanner.stats.skipped == 1 and scanner.stats.unknown_ids == 1
+
+
+def test_signed_frames_are_verified_after_the_crc_and_counted_when_refused():
+    key = bytes(range(32))
+    good, forged = _frames(1, key)[0], bytearray(_frames(1, bytes(32))[0])
+    scanner, _ = _scanner(verifier=signing.SignatureVerifier(key))
+    got = []
+    scanner.scan(bytes(forged) + good, lambda m, f: got.append(f), True)
+    assert got == [good] and scanner.stats.rejected_signing == 1 and scanner.stats.frames_in == 1
+
+
+def test_a_stream_keeps_an_unfinished_frame_for_the_next_read():
+    scanner, _ = _scanner()
+    frame = _frames(1)[0]
+    got = []
+    used = scanner.scan(b"\x00" + frame[:7], lambda m, f: got.append(f), final=False)
+    assert used == 1 and got == []
+    assert scanner.scan(frame, lambda m, f: got.append(f), final=False) == len(frame) and got == [frame]
