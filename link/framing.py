@@ -7,8 +7,9 @@ scan resumes at the next magic byte after its first byte — never by decoding a
 datagram costs time linear in its length whatever it holds. A candidate of a message id outside the dialect has
 no CRC_EXTRA to check it with: it is counted (``unknown_ids``) and scanned past like a bad one, so that no
 unverifiable header can swallow the good frame behind it. With a ``wanted`` set, a frame whose id is not in
-it but whose CRC is good is counted as ``skipped`` and never decoded. With a :class:`~qnav.link.signing.SignatureVerifier` a frame is
-delivered only if its signature is accepted; it is logged (``.tlog``) before that check, as received.
+it but whose CRC is good is counted as ``skipped`` and never decoded. With a
+:class:`~qnav.link.signing.SignatureVerifier` a frame is delivered only if its signature is accepted; it is
+logged (``.tlog``) before that check, as received.
 
 :class:`LinkStats` counts, per link:
 
