@@ -72,7 +72,7 @@ def test_hash_covers_geometry_only() -> None:
 def test_file_and_name_load_the_same_map(tmp_path: Path) -> None:
     from importlib import resources
 
-    text = (resources.files("qnav.sim") / "maps" / "default.json").read_text()
+    text = (resources.files("qnav.core") / "maps" / "default.json").read_text()
     path = tmp_path / "copy.json"
     path.write_text(text)
     assert load_map(str(path)).hash == DEFAULT_HASH
