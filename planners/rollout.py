@@ -8,7 +8,7 @@
 * :func:`online_rollouts` — an :class:`OnlineAgent` (RT-RRT*, or any planner re-planned every step)
   driven through :meth:`BatchWorld.step_moves`, one displacement of at most B px per axis per step.
 
-Both return :class:`Episode` records with the executed positions, the outcome, and the compute time of
+Both return :class:`Rollout` records with the executed positions, the outcome, and the compute time of
 every control step (:func:`qnav.planners.problem.compute_clock`).
 """
 
@@ -38,8 +38,8 @@ ActFn = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass
-class Episode:
-    """One executed trial."""
+class Rollout:
+    """One executed trial of a planner or a policy: positions, outcome, per-step compute (the tables' input)."""
 
     points: np.ndarray
     """(T + 1, 2) robot positions q[0..T]."""
@@ -98,7 +98,7 @@ def policy_rollouts(
     balls: np.ndarray,
     seeds: list[int],
     record_balls: bool = False,
-) -> list[Episode]:
+) -> list[Rollout]:
     """Roll the policy out from (start, goal, balls) once per seed (the seed drives noise and balls)."""
     world = _worlds(config, start, goal, balls, seeds)
     n = len(seeds)
@@ -124,7 +124,7 @@ def policy_rollouts(
                 active[i] = False
                 outcome[i] = int(res.outcome[i])
     return [
-        Episode(
+        Rollout(
             np.array(points[i]),
             int(outcome[i]),
             np.array(times[i]),
@@ -254,7 +254,7 @@ def online_rollouts(
     balls: np.ndarray,
     seeds: list[int],
     record_balls: bool = False,
-) -> list[Episode]:
+) -> list[Rollout]:
     """Run an online agent from (start, goal, balls) once per seed; its decision time is measured per step."""
     episodes = []
     for seed in seeds:
@@ -281,7 +281,7 @@ def online_rollouts(
         if times:
             times[0] += setup_time
         episodes.append(
-            Episode(
+            Rollout(
                 np.array(points),
                 outcome,
                 np.array(times),

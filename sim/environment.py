@@ -10,11 +10,11 @@ of it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from qnav.core import model
 from qnav.core import state as state_layout
+from qnav.core.episode import EpisodeRecord
 from qnav.core.frames import MapFrame
 from qnav.core.model import Outcome
 from qnav.link.protocol import WorldSample, collision_detail, encode_world_set
@@ -26,36 +26,6 @@ from qnav.sim.world import BatchWorld, StepResult
 MAX_EPISODE_TRIES = 50
 
 
-@dataclass
-class EpisodeRecord:
-    """What the summary JSON keeps of one episode (positions in map px)."""
-
-    index: int
-    world_episode: int
-    start: list[float]
-    goal: list[float]
-    trajectory: list[list[float]] = field(default_factory=list)
-    obstacles: list[list[list[float]]] = field(default_factory=list)
-    goals: list[list[float]] = field(default_factory=list)
-    events: list[list] = field(default_factory=list)
-    outcome: str = "running"
-    outcome_detail: str = ""
-
-    def as_dict(self, n_balls: int) -> dict:
-        tracks = [{"id": j, "track": [row[j] for row in self.obstacles]} for j in range(n_balls)]
-        return {
-            "index": self.index,
-            "world_episode": self.world_episode,
-            "start": self.start,
-            "goal": self.goal,
-            "steps": max(0, len(self.trajectory) - 1),
-            "outcome": self.outcome,
-            "outcome_detail": self.outcome_detail,
-            "trajectory": self.trajectory,
-            "obstacle_tracks": tracks,
-            "goals": self.goals,
-            "events": self.events,
-        }
 
 
 def _round(v: np.ndarray) -> list[float]:
@@ -157,7 +127,8 @@ class SimEnvironment:
         self._pending_changes = list(sc.goal_changes)
         self.step_index = 0
         rec = EpisodeRecord(
-            len(self.episodes), int(self.world.episode[0]), _round(self.pos), _round(self.goal)
+            _round(self.pos), _round(self.goal), seed=sc.seed, index=len(self.episodes),
+            world_episode=int(self.world.episode[0]),
         )
         self.episodes.append(rec)
         self._record_step(0, 0)

@@ -157,7 +157,7 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
     if args.json:
         _write_json(args.json, summary)
     if args.episodes_json:
-        _write_json(args.episodes_json, [vars(r) for r in records])
+        _write_json(args.episodes_json, [r.evaluation() for r in records])
     return 0
 
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from qnav.core.episode import EpisodeRecord
 from qnav.core.model import Outcome
 from qnav.sim import lattice
 from qnav.sim.world import BatchWorld, WorldConfig
@@ -55,18 +55,6 @@ def guarded(policy, n: int):
     return GuardedPolicy(policy, n, model.ACTIONS, model.B_GAIN)
 
 
-@dataclass
-class EpisodeRecord:
-    seed: int
-    outcome: str
-    steps: int
-    cost: float
-    start: list[float]
-    goal: list[float]
-    lattice_cost: float | None = None
-    #: With an exact bound: the path's length until it first enters the goal ball, and the exact optimum.
-    edge_cost: float | None = None
-    exact_cost: float | None = None
 
 
 def run_episodes(
@@ -94,8 +82,8 @@ def run_episodes(
         active &= ~finished
         obs = r.obs
     records = [
-        EpisodeRecord(seed + i, Outcome(int(outcome[i])).label, int(steps[i]), float(cost[i]),
-                      start[i].tolist(), goal[i].tolist())
+        EpisodeRecord(start[i].tolist(), goal[i].tolist(), seed=seed + i, outcome=Outcome(int(outcome[i])).label,
+                      steps=int(steps[i]), cost=float(cost[i]))
         for i in range(episodes)
     ]
     world.balls = balls0  # restore the t = 0 balls for lattice comparisons
