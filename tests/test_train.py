@@ -302,3 +302,18 @@ def test_best_checkpoint_rule():
     assert better({"success": 0.98, "mean_path_cost_success": 300.0}, 0.98, 300.0)
     assert not better({"success": 0.98, "mean_path_cost_success": 301.0}, 0.98, 300.0)
     assert better({"success": 0.5, "mean_path_cost_success": None}, -1.0, None)  # the first evaluation
+
+
+def test_training_writes_tensorboard_events_that_read_back(tmp_path):
+    """The run folder's tb/ holds real event files: TensorBoard's own reader finds the evaluation scalars."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = _tiny(total_env_steps=400, eval_episodes=10, save_replay=False)
+    dqn.train(cfg, tmp_path / "run", progress=False)
+    acc = EventAccumulator(str(tmp_path / "run" / "tb"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"eval/success", "eval/collision", "eval/timeout", "eval/mean_steps"} <= tags
+    (event,) = acc.Scalars("eval/success")
+    assert event.step == 400 and 0.0 <= event.value <= 1.0

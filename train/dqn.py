@@ -13,6 +13,7 @@ import io
 import json
 import math
 import platform
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -467,9 +468,14 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress: boo
 
 
 def _tensorboard(out: Path):
+    """TensorBoard event files in ``out/tb`` (``tensorboard --logdir runs``); a one-line note, not silence, when
+    the tensorboard package is missing (it comes with the train extra)."""
     try:
         from torch.utils.tensorboard import SummaryWriter
-    except Exception:
+    except ImportError as exc:
+        missing = getattr(exc, "name", None) or "tensorboard"
+        print(f"qnav train: note: no TensorBoard events ({missing} is not installed: pip install tensorboard)",
+              file=sys.stderr, flush=True)
         return None
     return SummaryWriter(str(out / "tb"))
 
