@@ -1,9 +1,14 @@
 """Gymnasium front end: ``qnav/PathPlanning-v0`` and a vector env backed by the batch world.
 
     import gymnasium as gym
-    import qnav.sim.gym_env  # registers the id
-    env = gym.make("qnav/PathPlanning-v0", map="default", noise=True, kappa=5.0, obstacles=6)
-    venv = gym.make_vec("qnav/PathPlanning-v0", num_envs=64, vectorization_mode="vector_entry_point")
+    env = gym.make("qnav.sim.gym_env:qnav/PathPlanning-v0", map="default", noise=True, kappa=5.0, obstacles=6,
+                   render_mode="rgb_array")
+    venv = gym.make_vec("qnav.sim.gym_env:qnav/PathPlanning-v0", num_envs=64, vectorization_mode="vector_entry_point")
+
+(``module:id`` makes Gymnasium import this module, which registers the id; after ``import qnav.sim.gym_env``
+the plain ``"qnav/PathPlanning-v0"`` works too.) Render modes: ``"rgb_array"`` (the map, the balls where they
+are, the goal and the path so far, an (H, W, 3) uint8 array) and ``"human"`` (the same in a matplotlib window,
+where a display exists).
 
 The single env is a :class:`~qnav.sim.world.BatchWorld` of one; the vector env is one batch world of
 N (not N Python env copies) with same-step autoreset. Seeding follows Gymnasium: ``reset(seed=s)`` on the
@@ -13,6 +18,8 @@ vector env seeds sub-env i with ``s + i``, and a single env seeded ``s + i`` rep
 from __future__ import annotations
 
 import math
+import os
+import sys
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -21,6 +28,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from qnav.core import model
 from qnav.core import state as state_layout
+from qnav.core.errors import QnavError
 from qnav.core.maps import load_map
 from qnav.sim.world import BatchWorld, WorldConfig
 
@@ -62,11 +70,16 @@ def observation_space(config: WorldConfig) -> spaces.Box:
 
 
 class PathPlanningEnv(gym.Env):
-    """The paper's path-planning MDP for one robot. Info carries ``outcome`` (a :class:`Outcome` name)."""
+    """The paper's path-planning MDP for one robot. Info carries ``outcome`` (an :class:`Outcome` label)."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
-    def __init__(self, **options: Any):
+    def __init__(self, render_mode: str | None = None, **options: Any):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise QnavError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self._path: list[np.ndarray] = []
+        self._window = None
         self.config = make_config(**options)
         self.world = BatchWorld(1, self.config, seed=0, autoreset=False)
         self.observation_space = observation_space(self.config)
@@ -82,12 +95,55 @@ class PathPlanningEnv(gym.Env):
         elif self._started:
             self.world.reset_envs(np.array([0]))
         self._started = True
+        self._path = [self.world.pos[0].copy()]
+        if self.render_mode == "human":
+            self.render()
         return self.world.obs[0].copy(), {"outcome": model.Outcome.RUNNING.label}
 
     def step(self, action):
         r = self.world.step(np.array([int(action)], dtype=np.int64))
+        self._path.append(self.world.pos[0].copy())
         info = {"outcome": model.Outcome(int(r.outcome[0])).label, "moved": float(r.moved[0])}
+        if self.render_mode == "human":
+            self.render()
         return r.obs[0].copy(), float(r.reward[0]), bool(r.terminated[0]), bool(r.truncated[0]), info
+
+    def render(self):
+        """The ``rgb_array`` frame, or (``human``) the same in a window; None without a render mode."""
+        if self.render_mode is None:
+            return None
+        from qnav.sim import render
+
+        w = self.world
+        frame = render.episode_frame(w.map, w.active_balls(0), w.goal[0], self._path, self.config.ball_radius,
+                                     self.config.goal_radius)
+        if self.render_mode == "rgb_array":
+            return frame
+        self._show(frame)
+        return None
+
+    def _show(self, frame: np.ndarray) -> None:
+        display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform in ("darwin", "win32")
+        if not display:
+            raise QnavError("render_mode='human' needs a display (none here); use render_mode='rgb_array'")
+        import matplotlib.pyplot as plt
+
+        if self._window is None:
+            plt.ion()
+            fig, ax = plt.subplots()
+            ax.axis("off")
+            self._window = (fig, ax.imshow(frame))
+        else:
+            self._window[1].set_data(frame)
+        self._window[0].canvas.draw_idle()
+        plt.pause(1.0 / self.metadata["render_fps"])
+
+    def close(self):
+        if self._window is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._window[0])
+            self._window = None
 
 
 class PathPlanningVectorEnv(VectorEnv):

@@ -73,3 +73,25 @@ def save_png(fig, path: str | Path, dpi: int = 110, tight: bool = False) -> Path
     pyplot().close(fig)
     atomic_write_bytes(path, data)
     return path
+
+
+def episode_frame(world_map, balls, goal, path, ball_radius: float = model.BALL_RADIUS,
+                  goal_radius: float = model.GOAL_RADIUS, size_px: int = 480):
+    """One picture of an episode as an RGB array (H, W, 3) uint8: the map, the balls where they are now, the
+    goal, and the path so far (points (T, 2), the last one the robot). What the Gym env's ``rgb_array`` shows."""
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dpi = 100
+    fig = Figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    draw_map(ax, world_map, balls, ball_radius, ticks=False)
+    draw_goal(ax, goal, goal_radius)
+    pts = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    if len(pts):
+        ax.plot(pts[:, 0], pts[:, 1], ".-", color=PATH_COLOR, lw=1.6, ms=4, zorder=5)
+        ax.plot(*pts[-1], "o", color=PATH_COLOR, ms=8, zorder=6)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[:, :, :3].copy()

@@ -195,3 +195,51 @@ def test_observation_space_bounds() -> None:
     assert space.high[state_layout.RANGES].tolist() == [150] * 8
     assert (space.low[state_layout.OBSTACLES] <= min(state_layout.PAD_POINT)).all()
     assert math.isclose(float(space.high[state_layout.GOAL][0]), 600)
+
+
+def test_module_colon_id_makes_the_env_without_an_import_first():
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym\n"
+        "env = gym.make('qnav.sim.gym_env:qnav/PathPlanning-v0', obstacles=6)\n"
+        "venv = gym.make_vec('qnav.sim.gym_env:qnav/PathPlanning-v0', num_envs=3, "
+        "vectorization_mode='vector_entry_point')\n"
+        "print(env.reset(seed=1)[0].shape, venv.reset(seed=1)[0].shape)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "(24,) (3, 24)"
+
+
+def test_rgb_array_shows_the_map_the_balls_and_the_path():
+    pytest.importorskip("matplotlib")
+    env = gym.make(gym_env.ENV_ID, obstacles=6, render_mode="rgb_array")
+    env.reset(seed=3)
+    first = env.render()
+    assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
+    for a in (2, 2, 3):
+        env.step(a)
+    later = env.render()
+    assert later.shape == first.shape
+    assert (later != first).any()  # the path grew
+    colours = {tuple(c) for c in later.reshape(-1, 3)[::97]}
+    assert len(colours) > 5  # more than a blank canvas
+    env.close()
+
+
+def test_render_modes_are_checked():
+    with pytest.raises(QnavError, match="render_mode"):
+        gym_env.PathPlanningEnv(render_mode="ascii")
+    env = gym_env.PathPlanningEnv()
+    env.reset(seed=0)
+    assert env.render() is None
+
+
+def test_human_rendering_without_a_display_is_a_clear_error(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = gym_env.PathPlanningEnv(render_mode="human")
+    with pytest.raises(QnavError, match="needs a display"):
+        env.reset(seed=0)
