@@ -6,19 +6,24 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Points this close to a circle (relative to its radius: 1e-9 of 30 px is 3e-8 px) count as on it, not inside.
+ON_CIRCLE_TOL = 1e-9
+
 
 def point_circle_tangents(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
     """Tangent points (M, 2, 2) on the circle (centre, radius) of the two tangents from each point (M, 2).
 
     ``[:, 0]`` is the tangent point counter-clockwise (in the x-right, y-down frame: by increasing angle
     ``atan2(y, x)``) of the centre→point direction, ``[:, 1]`` the other. NaN for points inside the circle;
-    a point on the circle is its own (double) tangent point.
+    a point on the circle is its own (double) tangent point — also one that rounding put up to
+    :data:`ON_CIRCLE_TOL` (relative) inside it, as a crossing point of two circles computed in floats often is.
     """
     p = np.asarray(points, dtype=np.float64)
     d = p - np.asarray(centre, dtype=np.float64)
     dist = np.hypot(d[..., 0], d[..., 1])
     with np.errstate(divide="ignore", invalid="ignore"):
-        alpha = np.arccos(np.where(dist >= radius, np.minimum(radius / dist, 1.0), np.nan))
+        on_or_out = dist >= radius * (1.0 - ON_CIRCLE_TOL)
+        alpha = np.arccos(np.where(on_or_out, np.minimum(radius / dist, 1.0), np.nan))
     base = np.arctan2(d[..., 1], d[..., 0])
     ang = np.stack([base + alpha, base - alpha], axis=-1)
     return np.asarray(centre, dtype=np.float64) + radius * np.stack([np.cos(ang), np.sin(ang)], axis=-1)

@@ -242,3 +242,63 @@ def test_lower_bounds_order_on_sampled_environments():
         assert straight - 1e-9 <= vg.cost
         if lat.solved:
             assert vg.cost <= lat.cost + 1e-9
+
+
+# ---------------------------------------------------------------------- goal balls that cross a ball
+def test_tangents_from_points_rounded_just_inside_the_circle_exist():
+    """A crossing point of two circles computed in floats lands up to ~1e-14 px inside either: it is on the
+    circle (its own tangent point), not inside it."""
+    c = np.array([300.0, 300.0])
+    ang = np.linspace(0.0, 2 * np.pi, 97)
+    on = c + 30.0 * np.stack([np.cos(ang), np.sin(ang)], axis=1) * (1.0 - 1e-14)
+    tan = circles.point_circle_tangents(on, c, 30.0)
+    assert np.isfinite(tan).all()
+    np.testing.assert_allclose(tan[:, 0], on, atol=1e-6)
+    assert np.isnan(circles.point_circle_tangents(c[None] + [[0.0, 29.0]], c, 30.0)).all()  # truly inside
+
+
+@pytest.mark.parametrize("offset", [31.0, 36.0, 41.0])
+def test_bound_is_the_same_for_every_rotation_of_a_goal_ball_crossing_a_ball(offset: float):
+    """The goal ball overlaps a ball (goal centre 31–41 px from the ball's): the optimum goes round the ball
+    into the goal ball. Rotating the layout, or moving the ball by 1e-4 px, must not change it (a missed
+    tangent from a crossing point made it up to 6 % too high)."""
+    ball = np.array([300.0, 300.0])
+    costs = []
+    for k in range(16):
+        u = np.array([math.cos(2 * math.pi * k / 16), math.sin(2 * math.pi * k / 16)])
+        for shift in (0.0, 1e-4):
+            pr = Problem(EMPTY, ball - 160.0 * u, ball + offset * u, [ball + shift])
+            costs.append(visibility_graph_shortest_path(pr).cost)
+    assert max(costs) - min(costs) < 1e-3
+
+
+def _dense_shortest_path(problem: Problem, n: int, rng: np.random.Generator) -> float:
+    """An upper bound on the optimum: the shortest path through n random free points and 180 points of the goal
+    circle, every straight edge checked exactly (a feasible path, so never below the true optimum)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    w, h = problem.width, problem.height
+    pts = rng.uniform([0, 0], [w, h], (n, 2))
+    ang = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    rim = problem.goal + (problem.goal_radius - 1e-7) * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    allp = np.concatenate([problem.start[None], pts, rim])
+    i, j = np.triu_indices(len(allp), 1)
+    blocked = geometry.segments_hit_static(allp[i], allp[j], problem.polys, w, h, problem.balls,
+                                           problem.planning_radius)
+    length = np.hypot(*(allp[j] - allp[i]).T)
+    keep = ~blocked
+    m = len(allp)
+    graph = csr_matrix((length[keep], (i[keep], j[keep])), shape=(m, m))
+    dist = dijkstra(graph, directed=False, indices=0)
+    return float(dist[1 + n:].min())
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_bound_never_exceeds_a_dense_sampling_shortest_path(seed: int):
+    world = BatchWorld(1, WorldConfig(map="default", n_balls=6), seeds=[4242 + seed])
+    pr = Problem.from_world(world, 0)
+    bound = visibility_graph_shortest_path(pr).cost
+    dense = _dense_shortest_path(pr, 500, np.random.default_rng(seed))
+    assert bound <= dense + 1e-6
+    assert dense <= 1.10 * bound  # and the sampled path is close: the bound is not trivially low
