@@ -312,16 +312,25 @@ class VehicleSim(VehicleCommands, SimService):
         ):
             if self._due(msg_id, now_us, force):
                 msgs.append(self._build(msg_id))
-        if force or now_us - self._last_hb_sim_us >= protocol.HEARTBEAT_PERIOD_S * 1e6:
+        hb_due = now_us - self._last_hb_sim_us >= protocol.HEARTBEAT_PERIOD_S * 1e6
+        if force or hb_due or self._heartbeat_state_changed():
             msgs.append(self._heartbeat())
+        if self._due(_ID.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, now_us, force):
+            msgs.append(self._global_position())
         if self._due(_ID.MAVLINK_MSG_ID_LOCAL_POSITION_NED, now_us, force):
             msgs.append(self._local_position())
         self.link.send(msgs)
+
+    def _heartbeat_state_changed(self) -> bool:
+        """Mode, arming or crash state differ from what the last HEARTBEAT said (then one goes out at once)."""
+        v = self.vehicle
+        return getattr(self, "_hb_state", None) != (int(v.mode), v.armed, v.crashed)
 
     def _heartbeat(self):
         v = self.vehicle
         self._last_hb_wall = time.monotonic()
         self._last_hb_sim_us = self.clock.elapsed_us
+        self._hb_state = (int(v.mode), v.armed, v.crashed)
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
             mavlink.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0
         )
@@ -344,6 +353,19 @@ class VehicleSim(VehicleCommands, SimService):
             float(vel[0]),
             float(vel[1]),
             0.0,
+        )
+
+    def _global_position(self):
+        """GLOBAL_POSITION_INT from the home location (GPS_GLOBAL_ORIGIN) and the LOCAL_NED position."""
+        ne = self.env.frame.to_ned(self.env.pos)
+        vel = getattr(self, "_velocity_ne", np.zeros(2))
+        lat, lon = protocol.ned_to_lat_lon(self.origin_lla, float(ne[0]), float(ne[1]))
+        down = float(self.env.frame.down_m)
+        heading = math.degrees(math.atan2(float(vel[1]), float(vel[0]))) % 360.0 if np.any(vel) else 0.0
+        return self.mav.global_position_int_encode(
+            self.clock.time_boot_ms, round(lat * 1e7), round(lon * 1e7),
+            round((self.origin_lla[2] - down) * 1000), round(-down * 1000),
+            round(float(vel[0]) * 100), round(float(vel[1]) * 100), 0, round(heading * 100) % 36000,
         )
 
     def _position_target(self):
@@ -369,8 +391,9 @@ class VehicleSim(VehicleCommands, SimService):
         """A status message by id (streams and REQUEST_MESSAGE); None if the sim cannot send it."""
         mav = self.mav
         if msg_id == _ID.MAVLINK_MSG_ID_SYS_STATUS:
-            prox = mavlink.MAV_SYS_STATUS_SENSOR_PROXIMITY
-            return mav.sys_status_encode(prox, prox, prox, 0, 12000, -1, -1, 0, 0, 0, 0, 0, 0)
+            return mav.sys_status_encode(*self._sensor_bits(), 0, 12000, -1, -1, 0, 0, 0, 0, 0, 0)
+        if msg_id == _ID.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            return self._global_position()
         if msg_id == _ID.MAVLINK_MSG_ID_SYSTEM_TIME:
             return mav.system_time_encode(self.clock.time_unix_usec, self.clock.time_boot_ms)
         if msg_id == _ID.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
@@ -408,6 +431,17 @@ class VehicleSim(VehicleCommands, SimService):
         if msg_id == _ID.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED and self.vehicle.target_px is not None:
             return self._position_target()
         return None
+
+    def _sensor_bits(self) -> tuple[int, int, int]:
+        """SYS_STATUS (present, enabled, healthy): a simulated IMU, compass, GPS and AHRS, the proximity sensors
+        (the world's ranges), and the pre-arm check, all healthy (unhealthy pre-arm once crashed). No
+        geofence bit: the sim has no fence, and a present fence reported unhealthy reads as a breach."""
+        s = mavlink
+        bits = (s.MAV_SYS_STATUS_SENSOR_3D_GYRO | s.MAV_SYS_STATUS_SENSOR_3D_ACCEL | s.MAV_SYS_STATUS_SENSOR_3D_MAG
+                | s.MAV_SYS_STATUS_SENSOR_GPS | s.MAV_SYS_STATUS_AHRS | s.MAV_SYS_STATUS_SENSOR_PROXIMITY
+                | s.MAV_SYS_STATUS_PREARM_CHECK)
+        healthy = bits & ~s.MAV_SYS_STATUS_PREARM_CHECK if self.vehicle.crashed else bits
+        return bits, bits, healthy
 
     def _autopilot_version(self):
         """AUTOPILOT_VERSION: capabilities, qnav's version, uid "QNAV" and the map tag in uid2.

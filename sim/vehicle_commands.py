@@ -62,6 +62,8 @@ class VehicleCommands:
             out.append(self.statustext(self.mav, kind, detail))
             self.env.record_event(self.clock.time_boot_ms, kind.name, detail)
         out += [m for m in extra if m is not None]
+        if self._heartbeat_state_changed():  # a mode or arming change is announced at once, not within 1 s
+            out.append(self._heartbeat())
         self.link.send(out)
         if after is not None:
             after()
@@ -151,6 +153,8 @@ class VehicleCommands:
         out += [self.statustext(self.mav, k, d) for k, d in events]
         for k, d in events:
             self.env.record_event(self.clock.time_boot_ms, k.name, d)
+        if self._heartbeat_state_changed():
+            out.append(self._heartbeat())
         self.link.send(out)
 
     def _on_param(self, incoming: Incoming) -> None:

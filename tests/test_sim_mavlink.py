@@ -11,6 +11,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -718,3 +719,49 @@ def test_udpout_endpoint_talks_to_a_listening_client():
     finally:
         listener.close()
         sim.stop()
+
+
+def test_mode_and_arming_changes_are_announced_with_the_ack(make_sim):
+    """A HEARTBEAT with the new state goes out in the same datagram as the COMMAND_ACK of a mode change or an
+    arming (clients like MAVSDK then see it at once, not up to a second later)."""
+    _sim, client, _ = make_sim()
+    for command, params, check in (
+        (mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15),
+         lambda hb: hb.custom_mode == 15),
+        (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,),
+         lambda hb: bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)),
+    ):
+        client.drain()
+        client.send(client.mav.command_long_encode(1, 1, command, 0, *params, *([0.0] * (7 - len(params)))))
+        datagram = []
+        deadline = time.monotonic() + 5.0
+        while not any(m.get_type() == "COMMAND_ACK" for m in datagram) and time.monotonic() < deadline:
+            datagram = client._read(deadline - time.monotonic())
+        kinds = [m.get_type() for m in datagram]
+        assert "COMMAND_ACK" in kinds and "HEARTBEAT" in kinds
+        assert kinds.index("HEARTBEAT") > kinds.index("COMMAND_ACK")
+        assert check(next(m for m in datagram if m.get_type() == "HEARTBEAT"))
+
+
+def test_global_position_and_health_for_mavsdk_style_clients(make_sim):
+    """GLOBAL_POSITION_INT from the home location, and SYS_STATUS sensors present, enabled and healthy (no
+    geofence bit: a fence reported present and unhealthy reads as a breach in MAVProxy)."""
+    sim, client, first = make_sim()
+    for msg_id in (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+        client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 100_000)  # every step
+    seen = len(client.history)
+    client.setpoint(*ne(px(first)))
+    client.collect_step(after_ms=first.time_ms)  # the step's LOCAL_POSITION_NED closes its telemetry
+    msgs = client.history[seen:]
+    gpi = next(m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT")
+    status = next(m for m in msgs if m.get_type() == "SYS_STATUS")
+    lat, lon = protocol.ned_to_lat_lon(sim.origin_lla, *ne(px(first)))
+    assert gpi.lat == round(lat * 1e7) and gpi.lon == round(lon * 1e7)
+    assert gpi.relative_alt == 0 and gpi.alt == round(sim.origin_lla[2] * 1000)
+    needed = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+              | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+              | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+    for field_name in ("onboard_control_sensors_present", "onboard_control_sensors_enabled",
+                       "onboard_control_sensors_health"):
+        assert getattr(status, field_name) & needed == needed
+    assert not status.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_GEOFENCE

@@ -55,6 +55,14 @@ def test_mavsdk_connects_arms_flies_offboard_and_sees_the_vehicle_arrive():
         )
         start = telemetry.position_velocity_ned().position
         assert (start.north_m, start.east_m) == pytest.approx((30.0, 30.0), abs=1e-3)
+        # The health checks a ground station gates arming on, and a global position (GLOBAL_POSITION_INT).
+        health = _until(lambda: (h := telemetry.health()).is_armable and h.is_global_position_ok and h, 10.0,
+                        "an armable, globally positioned vehicle")
+        assert health.is_gyrometer_calibration_ok and health.is_accelerometer_calibration_ok
+        assert health.is_magnetometer_calibration_ok and health.is_home_position_ok
+        position = _until(lambda: (p := telemetry.position()) and math.isfinite(p.latitude_deg) and p, 10.0,
+                          "a finite global position")
+        assert math.isfinite(position.longitude_deg) and math.isfinite(position.absolute_altitude_m)
 
         action.arm()
         _until(telemetry.armed, 10.0, "armed")
