@@ -320,6 +320,8 @@ WORLD_SET_IDS = frozenset(
         mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
     }
 )
+#: The longest stream interval a client may set (µs): MESSAGE_INTERVAL's interval_us is an int32.
+MAX_STREAM_INTERVAL_US = 2**31 - 1
 #: HEARTBEAT period in seconds (sent when this much wall time *or* sim time has passed).
 HEARTBEAT_PERIOD_S = 1.0
 

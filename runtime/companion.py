@@ -67,6 +67,10 @@ class Companion(VehicleHandshake):
         self.options = options = (options or RunOptions()).validate()
         arch = self.meta.architecture or {}
         arena = options.arena_px or (float(arch.get("width", 600.0)), float(arch.get("height", 600.0)))
+        if options.goal_px is not None and not (0.0 <= options.goal_px[0] <= arena[0]
+                                                and 0.0 <= options.goal_px[1] <= arena[1]):
+            raise RunError(f"--goal {options.goal_px[0]:g},{options.goal_px[1]:g} is outside the "
+                           f"{arena[0]:g} x {arena[1]:g} px map")
         self.frame = MapFrame.for_map(arena[1], scale=self.meta.px_to_m, offset_ne=tuple(options.map_origin_ned))
         self.telemetry = Telemetry(self.frame, self.meta.d_max, arena, options.obstacle_max_age_ms)
         self.runner = policy.single_state_runner()

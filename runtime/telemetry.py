@@ -63,6 +63,11 @@ def finite(v: float) -> bool:
     return v - v == 0.0
 
 
+#: At most this many obstacle tracks are kept (a peer cannot grow the state, nor the step's cost, without
+#: bound): a new id beyond it replaces the track heard least recently. Worlds have at most 16 balls.
+MAX_TRACKS = 64
+
+
 # --------------------------------------------------------------------------------------- telemetry
 class Telemetry:
     """The newest sensor values of the vehicle in map px, sanitised (every fix is counted)."""
@@ -150,11 +155,17 @@ class Telemetry:
         if not (lo_x <= x <= hi_x and lo_y <= y <= hi_y):
             self._count("obstacle_out_of_range")
             x, y = min(max(x, lo_x), hi_x), min(max(y, lo_y), hi_y)
+        # Aged by when it was heard (the vehicle's position time at receipt), never by the sender's stamp.
+        heard = self.time_ms
         track = self.tracks.get(int(msg.obstacle_id))
         if track is None:
-            self.tracks[int(msg.obstacle_id)] = [x, y, int(msg.time_boot_ms)]
+            if len(self.tracks) >= MAX_TRACKS:
+                stalest = min(self.tracks, key=lambda k: self.tracks[k][2])
+                del self.tracks[stalest]
+                self._count("obstacle_track_evicted")
+            self.tracks[int(msg.obstacle_id)] = [x, y, heard]
         else:
-            track[0], track[1], track[2] = x, y, int(msg.time_boot_ms)
+            track[0], track[1], track[2] = x, y, heard
 
     def on_goal_vect(self, msg) -> bool:
         """DEBUG_VECT "GOAL" (qnav sim); True when it moved the goal (a repeated value does not)."""
@@ -164,6 +175,9 @@ class Telemetry:
         (gx, gy), radius = decoded
         if not (finite(gx) and finite(gy)):
             self._count("goal_non_finite")
+            return False
+        if not (0.0 <= gx <= self.width and 0.0 <= gy <= self.height):
+            self._count("goal_out_of_range")
             return False
         goal = (float(gx), float(gy))
         if finite(radius) and radius > 0:
@@ -178,7 +192,7 @@ class Telemetry:
         return self._last_vect_goal
 
     def obstacles(self) -> list[tuple[float, float]]:
-        """Tracks no older than the age limit at the current position time, in id order of arrival."""
+        """Tracks heard within the age limit of the current position time, in id order of arrival."""
         oldest = self.time_ms - self.obstacle_max_age_ms
         return [(t[0], t[1]) for t in self.tracks.values() if t[2] >= oldest]
 

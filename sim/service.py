@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from qnav.core import model
 from qnav.core.errors import QnavError
 from qnav.link import protocol
 from qnav.link.link import Incoming, MavlinkLink, Waker, wait_readable
@@ -43,8 +44,8 @@ def world_params(env) -> tuple[list[Param], list[Param]]:
     sc = env.scenario
 
     def set_kappa(v: float) -> str | None:
-        if v < 0:
-            return "must be ≥ 0"
+        if not 0 <= v <= model.B_GAIN:
+            return f"must be in [0, {model.B_GAIN:g}] px per step"
         env.set_kappa(v)
         return None
 

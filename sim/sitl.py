@@ -37,6 +37,8 @@ from qnav.sim.vehicle import Event, PointVehicle
 from qnav.sim.vehicle_commands import VehicleCommands
 
 _ID = mavlink  # message-id constants: mavlink.MAVLINK_MSG_ID_*
+#: The largest real-time speed-up SIM_SPEEDUP accepts (lockstep is the way to run as fast as possible).
+MAX_SPEEDUP = 1000.0
 
 
 @dataclass
@@ -62,8 +64,8 @@ class SimConfig:
     def validate(self) -> SimConfig:
         """Check the numeric options (one-line :class:`QnavError` on a bad value); returns self."""
         check_step_period(self.step_period_s)
-        if not (finite_number(self.speedup) and self.speedup > 0):
-            raise QnavError(f"speed-up factor must be a positive number, got {self.speedup!r}")
+        if not (finite_number(self.speedup) and 0 < self.speedup <= MAX_SPEEDUP):
+            raise QnavError(f"speed-up factor must be in (0, {MAX_SPEEDUP:g}], got {self.speedup!r}")
         for name in ("lockstep_timeout_s", "failsafe_timeout_s"):
             v = getattr(self, name)
             if not (finite_number(v) and v >= 0):
@@ -179,8 +181,8 @@ class VehicleSim(VehicleCommands, SimService):
             return None
 
         def set_speedup(v: float) -> str | None:
-            if not v > 0:
-                return "must be > 0"
+            if not 0 < v <= MAX_SPEEDUP:
+                return f"must be in (0, {MAX_SPEEDUP:g}]"
             self.speedup = v
             self.pacer.configure(self.clock.step_period_s, v)
             return None

@@ -94,6 +94,8 @@ class VehicleCommands:
             if msg_id not in self.streams:
                 return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
             interval = int(p[1])
+            if interval > protocol.MAX_STREAM_INTERVAL_US:  # MESSAGE_INTERVAL carries an int32: it must fit
+                return mavlink.MAV_RESULT_DENIED, [], [(EventKind.REJECTED, "message interval too long")], None
             if interval == 0:
                 interval = protocol.DEFAULT_STREAM_INTERVALS_US[msg_id]
             elif interval < 0:

@@ -314,3 +314,33 @@ def test_telemetry_values_are_sanitised_and_counted():
         "position_outside_arena": 1,
         "obstacle_out_of_range": 1,
     }
+
+
+def test_hostile_obstacle_tracks_stay_bounded_and_age_by_receipt():
+    """65 536 OBSTACLE_DISTANCE_3D with distinct ids, all stamped 0xFFFFFFFF: at most MAX_TRACKS are kept, the
+    sender's stamp buys nothing (they age from when they were heard), and the step's input stays small."""
+    from qnav.runtime.telemetry import MAX_TRACKS
+
+    frame = MapFrame.for_map(600)
+    tel = Telemetry(frame, 150.0, (600.0, 600.0), 500)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    north, east = frame.to_ned(np.array([100.0, 100.0]))
+    tel.on_position(mav.local_position_ned_encode(1000, north, east, 0, 0, 0, 0), 0)
+    for k in range(65_536):
+        tel.on_obstacle(mav.obstacle_distance_3d_encode(0xFFFFFFFF, 0, mavlink.MAV_FRAME_LOCAL_NED, k, 10.0,
+                                                        10.0, 0, 0, 100))
+    assert len(tel.tracks) == MAX_TRACKS and len(tel.obstacles()) == MAX_TRACKS
+    assert tel.sanitised["obstacle_track_evicted"] == 65_536 - MAX_TRACKS
+    tel.on_position(mav.local_position_ned_encode(1600, north, east, 0, 0, 0, 0), 0)  # 600 ms later, none heard
+    assert tel.obstacles() == []
+
+
+def test_a_vehicle_goal_outside_the_map_is_refused_and_counted():
+    frame = MapFrame.for_map(600)
+    tel = Telemetry(frame, 150.0, (600.0, 600.0), 500)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    assert not tel.on_goal_vect(mav.debug_vect_encode(b"GOAL", 0, 1e30, 10.0, 3.0))
+    assert tel.vehicle_goal is None and tel.sanitised == {"goal_out_of_range": 1}
+    north, east = frame.to_ned(np.array([300.0, 200.0]))
+    assert tel.on_goal_vect(mav.debug_vect_encode(b"GOAL", 0, float(north), float(east), 3.0))
+    assert tel.vehicle_goal == pytest.approx((300.0, 200.0))

@@ -765,3 +765,21 @@ def test_global_position_and_health_for_mavsdk_style_clients(make_sim):
                        "onboard_control_sensors_health"):
         assert getattr(status, field_name) & needed == needed
     assert not status.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_GEOFENCE
+
+
+def test_out_of_range_numbers_from_a_peer_are_refused(make_sim):
+    """A message interval that MESSAGE_INTERVAL cannot carry, SIM_KAPPA above a step, SIM_SPEEDUP of 1e30:
+    refused with one answer each (ACK / PARAM_VALUE of the unchanged value), nothing changed."""
+    sim, client, _ = make_sim()
+    ack = client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 3e9)
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+    ack = client.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    interval = client.wait(lambda m: m.get_type() == "MESSAGE_INTERVAL")
+    assert interval.interval_us == protocol.DEFAULT_STREAM_INTERVALS_US[mavlink.MAVLINK_MSG_ID_SYS_STATUS]
+    for name, value in (("SIM_KAPPA", 1e30), ("SIM_SPEEDUP", 1e30)):
+        before = sim.env.kappa if name == "SIM_KAPPA" else sim.speedup
+        client.send(client.mav.param_set_encode(1, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32))
+        reply = client.wait(lambda m, n=name: m.get_type() == "PARAM_VALUE" and m.param_id == n)
+        assert reply.param_value == pytest.approx(before)
+        assert (sim.env.kappa if name == "SIM_KAPPA" else sim.speedup) == before
