@@ -26,7 +26,7 @@ bench: setup          ## pytest-benchmark suites (speed; never part of the tests
 lint: setup
 	$(VENV)/bin/ruff check .
 
-model: setup          ## regenerate the shipped model from the committed config and seed (~30-40 min on 2 cores)
+model: setup          ## regenerate the shipped model from the committed config and seed (~15-25 min on 2 cores)
 	rm -rf runs/default
 	$(QNAV) train --config train/configs/fast.toml --out-dir runs/default
 	$(QNAV) card --run runs/default --out-dir models --name qnav-default --checkpoint best.pt
