@@ -25,6 +25,7 @@ from __future__ import annotations
 import enum
 import math
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -97,6 +98,12 @@ def setpoint_problem(coordinate_frame: int, type_mask: int, north: float, east: 
     if not (math.isfinite(north) and math.isfinite(east)):
         return "position is not finite"
     return None
+
+
+def problem_kind(problem: str) -> str:
+    """The kind of a :func:`setpoint_problem` text, without the values in it (what rejection notices are
+    rate-limited by)."""
+    return re.sub(r"0x[0-9A-Fa-f]+|-?\d+", "#", problem)
 
 
 # -------------------------------------------------------------------------------- sensors and goal

@@ -225,8 +225,11 @@ class SimService:
             protocol.EVENT_SEVERITY[kind], protocol.event_text(kind, detail).encode()
         )
 
-    def notice_due(self, key: str) -> bool:
-        """Rate limit for repeated rejection notices."""
+    def notice_due(self, kind: str) -> bool:
+        """Rate limit of rejection notices: one STATUSTEXT per ``kind`` and NOTICE_INTERVAL_S. A kind is one of a
+        fixed few labels, never a text carrying a peer's values, so a peer can neither raise the notice rate
+        by varying them nor grow this table."""
+        key = kind
         now = time.monotonic()
         last = self._notices.get(key)
         if last is not None and now - last < NOTICE_INTERVAL_S:
@@ -260,10 +263,12 @@ class SimService:
                 else str(msg.param_id)
             )
             if idx is None:
+                if not self.notice_due("param unknown"):
+                    return []
                 return [self.statustext(mav, EventKind.REJECTED, f"param {name.rstrip(chr(0))} unknown")]
             problem = self.params.set(idx, float(msg.param_value))
             out = []
-            if problem is not None:
+            if problem is not None and self.notice_due(f"param {self.params.params[idx].name} refused"):
                 out.append(
                     self.statustext(
                         mav, EventKind.REJECTED, f"param {self.params.params[idx].name}: {problem}"

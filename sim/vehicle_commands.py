@@ -41,7 +41,7 @@ class VehicleCommands:
         out = []
         if problem is not None:
             self.vehicle.reject(problem)
-            if self.notice_due(problem):
+            if self.notice_due("setpoint: " + protocol.problem_kind(problem)):
                 out.append(self.statustext(self.mav, EventKind.REJECTED, f"setpoint: {problem}"))
             self.link.send(out)
             return

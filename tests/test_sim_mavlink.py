@@ -783,3 +783,20 @@ def test_out_of_range_numbers_from_a_peer_are_refused(make_sim):
         reply = client.wait(lambda m, n=name: m.get_type() == "PARAM_VALUE" and m.param_id == n)
         assert reply.param_value == pytest.approx(before)
         assert (sim.env.kappa if name == "SIM_KAPPA" else sim.speedup) == before
+
+
+def test_rejection_notices_are_rate_limited_by_kind_not_by_text(make_sim):
+    """100 setpoints in 100 different unsupported frames and 50 writes of 50 unknown parameters, sent at once:
+    a notice or two of each kind (one per kind and second), not one per distinct text."""
+    sim, client, _ = make_sim()
+    client.drain()
+    for frame in range(20, 120):
+        client.setpoint(10.0, 10.0, frame=frame)
+    for k in range(50):
+        client.send(client.mav.param_set_encode(1, 1, f"NOPE_{k}".encode(), 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME)  # everything before is in
+    texts = [m.text for m in client.history if m.get_type() == "STATUSTEXT"]
+    frame_notices = [t for t in texts if "setpoint: frame" in t]
+    param_notices = [t for t in texts if t.startswith("Rejected: param NOPE_")]
+    assert 1 <= len(frame_notices) <= 3 and 1 <= len(param_notices) <= 3
+    assert sum(sim.vehicle.setpoints_rejected.values()) == 100  # every one still counted
