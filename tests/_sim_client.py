@@ -141,6 +141,12 @@ class SimClient:
                     self._queue.extend(msgs[i + 1 :])
                     return m
 
+    def sync(self, timeout: float = 10.0) -> None:
+        """Wait until the sim has handled everything sent before: a command's ACK comes back after the replies
+        to all earlier messages (one socket each way, handled in order). No fixed wait, so machine load
+        cannot make a test miss a message."""
+        self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, timeout=timeout)
+
     def drain(self, seconds: float = 0.05) -> list:
         out = list(self._queue)
         self._queue.clear()

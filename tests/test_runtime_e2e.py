@@ -94,7 +94,9 @@ def test_lockstep_reaches_the_goal_on_the_eval_episode_path(policy, episode):
         seed=episode.seed,
     )
     sim = start_sim(episode)
-    summary = run_against(sim, policy)
+    # A budget no loaded machine misses: an over-budget hold would change the path (the budget's own
+    # behaviour is tested with a budget every step misses, in test_runtime_failsafe).
+    summary = run_against(sim, policy, budget_ms=10_000.0)
     assert summary["outcome"] == "goal" and summary["lockstep"] is True
     assert sim.env.current.outcome == "goal"
     assert summary["vehicle"]["map_hash"] == sim.env.map.hash[:16]  # the sim named its map, the model fits

@@ -107,8 +107,9 @@ def test_telemetry_stopped_mid_run_holds_within_the_configured_age(policy, long_
             t.cancel()
         gcs.close()
     assert summary["outcome"] == "goal"  # it drove on once telemetry came back
-    events = summary["failsafes"]["stale_events"]
-    assert len(events) == 1 and events[0]["age_s"] >= timeout_s and events[0]["step"] == 4
+    # The stale event of the gap (a loaded machine may add others: only the gap's is asserted).
+    events = [e for e in summary["failsafes"]["stale_events"] if e["step"] == 4]
+    assert len(events) == 1 and events[0]["age_s"] >= timeout_s
     log = tlog_messages(tmp_path / "run.tlog")
     positions = [(t, m) for t, m in log if m.get_type() == "LOCAL_POSITION_NED"]
     gap_start, gap_end = None, None

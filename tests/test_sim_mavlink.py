@@ -138,9 +138,9 @@ def test_every_command_long_and_command_int_is_acknowledged_exactly_once(make_si
         c.send(
             c.mav.command_long_encode(*target, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
         )
-    c.drain(0.3)
+    c.sync()
     acks = [m for m in c.history if m.get_type() == "COMMAND_ACK"]
-    assert len(acks) == 2 * len(COMMANDS)
+    assert len(acks) == 2 * len(COMMANDS) + 1  # and the sync's own
     assert sim.snapshot()["armed"] is False
 
 
@@ -486,7 +486,7 @@ def test_message_intervals_can_be_changed(make_sim):
         c.history.clear()
         for _ in range(n_steps):
             c.setpoint(*first.ne)
-        c.drain(0.3)
+        c.sync()
         return [m.get_type() for m in c.history]
 
     assert kinds_over(3).count("DISTANCE_SENSOR") == 24
