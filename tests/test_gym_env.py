@@ -243,3 +243,19 @@ def test_human_rendering_without_a_display_is_a_clear_error(monkeypatch):
     env = gym_env.PathPlanningEnv(render_mode="human")
     with pytest.raises(QnavError, match="needs a display"):
         env.reset(seed=0)
+
+
+def test_the_sb3_example_trains_and_evaluates(tmp_path):
+    """examples/sb3_dqn.py end to end, a few steps: Stable-Baselines3's DQN on the Gymnasium env, evaluated
+    like `qnav eval`; the result file is written."""
+    pytest.importorskip("stable_baselines3")
+    import json
+    import runpy
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "sb3_dqn.py"
+    main = runpy.run_path(str(example))["main"]
+    assert main(["--steps", "600", "--envs", "2", "--episodes", "5", "--out-dir", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["steps"] == 600 and result["eval"]["episodes"] == 5
+    assert (tmp_path / "sb3_dqn.zip").is_file()
