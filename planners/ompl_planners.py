@@ -1,9 +1,10 @@
 """OMPL's RRT* and FMT* (PyPI ``ompl`` 2.x, nanobind bindings) behind the same interface: trusted references.
 
-The state space is ``RealVectorStateSpace(2)`` over the arena; validity is the exact point test and the
-motion validator is a Python subclass of ``ompl.base.MotionValidator`` calling the same exact swept check
-(:meth:`Problem.segments_free`) as our planners, so both search the same free space. The goal is OMPL's
-``GoalState`` with threshold = the goal radius (a ball). Planner settings are OMPL's defaults, except
+The state space is ``RealVectorStateSpace(2)`` over the arena; written the way OMPL's own Python examples are:
+a plain Python validity checker (the exact point test) and a Python ``ompl.base.MotionValidator`` subclass (the
+exact swept check), both :meth:`Problem.segment_free_one` — the same exact geometry as our planners use, in
+Python floats, so both search the same free space and OMPL's callbacks pay no numpy per-call overhead. The goal
+is OMPL's ``GoalState`` with threshold = the goal radius (a ball). Planner settings are OMPL's defaults, except
 ``FMT.setExtendedFMT(False)`` so that a sample set without a solution is reported unsolved (as ours).
 RRT* runs for a fixed number of iterations (``numIterations``), FMT* for ``n_samples`` samples.
 
@@ -83,14 +84,15 @@ class _OMPLPlanner:
         space.setBounds(bounds)
         si = ob.SpaceInformation(space)
 
+        free = problem.segment_free_one
+
         def valid(state: object) -> bool:
-            return bool(problem.points_free(np.array([state[0], state[1]]))[0])  # type: ignore[index]
+            x, y = state[0], state[1]  # type: ignore[index]
+            return free(x, y, x, y)
 
         class ExactMotion(ob.MotionValidator):
             def checkMotion(self, s1: object, s2: object) -> bool:
-                a = np.array([[s1[0], s1[1]]])  # type: ignore[index]
-                b = np.array([[s2[0], s2[1]]])  # type: ignore[index]
-                return bool(problem.segments_free(a, b)[0])
+                return free(s1[0], s1[1], s2[0], s2[1])  # type: ignore[index]
 
         si.setStateValidityChecker(valid)
         motion = ExactMotion(si)

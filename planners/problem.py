@@ -15,6 +15,7 @@ Balls are static discs for the planners (frozen at their current position), opti
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -173,6 +174,21 @@ class Problem:
         return ~geometry.segments_hit_static(
             p0, p1, self.polys, self.width, self.height, self.balls, self.planning_radius
         )
+
+    def segment_free_one(self, px: float, py: float, qx: float, qy: float) -> bool:
+        """:meth:`segments_free` of one segment in Python floats (the same exact checks, equal answers): what a
+        per-call callback such as OMPL's validity checker should use, without numpy's per-call overhead."""
+        if self.polys.n_polygons and geometry.segment_polygon_contact_one(px, py, qx, qy, self.polys) != math.inf:
+            return False
+        if geometry.segment_wall_contact_one(px, py, qx, qy, self.width, self.height) != math.inf:
+            return False
+        balls = self._ball_list
+        return not balls or geometry.moving_disc_contact_one(px, py, qx, qy, balls, balls,
+                                                             self.planning_radius) == math.inf
+
+    @functools.cached_property
+    def _ball_list(self) -> list[tuple[float, float]]:
+        return [tuple(b) for b in self.balls.tolist()]
 
     def points_free(self, points: np.ndarray) -> np.ndarray:
         """True where points (M, 2) are strictly in free space (a zero-length segment of the same check)."""

@@ -80,3 +80,16 @@ def test_our_planners_agree_with_ompl_on_the_same_problems():
         ratio = np.mean(costs[ours]) / np.mean(costs[ref])
         assert abs(ratio - 1) < 0.03, (ours, ratio)
         assert times[ours] > 0 and times[ref] > 0
+
+
+def test_the_one_segment_check_equals_the_vectorised_one():
+    """Problem.segment_free_one (OMPL's callbacks) answers exactly as Problem.segments_free."""
+    rng = np.random.default_rng(9)
+    for seed in range(4):
+        world = BatchWorld(1, WorldConfig(map="default", n_balls=6), seeds=[300 + seed])
+        pr = Problem.from_world(world, 0)
+        p0 = rng.uniform(-10, 610, (400, 2))
+        p1 = np.where(rng.random((400, 1)) < 0.2, p0, p0 + rng.normal(0, 60, (400, 2)))
+        want = pr.segments_free(p0, p1)
+        got = [pr.segment_free_one(*a, *b) for a, b in zip(p0.tolist(), p1.tolist(), strict=True)]
+        assert got == want.tolist()
