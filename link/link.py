@@ -105,12 +105,11 @@ class MavlinkLink:
     def decode(self, data: bytes, peer: object = None, t_ns: int = 0) -> list[Incoming]:
         """The accepted messages of one datagram's worth of bytes (what a UDP read does with them)."""
         out: list[Incoming] = []
-        self.stats.datagrams += 1
-        self.stats.bytes_in += len(data)
-        self.scanner.scan(data, lambda msg, frame: out.append(Incoming(msg, frame, peer, t_ns, self)), final=True)
+        self._take(data, peer, t_ns, out, stream=False)
         return out
 
-    def _take(self, data: bytes, peer: object, t_ns: int, out: list[Incoming]) -> None:
+    def _take(self, data: bytes, peer: object, t_ns: int, out: list[Incoming], stream: bool | None = None) -> None:
+        """Scan one read into ``out``: a datagram on its own, a stream's chunk after what it left pending."""
         stats = self.stats
         stats.datagrams += 1
         stats.bytes_in += len(data)
@@ -120,7 +119,7 @@ class MavlinkLink:
             transport.confirm_peer(peer)
             out.append(Incoming(msg, frame, peer, t_ns, self))
 
-        if not transport.stream:
+        if not (transport.stream if stream is None else stream):
             self.scanner.scan(data, deliver, final=True)
             return
         buf = self._pending.setdefault(peer, bytearray())

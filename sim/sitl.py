@@ -112,6 +112,8 @@ class VehicleSim(VehicleCommands, SimService):
         self._last_step_wall = time.monotonic()
         self._last_hb_wall = -math.inf
         self._last_hb_sim_us = -(10**12)
+        #: (mode, armed, crashed) as the last HEARTBEAT told it; None before the first.
+        self._hb_state: tuple[int, bool, bool] | None = None
         self._known_peers = 0
         self.max_steps = config.scenario.max_steps
         self.params = ParamTable(self._param_list())
@@ -326,7 +328,7 @@ class VehicleSim(VehicleCommands, SimService):
     def _heartbeat_state_changed(self) -> bool:
         """Mode, arming or crash state differ from what the last HEARTBEAT said (then one goes out at once)."""
         v = self.vehicle
-        return getattr(self, "_hb_state", None) != (int(v.mode), v.armed, v.crashed)
+        return self._hb_state != (int(v.mode), v.armed, v.crashed)
 
     def _heartbeat(self):
         v = self.vehicle

@@ -284,7 +284,8 @@ class BatchWorld:
             w = model.NOISE_STD * rng.normal(rng.derive(step_keys, rng.STREAM_NOISE), 2)
             p1 = p1 + np.where(self.noise[:, None], w, 0.0)
         c0 = self.balls
-        c1 = self._move_balls(c0, step_keys)
+        valid = self._valid(self.count)  # the ball slots in use: one mask for the balls' move and the state
+        c1 = self._move_balls(c0, step_keys, valid)
 
         t_poly, _ = geometry.segment_polygon_contact(p0, p1, self.polys)
         t_wall = geometry.segment_wall_contact(p0, p1, *self.size)
@@ -327,7 +328,7 @@ class BatchWorld:
         if done.size:
             final_obs = self._autoreset(done, new_pos, c1)
         else:
-            self.obs = self._observe(new_pos, c1, self.goal, self._valid(self.count))
+            self.obs = self._observe(new_pos, c1, self.goal, valid)
         return StepResult(
             obs=self.obs,
             reward=reward,
@@ -473,7 +474,8 @@ class BatchWorld:
         i = np.array([env])
         self.obs[env] = self._observe(self.pos[i], self.balls[i], self.goal[i], self._valid(self.count[i]))[0]
 
-    def _move_balls(self, c0: np.ndarray, step_keys: np.ndarray) -> np.ndarray:
+    def _move_balls(self, c0: np.ndarray, step_keys: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+        """The balls one step on; ``valid`` (:meth:`_valid`) keeps parked slots where they are."""
         cfg = self.config
         k = cfg.n_balls
         if k == 0 or not self.kappa.any():
@@ -485,7 +487,6 @@ class BatchWorld:
         hi = self.size - cfg.ball_radius
         c1 = np.where(c1 < lo, 2 * lo - c1, c1)
         c1 = np.where(c1 > hi, 2 * hi - c1, c1)
-        valid = self._valid(self.count)
         if valid is not None:
             c1 = np.where(valid[:, :, None], c1, c0)  # parked slots stay parked
         return c1

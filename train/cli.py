@@ -146,8 +146,6 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
     act = ev.guarded(policy, args.episodes).act if args.loop_guard else policy.act
     if args.exact and (args.noise or args.kappa):
         raise QnavError("--exact compares static episodes without noise (drop --noise / --kappa)")
-    if not args.exact:
-        exact = None
     summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice, exact=exact)
     summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
                    map=wc.map, loop_guard=args.loop_guard,
