@@ -81,14 +81,27 @@ _ACC_BITS = (
 )
 
 
+#: Frames a position setpoint may use, read as an ArduPilot Rover reads them: LOCAL_NED is absolute (from
+#: the origin), LOCAL_OFFSET_NED an offset north/east of the vehicle, BODY_NED and BODY_OFFSET_NED an offset
+#: in the vehicle's body frame (x forward along its heading, y to its right). The runtime sends LOCAL_NED.
+SETPOINT_FRAMES = frozenset(
+    {
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+        mavlink.MAV_FRAME_BODY_NED,
+        mavlink.MAV_FRAME_BODY_OFFSET_NED,
+    }
+)
+
+
 def setpoint_problem(coordinate_frame: int, type_mask: int, north: float, east: float) -> str | None:
     """Why a SET_POSITION_TARGET_LOCAL_NED cannot be used as a position setpoint (None: it can).
 
-    Rules: frame MAV_FRAME_LOCAL_NED; x and y used; every velocity and acceleration bit set to ignore;
-    no force setpoint. z, yaw and yaw rate may be either (the vehicle is a point at constant depth).
+    Rules: a frame of :data:`SETPOINT_FRAMES`; x and y used; every velocity and acceleration bit set to
+    ignore; no force setpoint. z, yaw and yaw rate may be either (the vehicle is a point at constant depth).
     """
-    if coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
-        return f"frame {coordinate_frame} unsupported, use MAV_FRAME_LOCAL_NED"
+    if coordinate_frame not in SETPOINT_FRAMES:
+        return f"frame {coordinate_frame} unsupported, use MAV_FRAME_LOCAL_NED, LOCAL_OFFSET_NED or BODY_NED"
     if type_mask & _POS_BITS:
         return f"type_mask 0x{type_mask:04X} ignores x/y: position targets only"
     if (type_mask & _VEL_BITS) != _VEL_BITS or (type_mask & _ACC_BITS) != _ACC_BITS:
@@ -98,6 +111,19 @@ def setpoint_problem(coordinate_frame: int, type_mask: int, north: float, east: 
     if not (math.isfinite(north) and math.isfinite(east)):
         return "position is not finite"
     return None
+
+
+def setpoint_north_east(
+    coordinate_frame: int, x: float, y: float, vehicle_ne: tuple[float, float], heading_rad: float
+) -> tuple[float, float]:
+    """A checked setpoint's (x, y) in its frame → absolute local (north, east) metres, given where the vehicle
+    is and its heading (radians clockwise from north)."""
+    if coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED:
+        return float(x), float(y)
+    if coordinate_frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
+        return vehicle_ne[0] + float(x), vehicle_ne[1] + float(y)
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    return vehicle_ne[0] + float(x) * c - float(y) * s, vehicle_ne[1] + float(x) * s + float(y) * c
 
 
 def problem_kind(problem: str) -> str:
@@ -139,6 +165,39 @@ def ned_to_lat_lon(origin: tuple[float, float, float], north: float, east: float
     lat = origin[0] + math.degrees(north / _EARTH_RADIUS_M)
     lon = origin[1] + math.degrees(east / (_EARTH_RADIUS_M * math.cos(lat0)))
     return lat, lon
+
+
+def lat_lon_to_ned(origin: tuple[float, float, float], lat: float, lon: float) -> tuple[float, float]:
+    """WGS-84 degrees → local (north, east) metres around ``origin``; the inverse of :func:`ned_to_lat_lon`."""
+    lat0 = math.radians(origin[0])
+    north = math.radians(lat - origin[0]) * _EARTH_RADIUS_M
+    east = math.radians(lon - origin[1]) * _EARTH_RADIUS_M * math.cos(lat0)
+    return north, east
+
+
+#: Frames of a global position (DO_REPOSITION, a guided MISSION_ITEM): altitude is ignored by the vehicle.
+GLOBAL_FRAMES = frozenset(
+    {
+        mavlink.MAV_FRAME_GLOBAL,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        mavlink.MAV_FRAME_GLOBAL_INT,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+        mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+    }
+)
+
+
+def global_position_problem(lat: float, lon: float) -> str | None:
+    """Why (lat, lon) degrees cannot be a destination (None: it can). (0, 0) is refused as ArduPilot does:
+    it is what an unset position reads."""
+    if not (math.isfinite(lat) and math.isfinite(lon)):
+        return "position is not finite"
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        return "latitude/longitude out of range"
+    if lat == 0.0 and lon == 0.0:
+        return "latitude/longitude 0, 0"
+    return None
 
 
 @dataclass

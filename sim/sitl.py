@@ -118,6 +118,7 @@ class VehicleSim(VehicleCommands, SimService):
         self.max_steps = config.scenario.max_steps
         self.params = ParamTable(self._param_list())
         self.home_ne = self.env.frame.to_ned(self.env.pos)
+        self._velocity_ne = np.zeros(2)
         self.origin_lla = protocol.DEFAULT_ORIGIN_LAT_LON_ALT
         self.setpoints_received = 0
 
@@ -348,7 +349,7 @@ class VehicleSim(VehicleCommands, SimService):
 
     def _local_position(self):
         ne = self.env.frame.to_ned(self.env.pos)
-        vel = getattr(self, "_velocity_ne", np.zeros(2))
+        vel = self._velocity_ne
         return protocol.LOCAL_POSITION_NED_PACKER.encode(
             self.clock.time_boot_ms,
             float(ne[0]),
@@ -362,10 +363,10 @@ class VehicleSim(VehicleCommands, SimService):
     def _global_position(self):
         """GLOBAL_POSITION_INT from the home location (GPS_GLOBAL_ORIGIN) and the LOCAL_NED position."""
         ne = self.env.frame.to_ned(self.env.pos)
-        vel = getattr(self, "_velocity_ne", np.zeros(2))
+        vel = self._velocity_ne
         lat, lon = protocol.ned_to_lat_lon(self.origin_lla, float(ne[0]), float(ne[1]))
         down = float(self.env.frame.down_m)
-        heading = math.degrees(math.atan2(float(vel[1]), float(vel[0]))) % 360.0 if np.any(vel) else 0.0
+        heading = math.degrees(self.vehicle.heading_rad) % 360.0
         return self.mav.global_position_int_encode(
             self.clock.time_boot_ms, round(lat * 1e7), round(lon * 1e7),
             round((self.origin_lla[2] - down) * 1000), round(-down * 1000),

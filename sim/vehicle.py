@@ -13,11 +13,16 @@ Rules, as on an ArduPilot Rover:
   reset (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN or :meth:`reset`);
 * reaching the goal switches to HOLD;
 * offboard-loss failsafe: in GUIDED and armed, no accepted setpoint for ``failsafe_timeout_s`` of sim
-  time → HOLD.
+  time → HOLD. It watches a *streamed* target (SET_POSITION_TARGET_LOCAL_NED, what an offboard program
+  re-sends); a *destination* (DO_REPOSITION, a guided MISSION_ITEM: a ground station's one-shot "go there")
+  is held until replaced, as ArduPilot holds its guided waypoint;
+* the heading is the direction of the last move (north at the start of an episode, as an ArduPilot Rover
+  boots facing north); body-frame setpoints are read against it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,6 +55,10 @@ class PointVehicle:
         self.crashed = False
         self.crash_detail = ""
         self.target_px: np.ndarray | None = None
+        #: The target is a one-shot destination, exempt from the streamed-setpoint failsafe.
+        self.target_is_destination = False
+        #: Radians clockwise from north: the direction of the last move.
+        self.heading_rad = 0.0
         self.last_setpoint_s = 0.0
         self.goal_reached = False
         self.setpoints_accepted = 0
@@ -84,14 +93,16 @@ class PointVehicle:
 
     def _enter(self, mode: RoverMode, now_s: float) -> None:
         self.mode = mode
+        self.target_is_destination = False
         if mode == RoverMode.GUIDED:
             self.target_px = self.env.pos
             self.last_setpoint_s = now_s
         else:
             self.target_px = None
 
-    def offer_setpoint(self, north: float, east: float, now_s: float) -> str | None:
-        """A well-formed position target (frame and mask already checked). Returns why it was ignored."""
+    def offer_setpoint(self, north: float, east: float, now_s: float, destination: bool = False) -> str | None:
+        """A well-formed position target in local NED metres (frame and mask already checked); ``destination``:
+        a one-shot target held until replaced (see the module docstring). Returns why it was ignored."""
         reason = None
         if self.mode != RoverMode.GUIDED:
             reason = "not in GUIDED"
@@ -101,6 +112,7 @@ class PointVehicle:
             self.setpoints_rejected[reason] = self.setpoints_rejected.get(reason, 0) + 1
             return reason
         self.target_px = self.env.frame.to_px(np.array([north, east], dtype=np.float64))
+        self.target_is_destination = destination
         self.last_setpoint_s = now_s
         self.setpoints_accepted += 1
         return None
@@ -116,6 +128,7 @@ class PointVehicle:
         self.crashed = False
         self.crash_detail = ""
         self.goal_reached = False
+        self.heading_rad = 0.0
         self._enter(RoverMode.HOLD, now_s)
         return [(EventKind.RESET, f"episode {self.env.current.index}")]
 
@@ -133,6 +146,7 @@ class PointVehicle:
             self.failsafe_timeout_s > 0
             and self.mode == RoverMode.GUIDED
             and self.armed
+            and not self.target_is_destination
             and now_s - self.last_setpoint_s >= self.failsafe_timeout_s - 1e-9
         ):
             self._enter(RoverMode.HOLD, now_s)
@@ -165,6 +179,8 @@ class PointVehicle:
                     events.append((EventKind.MODE, RoverMode.HOLD.name))
                 env.set_outcome("goal")
         velocity = env.frame.delta_to_ned(after - before) / step_period_s
+        if np.any(after != before):
+            self.heading_rad = math.atan2(float(velocity[1]), float(velocity[0]))
         return StepReport(env.step_index, outcome, float(np.linalg.norm(after - before)), velocity, events)
 
     def goal_changed(self) -> None:

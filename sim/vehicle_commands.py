@@ -7,13 +7,11 @@ from __future__ import annotations
 import numpy as np
 from qnav.link import protocol
 from qnav.link.link import Incoming
-from qnav.link.protocol import EventKind, mavlink
+from qnav.link.protocol import EventKind, RoverMode, mavlink
 from qnav.sim.service import finite_number
 from qnav.sim.vehicle import Event
 
 _ID = mavlink  # message-id constants: mavlink.MAVLINK_MSG_ID_*
-
-
 
 
 class VehicleCommands:
@@ -45,7 +43,11 @@ class VehicleCommands:
                 out.append(self.statustext(self.mav, EventKind.REJECTED, f"setpoint: {problem}"))
             self.link.send(out)
             return
-        reason = self.vehicle.offer_setpoint(float(msg.x), float(msg.y), self.clock.seconds)
+        here = self.env.frame.to_ned(self.env.pos)
+        north, east = protocol.setpoint_north_east(
+            msg.coordinate_frame, msg.x, msg.y, (float(here[0]), float(here[1])), self.vehicle.heading_rad
+        )
+        reason = self.vehicle.offer_setpoint(north, east, self.clock.seconds)
         if reason is not None and self.notice_due(reason):
             self.link.send([self.statustext(self.mav, EventKind.REJECTED, f"setpoint ignored: {reason}")])
         if self.lockstep:
@@ -56,7 +58,10 @@ class VehicleCommands:
         if not protocol.targets_us(msg, self.system_id, self.component_id):
             return
         params = [msg.param1, msg.param2, msg.param3, msg.param4]
-        result, extra, events, after = self._command(int(msg.command), params)
+        if msg.command == mavlink.MAV_CMD_DO_REPOSITION:
+            (result, events), extra, after = self._reposition(msg), [], None
+        else:
+            result, extra, events, after = self._command(int(msg.command), params)
         out = [self.command_ack(self.mav, incoming, int(msg.command), result)]
         for kind, detail in events:
             out.append(self.statustext(self.mav, kind, detail))
@@ -135,6 +140,50 @@ class VehicleCommands:
             return mavlink.MAV_RESULT_ACCEPTED, [], [], self.reset_episode
         return mavlink.MAV_RESULT_UNSUPPORTED, [], [], None
 
+    def _reposition(self, msg) -> tuple[int, list[Event]]:
+        """MAV_CMD_DO_REPOSITION (a ground station's "go there", MAVProxy's ``guided LAT LON ALT``): drive to
+        a global position, switching to GUIDED when its flags ask; held until replaced (no stream needed)."""
+        if msg.get_type() == "COMMAND_INT":
+            if msg.frame not in protocol.GLOBAL_FRAMES:
+                return mavlink.MAV_RESULT_DENIED, [(EventKind.REJECTED, f"reposition: frame {msg.frame}")]
+            lat, lon = msg.x / 1e7, msg.y / 1e7
+        else:
+            lat, lon = float(msg.param5), float(msg.param6)
+        flags = int(msg.param2) if finite_number(msg.param2) else 0
+        change_mode = bool(flags & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE)
+        v = self.vehicle
+        problem = protocol.global_position_problem(lat, lon)
+        if problem is None and v.mode != RoverMode.GUIDED and not change_mode:
+            problem = "not in GUIDED"
+        if problem is None and not v.armed:
+            problem = "not armed"
+        if problem is not None:
+            return mavlink.MAV_RESULT_DENIED, [(EventKind.REJECTED, f"reposition: {problem}")]
+        events: list[Event] = []
+        if v.mode != RoverMode.GUIDED:
+            result, events = v.set_mode(RoverMode.GUIDED, self.clock.seconds)
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                return result, events
+        north, east = protocol.lat_lon_to_ned(self.origin_lla, lat, lon)
+        v.offer_setpoint(north, east, self.clock.seconds, destination=True)  # armed, GUIDED: taken
+        return mavlink.MAV_RESULT_ACCEPTED, events
+
+    def _guided_mission_item(self, msg) -> int:
+        """A MISSION_ITEM(_INT) with ``current`` 2: ArduPilot's guided-mode waypoint (older ground stations'
+        "fly to here"). Taken in GUIDED only, as a destination; returns the MISSION_ACK result."""
+        if msg.frame not in protocol.GLOBAL_FRAMES or self.vehicle.mode != RoverMode.GUIDED:
+            return mavlink.MAV_MISSION_ERROR
+        if msg.get_type() == "MISSION_ITEM_INT":
+            lat, lon = msg.x / 1e7, msg.y / 1e7
+        else:
+            lat, lon = float(msg.x), float(msg.y)
+        if protocol.global_position_problem(lat, lon) is not None:
+            return mavlink.MAV_MISSION_INVALID_PARAM5_X
+        north, east = protocol.lat_lon_to_ned(self.origin_lla, lat, lon)
+        if self.vehicle.offer_setpoint(north, east, self.clock.seconds, destination=True) is not None:
+            return mavlink.MAV_MISSION_DENIED
+        return mavlink.MAV_MISSION_ACCEPTED
+
     def reset_episode(self) -> None:
         """Start the next episode (reboot command or in-process call) and publish it."""
         with self.lock:
@@ -177,6 +226,12 @@ class VehicleCommands:
             reply = self.mav.mission_ack_encode(*src, result, mission_type)
         elif kind == "MISSION_CLEAR_ALL":
             reply = self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_ACCEPTED, mission_type)
+        elif kind in ("MISSION_ITEM", "MISSION_ITEM_INT"):
+            if msg.current == 2 and mission_type == mavlink.MAV_MISSION_TYPE_MISSION:
+                result = self._guided_mission_item(msg)
+            else:  # an item outside an upload (the sim takes no missions)
+                result = mavlink.MAV_MISSION_UNSUPPORTED
+            reply = self.mav.mission_ack_encode(*src, result, mission_type)
         else:  # MISSION_REQUEST(_INT) of an item that does not exist
             reply = self.mav.mission_ack_encode(*src, mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)
         self.link.send([reply])
@@ -204,6 +259,8 @@ _HANDLERS = {
     "MISSION_REQUEST_LIST": VehicleCommands._on_mission,
     "MISSION_COUNT": VehicleCommands._on_mission,
     "MISSION_CLEAR_ALL": VehicleCommands._on_mission,
+    "MISSION_ITEM": VehicleCommands._on_mission,
+    "MISSION_ITEM_INT": VehicleCommands._on_mission,
     "MISSION_REQUEST_INT": VehicleCommands._on_mission,
     "MISSION_REQUEST": VehicleCommands._on_mission,
     "TIMESYNC": VehicleCommands._on_timesync,

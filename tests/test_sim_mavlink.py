@@ -240,8 +240,8 @@ def test_setpoints_are_honoured_only_when_armed_in_guided(make_sim):
 @pytest.mark.parametrize(
     ("frame", "mask", "north_offset"),
     [
-        (mavlink.MAV_FRAME_BODY_NED, 0x0DF8, 3.0),
-        (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, 0x0DF8, 3.0),
+        (mavlink.MAV_FRAME_GLOBAL, 0x0DF8, 3.0),
+        (mavlink.MAV_FRAME_LOCAL_ENU, 0x0DF8, 3.0),
         (mavlink.MAV_FRAME_LOCAL_NED, 0x0DC7, 3.0),  # velocity setpoint
         (mavlink.MAV_FRAME_LOCAL_NED, 0x0C00, 3.0),  # everything used
         (mavlink.MAV_FRAME_LOCAL_NED, 0x0C38, 3.0),  # position + acceleration
@@ -267,6 +267,93 @@ def test_mavsdk_style_mask_with_yaw_is_accepted(make_sim):
     armed_guided(c)
     s = c.step_to(first.ne[0], first.ne[1] + 2.0, mask=0x09F8)
     np.testing.assert_allclose(px(s), px(first) + v(20.0, 0.0), atol=1e-3)
+
+
+def test_offset_and_body_frame_setpoints_are_read_like_ardupilot(make_sim):
+    """LOCAL_OFFSET_NED is an offset north/east of the vehicle; BODY_NED an offset along its heading (x forward,
+    y right), the heading being the direction of its last move (north at the start)."""
+    sim, c, first = make_sim()
+    armed_guided(c)
+    q = px(first)
+    body = mavlink.MAV_FRAME_BODY_NED
+    s = c.step_to(1.0, 2.0, frame=body)  # facing north: 1 m north, 2 m east
+    np.testing.assert_allclose(s.ne, first.ne + np.array([1.0, 2.0]), atol=1e-3)
+    s = c.step_to(0.0, 2.5, frame=mavlink.MAV_FRAME_LOCAL_OFFSET_NED)  # due east: now facing east
+    np.testing.assert_allclose(s.ne, first.ne + np.array([1.0, 4.5]), atol=1e-3)
+    s = c.step_to(2.0, 1.0, frame=body)  # forward = east, right = south
+    np.testing.assert_allclose(s.ne, first.ne + np.array([0.0, 6.5]), atol=1e-3)
+    s = c.step_to(1.0, 0.0, frame=mavlink.MAV_FRAME_BODY_OFFSET_NED)  # heading atan2(2, -1) from that move
+    heading = math.atan2(2.0, -1.0)
+    np.testing.assert_allclose(s.ne, first.ne + np.array([math.cos(heading), 6.5 + math.sin(heading)]), atol=1e-3)
+    assert sim.snapshot()["setpoints_accepted"] == 4
+    assert not np.allclose(px(s), q)
+
+
+def _reposition(c: SimClient, north: float, east: float, flags: int, use_int: bool = True):
+    lat, lon = protocol.ned_to_lat_lon(protocol.DEFAULT_ORIGIN_LAT_LON_ALT, north, east)
+    p = [-1, flags, 0, 0]
+    if use_int:
+        msg = c.mav.command_int_encode(
+            1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_DO_REPOSITION, 0, 0, *p,
+            round(lat * 1e7), round(lon * 1e7), 0.0,
+        )
+    else:
+        msg = c.mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_REPOSITION, 0, *p, lat, lon, 0.0)
+    c.send(msg)
+    return c.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_DO_REPOSITION)
+
+
+@pytest.mark.parametrize("use_int", [True, False])
+def test_do_reposition_drives_to_a_global_position_and_needs_no_stream(make_sim, use_int):
+    """MAV_CMD_DO_REPOSITION (MAVProxy's ``guided LAT LON ALT``): refused in HOLD without the change-mode flag
+    or disarmed; with it, GUIDED at once and the destination held for longer than the setpoint failsafe."""
+    sim, c, first = make_sim(lockstep_timeout_s=0.02, failsafe_timeout_s=0.3)
+    n0, e0 = first.ne
+    change = mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+    assert _reposition(c, n0 + 8.0, e0 - 5.0, change, use_int).result == DENIED  # disarmed
+    assert c.arm().result == ACCEPTED
+    assert _reposition(c, n0 + 8.0, e0 - 5.0, 0, use_int).result == DENIED  # HOLD, no change-mode flag
+    assert sim.snapshot()["mode"] == protocol.RoverMode.HOLD
+    assert _reposition(c, n0 + 8.0, e0 - 5.0, change, use_int).result == ACCEPTED
+    assert sim.snapshot()["mode"] == protocol.RoverMode.GUIDED
+    texts = []
+    for _ in range(12):  # 1.2 s of sim time, four times the failsafe's 0.3 s
+        s = c.collect_step()
+        texts += s.texts
+    # COMMAND_LONG carries latitude and longitude as float32 degrees: about 0.4 m here (why COMMAND_INT exists)
+    np.testing.assert_allclose(s.ne, [n0 + 8.0, e0 - 5.0], atol=1e-2 if use_int else 0.5)
+    assert not any(t.startswith("Failsafe") for t in texts)
+    assert sim.snapshot()["mode"] == protocol.RoverMode.GUIDED
+
+
+@pytest.mark.parametrize("lat_lon", [(math.nan, 0.0), (91.0, 0.0), (0.0, 0.0)])
+def test_do_reposition_refuses_bad_positions(make_sim, lat_lon):
+    _sim, c, _first = make_sim()
+    armed_guided(c)
+    c.send(c.mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_REPOSITION, 0, -1, 1, 0, 0, *lat_lon, 0.0))
+    assert c.wait(lambda m: m.get_type() == "COMMAND_ACK").result == DENIED
+
+
+def test_guided_mission_item_is_a_destination_in_guided_only(make_sim):
+    """A MISSION_ITEM_INT with current = 2 (ArduPilot's guided waypoint, older ground stations' fly-to)."""
+    sim, c, first = make_sim(lockstep_timeout_s=0.02)
+    n0, e0 = first.ne
+    lat, lon = protocol.ned_to_lat_lon(protocol.DEFAULT_ORIGIN_LAT_LON_ALT, n0 - 4.0, e0 + 3.0)
+
+    def send_item():
+        c.send(c.mav.mission_item_int_encode(
+            1, 1, 0, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_NAV_WAYPOINT, 2, 0, 0, 0, 0, 0,
+            round(lat * 1e7), round(lon * 1e7), 0.0,
+        ))
+        return c.wait(lambda m: m.get_type() == "MISSION_ACK").type
+
+    assert send_item() == mavlink.MAV_MISSION_ERROR  # HOLD
+    armed_guided(c)
+    assert send_item() == mavlink.MAV_MISSION_ACCEPTED
+    for _ in range(5):
+        s = c.collect_step()
+    np.testing.assert_allclose(s.ne, [n0 - 4.0, e0 + 3.0], atol=1e-2)
+    assert sim.snapshot()["mode"] == protocol.RoverMode.GUIDED
 
 
 def test_setpoint_clipping_follows_eq1_per_axis(make_sim):

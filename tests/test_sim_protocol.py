@@ -21,8 +21,8 @@ def test_position_only_masks_are_accepted(mask):
 @pytest.mark.parametrize(
     ("frame", "mask", "word"),
     [
-        (mavlink.MAV_FRAME_BODY_NED, 0x0DF8, "frame"),
-        (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, 0x0DF8, "frame"),
+        (mavlink.MAV_FRAME_GLOBAL, 0x0DF8, "frame"),
+        (mavlink.MAV_FRAME_LOCAL_ENU, 0x0DF8, "frame"),
         (mavlink.MAV_FRAME_LOCAL_NED, 0x0DC7, "x/y"),  # velocity only
         (mavlink.MAV_FRAME_LOCAL_NED, 0x0DC0, "velocity"),  # position + velocity
         (mavlink.MAV_FRAME_LOCAL_NED, 0x0C38, "velocity/acceleration"),  # position + acceleration
@@ -33,6 +33,18 @@ def test_position_only_masks_are_accepted(mask):
 def test_other_frames_and_masks_are_rejected_with_a_reason(frame, mask, word):
     problem = protocol.setpoint_problem(frame, mask, 1.0, 2.0)
     assert problem is not None and word in problem
+
+
+@pytest.mark.parametrize("frame", sorted(protocol.SETPOINT_FRAMES))
+def test_the_ardupilot_rover_setpoint_frames_are_accepted(frame):
+    assert protocol.setpoint_problem(frame, 0x0DF8, 1.0, 2.0) is None
+
+
+def test_lat_lon_round_trips_through_the_local_frame():
+    origin = protocol.DEFAULT_ORIGIN_LAT_LON_ALT
+    for north, east in [(0.0, 0.0), (12.5, -40.0), (-300.0, 250.0)]:
+        lat, lon = protocol.ned_to_lat_lon(origin, north, east)
+        assert protocol.lat_lon_to_ned(origin, lat, lon) == pytest.approx((north, east), abs=1e-6)
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
