@@ -17,11 +17,12 @@ ALLOWED: dict[str, set[str]] = {
     "link": {"core"},
     "sim": {"link", "core"},
     "runtime": {"link", "core"},
+    "cluster": {"core"},
     "planners": {"sim", "link", "core"},
-    "train": {"sim", "runtime", "link", "core"},
-    "export": {"train", "sim", "runtime", "link", "core"},
-    "bench": {"planners", "export", "train", "sim", "runtime", "link", "core"},
-    "cli": {"bench", "planners", "export", "train", "sim", "runtime", "link", "core"},
+    "train": {"cluster", "sim", "runtime", "link", "core"},
+    "export": {"train", "cluster", "sim", "runtime", "link", "core"},
+    "bench": {"planners", "export", "train", "cluster", "sim", "runtime", "link", "core"},
+    "cli": {"bench", "planners", "export", "train", "cluster", "sim", "runtime", "link", "core"},
 }
 #: Third-party packages a room may not import at all (torch stays out of the deployable rooms).
 FORBIDDEN_PACKAGES = {"core": {"torch", "matplotlib", "scipy", "ompl", "ray", "gymnasium"},

@@ -7,6 +7,7 @@ import math
 import sys
 from pathlib import Path
 
+from qnav.cluster import add_ray_arguments, ray_address
 from qnav.core.cliargs import add_out_dir, add_quiet, add_switch
 from qnav.core.errors import QnavError
 
@@ -86,6 +87,10 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                "--no-loop-guard evaluates the bare network")
     p.add_argument("--json", help="also write the results as JSON to this file")
     p.add_argument("--episodes-json", help="write per-episode records as JSON to this file")
+    add_ray_arguments(p, "the episodes in chunks (one task each; the same results as here)")
+    p.add_argument("--chunk-episodes", type=int, default=None,
+                   help="episodes per Ray task (default: two tasks per CPU of the cluster, at least 100 each)")
+    add_quiet(p, "progress lines (with --ray)")
 
 
 def model_world_defaults(path: str, policy=None) -> dict:
@@ -146,7 +151,17 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
     act = ev.guarded(policy, args.episodes).act if args.loop_guard else policy.act
     if args.exact and (args.noise or args.kappa):
         raise QnavError("--exact compares static episodes without noise (drop --noise / --kappa)")
-    summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice, exact=exact)
+    address = ray_address(args.ray)
+    if address is None:
+        summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice, exact=exact)
+    else:
+        from qnav.train.eval_ray import evaluate_on_ray
+
+        if args.chunk_episodes is not None and args.chunk_episodes < 1:
+            raise QnavError("--chunk-episodes must be ≥ 1")
+        summary, records = evaluate_on_ray(
+            address, args.model, wc, args.episodes, seed, lattice, args.loop_guard, exact, args.chunk_episodes,
+            None if args.quiet else lambda msg: print(f"qnav eval: {msg}", file=sys.stderr, flush=True))
     summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
                    map=wc.map, loop_guard=args.loop_guard,
                    max_trained_balls=defaults["max_trained_balls"],

@@ -45,8 +45,11 @@ __all__ = [
 
 def run_tables(args: argparse.Namespace) -> int:
     """Handler of ``qnav bench tables``."""
+    from qnav.cluster import ray_address
+
     limit_threads()
     cfg = config_from_args(args)
+    address = ray_address(args.ray)
     if not cfg.oracle and not Path(cfg.model).is_file():
         raise TablesError(
             f"model file not found: {cfg.model} (train and export one first, pass --model PATH, "
@@ -59,6 +62,7 @@ def run_tables(args: argparse.Namespace) -> int:
         progress=lambda msg: print(msg, file=sys.stderr, flush=True),
         isolate=True,
         partial=PartialResults(out / "partial", cfg, resume=args.resume),
+        ray=address,
     )
     written = write_outputs(report, out, cfg)
     print(report["markdown"])

@@ -8,6 +8,7 @@ import math
 import os
 from dataclasses import dataclass, replace
 
+from qnav.cluster import add_ray_arguments
 from qnav.core.cliargs import add_out_dir, add_switch
 from qnav.core.errors import QnavError
 
@@ -135,6 +136,7 @@ def add_tables_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="reuse the environments a run with the same options already finished (OUT/partial/)",
     )
+    add_ray_arguments(parser, "the environments (one task each; --jobs is then unused)")
 
 
 def config_from_args(args: argparse.Namespace) -> TablesConfig:

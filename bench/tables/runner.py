@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from qnav.bench.tables.config import TablesConfig, limit_threads
 from qnav.bench.tables.policy import make_act
 from qnav.bench.tables.report import machine_info, render_markdown, summarise
-from qnav.bench.tables.store import PartialResults, loaded_code, source_snapshot
+from qnav.bench.tables.store import PartialResults, loaded_code, node_snapshot, source_snapshot
 
 
 def sample_environments(cfg: TablesConfig) -> list[dict]:
@@ -257,13 +257,25 @@ def _run_env_job(payload: tuple[dict, dict, bool, dict]) -> dict:
     return res
 
 
-def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: PartialResults | None = None) -> dict:
+def tables_environment(payload: tuple[dict, dict, bool, dict], model=None) -> dict:
+    """One environment as a Ray task (``qnav bench tables --ray``): the model from the object store
+    (:class:`qnav.cluster.ShippedFile`) and the run's source snapshot as this node's files have it."""
+    cfg_dict, env, want_paths, snapshot = payload
+    if model is not None:
+        cfg_dict = cfg_dict | {"model": model.local_path()}
+    return _run_env_job((cfg_dict, env, want_paths, node_snapshot(snapshot)))
+
+
+def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: PartialResults | None = None,
+            ray: str | None = None) -> dict:
     """Run every environment (in ``cfg.jobs`` processes) and build the report (tables, ratios, JSON).
 
     With ``isolate`` even a single job runs in a fresh worker process, so the one-thread limits of
     :func:`limit_threads` hold for libraries that the calling process had already imported. With
     ``partial`` every finished environment is saved at once, and environments it already holds are not
-    run again.
+    run again. With ``ray`` (an address of :func:`qnav.cluster.ray_address`) every environment is a task
+    on that Ray cluster instead: a task whose worker dies is run again, and each environment is saved once,
+    when its result arrives.
     """
     import numpy as np
 
@@ -299,7 +311,16 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: Pa
         finished += 1
         _progress(progress, finished, len(envs), t_start, resumed)
 
-    if cfg.jobs == 1 and not isolate:
+    if ray is not None and payloads:
+        from qnav.cluster import ShippedFile, ray_session
+
+        model = None if cfg.oracle else ShippedFile.read(cfg.model)
+        with ray_session(ray) as pool:
+            if progress is not None:
+                progress(f"Ray at {ray}: {pool.cpus} CPUs for {len(payloads)} environments")
+            for _, res in pool.unordered(tables_environment, payloads, shared=model):
+                collect(res)
+    elif cfg.jobs == 1 and not isolate:
         for p in payloads:
             collect(_run_env_job(p))
     elif payloads:

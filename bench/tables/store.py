@@ -74,8 +74,8 @@ class PartialResults:
 
 #: The packages whose modules a run can load (all of qnav's).
 _SOURCE_PACKAGES = (
-    "qnav.bench", "qnav.bench.tables", "qnav.cli", "qnav.core", "qnav.export", "qnav.link", "qnav.planners",
-    "qnav.runtime", "qnav.sim", "qnav.train",
+    "qnav.bench", "qnav.bench.tables", "qnav.cli", "qnav.cluster", "qnav.core", "qnav.export", "qnav.link",
+    "qnav.planners", "qnav.runtime", "qnav.sim", "qnav.train",
 )
 
 
@@ -101,6 +101,15 @@ def _file_state(path: Path) -> list | None:
         return [hashlib.sha256(path.read_bytes()).hexdigest(), st.st_mtime_ns, st.st_size]
     except OSError:
         return None
+
+
+def node_snapshot(snapshot: dict[str, list]) -> dict[str, list]:
+    """The run's snapshot as seen on this node (a Ray worker's machine): a module whose source file here has
+    the SHA-256 the run started with is checked against this file's own mtime and size from now on; any other
+    keeps the run's entry, so that a result computed from it counts as changed."""
+    here = source_snapshot()
+    return {name: here[name] if state and here.get(name) and here[name][0] == state[0] else state
+            for name, state in snapshot.items()}
 
 
 def loaded_code(snapshot: dict[str, list]) -> dict:
