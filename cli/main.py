@@ -46,6 +46,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "train": Subcommand("train a Dueling Double DQN planner", "qnav.train.cli", "add_train_arguments", "cmd_train"),
     "eval": Subcommand("evaluate a model (.pt or .onnx) on seeded episodes", "qnav.train.cli", "add_eval_arguments",
                        "cmd_eval"),
+    "sweep": Subcommand("train over seeds x config overrides (on Ray with --ray), a model card per run, the best "
+                        "by held-out evaluation", "qnav.train.sweep", "add_sweep_arguments", "cmd_sweep"),
     "export": Subcommand("export a checkpoint to a verified, self-describing ONNX model", "qnav.export.cli",
                          "add_export_arguments", "cmd_export"),
     "card": Subcommand("build the shipped model (.pt, .onnx) and its model card from a training run",
@@ -67,7 +69,9 @@ SUBCOMMANDS: dict[str, Subcommand] = {
                           "_no_arguments", "_cmd_version", extra="base"),
 }
 #: Handlers that take a planner from the planners room (the exact optimum): handed in here, the top.
-_WITH_EXACT = {"eval", "card"}
+_WITH_EXACT = {"eval", "card", "sweep"}
+#: Handlers that take the model card writer from the export room.
+_WITH_CARD = {"sweep"}
 
 
 def _no_arguments(p: argparse.ArgumentParser) -> None:
@@ -114,6 +118,10 @@ def _exact_bound(args: argparse.Namespace):
 def _handler(name: str, sub: Subcommand) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
         fn = getattr(_import(name, sub), sub.handler)
+        if name in _WITH_CARD:
+            from qnav.export.card import write_card
+
+            return fn(args, exact=_exact_bound(args), card=write_card)
         if name in _WITH_EXACT:
             return fn(args, exact=_exact_bound(args))
         return fn(args)

@@ -60,8 +60,9 @@ def cmd_card(args: argparse.Namespace, exact=None) -> int:
     wall = float(counters.get("wall_time", 0.0))
     card = {
         "name": args.name,
-        "produced_by": (f"make model: qnav train --config train/configs/fast.toml --out-dir {run}; "
-                        f"qnav card --run {run} --checkpoint {args.checkpoint}"),
+        "produced_by": getattr(args, "produced_by", None) or (
+            f"make model: qnav train --config train/configs/fast.toml --out-dir {run}; "
+            f"qnav card --run {run} --checkpoint {args.checkpoint}"),
         "config": cfg,
         "config_hash": ck.get("config_hash"),
         "world_fingerprint": ck.get("world_fingerprint"),
@@ -93,6 +94,15 @@ def cmd_card(args: argparse.Namespace, exact=None) -> int:
     _write(out / f"{args.name}.md", render_markdown(card))
     print(f"wrote {pt}, {out / (args.name + '.onnx')}, {out / (args.name + '.json')}, {out / (args.name + '.md')}")
     return 0
+
+
+def write_card(run: str | Path, out_dir: str | Path, *, name: str, episodes: int, checkpoint: str, exact=None,
+               produced_by: str | None = None) -> dict:
+    """``qnav card`` as a function (each run of ``qnav sweep``): writes the files and returns the card."""
+    args = argparse.Namespace(run=str(run), out_dir=str(out_dir), name=name, episodes=episodes,
+                              checkpoint=checkpoint, produced_by=produced_by)
+    cmd_card(args, exact)
+    return json.loads((Path(out_dir) / f"{name}.json").read_text())
 
 
 #: What the card keeps of an evaluation without the guard, and of each ball count's evaluations.
