@@ -165,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
 def _demo(
     args, policy, model, world_map, out: Path, work: Path, drive, format_result, progress_printer
 ) -> int:
+    from qnav.runtime.run_cli import add_arguments as add_run_arguments
     from qnav.runtime.run_cli import options_from_args
 
     quiet = args.quiet
@@ -177,18 +178,11 @@ def _demo(
             f"model {model}",
             flush=True,
         )
-    run_args = argparse.Namespace(
-        goal=None,
-        budget_ms=10.0,
-        max_steps=args.max_steps,
-        telemetry_timeout=0.5,
-        heartbeat_timeout=3.0,
-        connect_timeout=15.0,
-        arm_timeout=10.0,
-        resend_hz=20.0,
-        lockstep=None,
-        loop_guard=True,
-        map_origin_ned=(0.0, 0.0),
+    run_parser = argparse.ArgumentParser(prog="qnav run")
+    add_run_arguments(run_parser)
+    run_args = run_parser.parse_args(  # `qnav run`'s own defaults, with the demo's few changes
+        ["--model", str(model), "--connect", f"udpout:127.0.0.1:{port}", "--max-steps", str(args.max_steps),
+         "--connect-timeout", "15", "--arm-timeout", "10"]
     )
     options = options_from_args(run_args, None if quiet else progress_printer())
     options.arena_px = (float(world_map.width), float(world_map.height))

@@ -66,6 +66,9 @@ class LinkStats:
     rejected_signing: int = 0
     frames_out: int = 0
     send_errors: int = 0
+    #: Frames not sent because the link had nobody to send to yet (a ``udpin:`` endpoint before its first
+    #: peer); they are not in the tlog either.
+    unsent_no_peer: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)

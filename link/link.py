@@ -142,23 +142,33 @@ class MavlinkLink:
         return frame
 
     def send(self, msgs: Sequence) -> list[bytes]:
-        """Pack and send messages (coalesced into datagrams) and log them; returns the frames."""
+        """Pack and send messages (coalesced into datagrams) and log them; returns the frames (none when the
+        link has nobody to send to: nothing is packed, sent or logged then)."""
+        if not self.transport.peers:
+            self.stats.unsent_no_peer += len(msgs)
+            return []
         frames = [self.pack(m) for m in msgs]
         self.send_frames(frames)
         return frames
 
-    def send_one(self, msg) -> bytes:
-        """:meth:`send` of one message; returns its frame."""
-        return self.send((msg,))[0]
+    def send_one(self, msg) -> bytes | None:
+        """:meth:`send` of one message; returns its frame (None: nobody to send to)."""
+        frames = self.send((msg,))
+        return frames[0] if frames else None
 
-    def send_frames(self, frames: Sequence[bytes]) -> None:
-        """Send already packed frames (own or forwarded) and log them."""
+    def send_frames(self, frames: Sequence[bytes]) -> bool:
+        """Send already packed frames (own or forwarded) and log them; False (nothing sent, nothing logged)
+        when the link has nobody to send to yet."""
         if not frames:
-            return
+            return True
+        if not self.transport.peers:
+            self.stats.unsent_no_peer += len(frames)
+            return False
         self.stats.frames_out += len(frames)
         self.stats.send_errors += self.transport.send(frames)
         if self.tlog is not None:
             self.tlog.write_many(list(frames))
+        return True
 
     def write(self, frame: bytes) -> None:
         """Put one frame on the wire, not logged (the runtime's hot path logs after its timing)."""

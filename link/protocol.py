@@ -59,6 +59,26 @@ class RoverMode(enum.IntEnum):
     GUIDED = 15
 
 
+#: PX4 main modes (HEARTBEAT custom_mode bits 16..23) and AUTO sub modes (bits 24..31), by PX4's names.
+PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED",
+                  8: "RATTITUDE", 9: "SIMPLE", 10: "TERMINATION"}
+PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 8: "FOLLOW_TARGET",
+                      9: "PRECLAND", 10: "VTOL_TAKEOFF"}
+
+
+def mode_name(autopilot: int, custom_mode: int) -> str:
+    """A HEARTBEAT's custom mode by name: PX4's ``AUTO.LOITER``, ArduPilot Rover's ``HOLD`` (else the number)."""
+    if autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        name = PX4_MAIN_MODES.get(main, f"main mode {main}")
+        if main == 4:
+            name += "." + PX4_AUTO_SUB_MODES.get(sub, f"sub mode {sub}")
+        return name
+    from pymavlink import mavutil  # its Rover table: number → name
+
+    return mavutil.mode_mapping_rover.get(custom_mode, f"custom mode {custom_mode}")
+
+
 #: Modes the sim can be switched to. MANUAL needs an RC transmitter, which a SITL without RC lacks.
 SUPPORTED_MODES = frozenset({RoverMode.HOLD, RoverMode.GUIDED})
 #: ArduPilot's "force" magic number for arming/disarming (MAV_CMD_COMPONENT_ARM_DISARM param2).

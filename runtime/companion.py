@@ -20,8 +20,15 @@ Sequence (docs/model.md, "Export and runtime"; docs/runtime.md):
    (:class:`~qnav.link.packers.SetpointPacker`); the setpoint is re-sent at ``resend_hz`` between steps
    (not in the sim's lockstep mode, where every setpoint is a step);
 6. **stop** — at the goal (HOLD), at ``max_steps`` (HOLD), or when the vehicle ends it: left GUIDED
-   (pilot takeover: no more setpoints), disarmed, heartbeat lost, or the sim reported a collision or
-   timeout. A summary (steps, outcome, latency percentiles, misses, failsafes) is returned and written.
+   (pilot takeover: no more setpoints), disarmed, heartbeat lost, the world's sensors lost
+   (``world_timeout_s``), or the sim reported a collision or timeout. An abnormal end (collision, timeout,
+   world or link lost, a runtime error) commands HOLD before stopping unless ``abnormal_end`` is "leave"; a
+   takeover or a disarm hands the vehicle back untouched. A summary (steps, outcome, latency percentiles,
+   misses, failsafes) is returned and written.
+
+World ownership: range sensors, obstacles and the DEBUG_VECT goal are taken only from the component that
+owns the world — the perception component (158) once it is heard, else the vehicle — so an autopilot that
+re-sends what it hears, or its own range finder, never feeds the state.
 
 Failsafes: telemetry older than ``telemetry_timeout_s`` → a hold setpoint (the last confirmed position)
 and a STATUSTEXT, repeated until fresh telemetry arrives; a failed or non-finite inference, or a step
@@ -44,12 +51,29 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.core import state as S
 from qnav.core.frames import MapFrame
 from qnav.link import protocol
-from qnav.runtime.handshake import VehicleHandshake, VehicleState, obstacle_notice
+from qnav.runtime.handshake import VehicleHandshake, VehicleState, obstacle_notice, result_name
 from qnav.runtime.loop_guard import LoopGuard
-from qnav.runtime.options import RUN_SUMMARY_FORMAT, Progress, RunError, RunOptions
+from qnav.runtime.options import (
+    HANDED_BACK_ENDS,
+    NORMAL_ENDS,
+    RUN_SUMMARY_FORMAT,
+    SIM_PARAMS,
+    Progress,
+    RunError,
+    RunOptions,
+)
 from qnav.runtime.policy import OnnxPolicy
 from qnav.runtime.step import StepPlanner
 from qnav.runtime.telemetry import LatencyRecorder, Telemetry, finite
+
+#: The world's messages (taken only from :attr:`Companion.world_component`).
+_WORLD_IDS = frozenset(
+    {
+        mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+        mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D,
+        mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
+    }
+)
 
 
 class Companion(VehicleHandshake):
@@ -110,7 +134,16 @@ class Companion(VehicleHandshake):
         self._end_events: list[tuple[str, str]] = []
         self._left_mode = False
         self._disarmed = False
-        self._pending_acks: dict[int, int] = {}
+        #: COMMAND_ACK results by (component, command), kept only for the commands being waited for.
+        self._pending_acks: dict[tuple[int, int], int] = {}
+        self._awaited_acks: set[tuple[int, int]] = set()
+        #: A perception component (qnav sim --perception) has been heard: it owns the world.
+        self.perception_seen = False
+        #: qnav's parameters came from a perception component (then its AUTOPILOT_VERSION names the map).
+        self.params_from_perception = False
+        #: The COMMAND_ACK result of the HOLD commanded at the end (None: none commanded or no answer).
+        self.hold_result: int | None = None
+        self.ignored_world_messages = 0
         self.started_wall = time.time()
 
     def run(self) -> dict:
@@ -124,10 +157,27 @@ class Companion(VehicleHandshake):
             self._loop()
         except KeyboardInterrupt:
             self._end("interrupted")
+        except Exception as exc:
+            if self.engaged:
+                self._end("error", f"{type(exc).__name__}: {exc}")
+            raise
         finally:
-            if self.engaged and self.outcome in ("goal", "max_steps", "interrupted"):
+            if self.engaged and self._should_hold():
                 self._command_hold()
         return self.summary()
+
+    def _should_hold(self) -> bool:
+        """Whether the end of this run commands HOLD (see the module docstring)."""
+        if self.outcome in NORMAL_ENDS:
+            return True
+        if self.outcome in HANDED_BACK_ENDS:
+            return False
+        return self.options.abnormal_end == "hold"
+
+    @property
+    def world_component(self) -> int:
+        """The component whose range sensors, obstacles and goal are taken."""
+        return protocol.PERCEPTION_COMPONENT_ID if self.perception_seen else self.vehicle.component_id
 
     def _poll(self, timeout: float) -> None:
         """Receive for up to ``timeout`` s and handle everything (stepping on a new position)."""
@@ -169,6 +219,12 @@ class Companion(VehicleHandshake):
             if mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
                 self._on_goal_message(msg)
             return False
+        src_comp = msg.get_srcComponent()
+        if src_comp == protocol.PERCEPTION_COMPONENT_ID:
+            self.perception_seen = True
+        if mid in _WORLD_IDS and src_comp != self.world_component:
+            self.ignored_world_messages += 1  # an echo, or a sensor of the autopilot's own
+            return False
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             return self.telemetry.on_position(msg, rx_ns) and msg.time_boot_ms > self._stepped_ms
         if mid == mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR:
@@ -183,8 +239,9 @@ class Companion(VehicleHandshake):
         elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
             self._on_statustext(msg)
         elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
-            if protocol.targets_us(msg, self.link.system_id, self.link.component_id):
-                self._pending_acks[int(msg.command)] = int(msg.result)
+            key = (src_comp, int(msg.command))
+            if key in self._awaited_acks and protocol.targets_us(msg, self.link.system_id, self.link.component_id):
+                self._pending_acks[key] = int(msg.result)
         elif mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
             name = (
                 msg.param_id.rstrip("\x00")
@@ -193,13 +250,19 @@ class Companion(VehicleHandshake):
             )
             if finite(msg.param_value):
                 self.vehicle_params[name] = float(msg.param_value)
+                if src_comp == protocol.PERCEPTION_COMPONENT_ID and name in SIM_PARAMS:
+                    self.params_from_perception = True
         elif mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             self._on_goal_message(msg)
         elif mid == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
             v.ekf_flags = int(msg.flags)
-        elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION and msg.get_srcComponent() == v.component_id:
-            v.version_seen = True
-            v.map_hash = protocol.decode_map_uid2(msg.uid2)
+        elif mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION and src_comp in (
+            v.component_id, protocol.PERCEPTION_COMPONENT_ID
+        ):
+            v.versions_seen.add(src_comp)
+            tag = protocol.decode_map_uid2(msg.uid2)
+            if tag is not None:
+                v.map_hash = tag
         return False
 
     def _on_goal_message(self, msg) -> None:
@@ -271,6 +334,8 @@ class Companion(VehicleHandshake):
             self._last_send = now
         if now - self.vehicle.heartbeat_wall > opts.heartbeat_timeout_s:
             self._end("link_lost", f"no vehicle heartbeat for {opts.heartbeat_timeout_s:g} s")
+        elif now - tel.position_wall <= opts.telemetry_timeout_s and now - tel.ranges_wall > opts.world_timeout_s:
+            self._end("world_lost", f"no range sensors for {opts.world_timeout_s:g} s while the vehicle reports")
 
     def _next_timeout(self) -> float:
         now = time.monotonic()
@@ -282,6 +347,7 @@ class Companion(VehicleHandshake):
             if not self._holding_stale:
                 due.append(self.telemetry.position_wall + opts.telemetry_timeout_s)
             due.append(self.vehicle.heartbeat_wall + opts.heartbeat_timeout_s)
+            due.append(self.telemetry.ranges_wall + opts.world_timeout_s)
         return min(max(0.0, min(due) - now), 0.1)
 
     def _wait_ready(self) -> None:
@@ -340,10 +406,11 @@ class Companion(VehicleHandshake):
         elif self._end_events:
             self._end(*self._end_events[0])
         elif self._left_mode:
+            v = self.vehicle
             self._end(
                 "takeover",
-                f"vehicle left {'OFFBOARD' if self.vehicle.is_px4 else 'GUIDED'} "
-                f"(custom mode {self.vehicle.custom_mode})",
+                f"vehicle left {'OFFBOARD' if v.is_px4 else 'GUIDED'} for "
+                f"{protocol.mode_name(v.autopilot, v.custom_mode)}",
             )
         elif self._disarmed:
             self._end("disarmed")
@@ -424,6 +491,7 @@ class Companion(VehicleHandshake):
             "loop_guard": self.guard is not None,
             "outcome": self.outcome,
             "outcome_detail": self.outcome_detail,
+            "end_hold": None if self.hold_result is None else result_name(self.hold_result),
             "steps": self.steps,
             "start_px": self.path[0][2:4] if self.path else None,
             "final_px": [round(self.telemetry.x, 4), round(self.telemetry.y, 4)]
@@ -447,6 +515,10 @@ class Companion(VehicleHandshake):
             },
             "failsafes": {"stale_holds": self.holds["stale"], "stale_events": self.stale_events},
             "sanitised": dict(self.telemetry.sanitised),
+            "world": {
+                "component": self.world_component if v.known else None,
+                "ignored_from_other_components": self.ignored_world_messages,
+            },
             "link": link.stats.as_dict(),
             "signing": None if getattr(link, "verifier", None) is None else dict(link.verifier.stats.counts),
             "vehicle_events": [list(e) for e in v.events[-50:]],

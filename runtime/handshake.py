@@ -43,9 +43,10 @@ class VehicleState:
     heartbeat_wall: float = -math.inf
     heartbeats: int = 0
     ekf_flags: int | None = None
-    #: AUTOPILOT_VERSION received from the vehicle component.
-    version_seen: bool = False
-    #: Map content hash prefix (16 hex digits) from AUTOPILOT_VERSION.uid2 (qnav sim); None: not told.
+    #: Components whose AUTOPILOT_VERSION arrived (the vehicle's, a perception component's).
+    versions_seen: set[int] = field(default_factory=set)
+    #: Map content hash prefix (16 hex digits) from AUTOPILOT_VERSION.uid2 (qnav sim, vehicle or perception
+    #: component); None: not told.
     map_hash: str | None = None
     texts: list[str] = field(default_factory=list)
     events: list[tuple[str, str]] = field(default_factory=list)
@@ -131,20 +132,32 @@ class VehicleHandshake:
     def _statustext(self, severity: int, text: str) -> None:
         self.link.send_one(self.link.encoder.statustext_encode(severity, text[: protocol.STATUSTEXT_MAX].encode()))
 
+    def _send_command(self, component: int, command: int, *params: float, confirmation: int = 0) -> tuple[int, int]:
+        """COMMAND_LONG to a component of the vehicle's system; returns the key its COMMAND_ACK is kept under
+        (only acks being waited for are kept: a peer cannot grow the table)."""
+        key = (component, command)
+        self._awaited_acks.add(key)
+        self._pending_acks.pop(key, None)
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.link.send_one(
+            self.link.encoder.command_long_encode(self.vehicle.system_id, component, command, confirmation, *p)
+        )
+        return key
+
     def _command(self, command: int, *params: float, timeout: float | None = None) -> int | None:
         """COMMAND_LONG to the vehicle; its COMMAND_ACK result (None: no answer in time, after 3 tries)."""
         v = self.vehicle
         wait = self.options.command_timeout_s if timeout is None else timeout
-        p = [*params, *([0.0] * (7 - len(params)))]
         for attempt in range(3):
-            self._pending_acks.pop(command, None)
-            self.link.send_one(self.link.encoder.command_long_encode(v.system_id, v.component_id, command, attempt, *p))
+            key = self._send_command(v.component_id, command, *params, confirmation=attempt)
             deadline = time.monotonic() + wait
             while time.monotonic() < deadline:
                 self._poll(min(0.05, deadline - time.monotonic()))
                 self._timers()
-                if command in self._pending_acks:
-                    return self._pending_acks.pop(command)
+                if key in self._pending_acks:
+                    self._awaited_acks.discard(key)
+                    return self._pending_acks.pop(key)
+        self._awaited_acks.discard((v.component_id, command))
         return None
 
     def _set_mode(self, custom_mode: int, sub_mode: int = 0) -> int | None:
@@ -157,14 +170,17 @@ class VehicleHandshake:
 
     def _command_hold(self) -> None:
         """Leave the vehicle holding position (HOLD on ArduPilot, AUTO.LOITER on PX4)."""
-        if self.outcome in ("link_lost",) or not self.vehicle.known:
+        v = self.vehicle
+        if not v.known:
             return
+        mode = (PX4_MAIN_AUTO, PX4_SUB_LOITER) if v.is_px4 else (int(RoverMode.HOLD), 0)
         try:
-            if self.vehicle.is_px4:
-                self._set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER)
+            if self.outcome == "link_lost":  # nobody may answer: say it once, do not wait
+                flag = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+                self._send_command(v.component_id, mavlink.MAV_CMD_DO_SET_MODE, flag, float(mode[0]), float(mode[1]))
             else:
-                self._set_mode(RoverMode.HOLD)
-        except KeyboardInterrupt:
+                self.hold_result = self._set_mode(*mode)
+        except (KeyboardInterrupt, OSError):
             pass
 
     def _connect(self) -> None:
@@ -196,30 +212,27 @@ class VehicleHandshake:
             self.runner, self.guard, self.moves, self.telemetry.fast, self._packer, self.budget_ns
         )
 
+    def _version_components(self) -> list[int]:
+        """Who is asked for AUTOPILOT_VERSION: the vehicle, and the perception component (it owns the map)."""
+        return [self.vehicle.component_id, protocol.PERCEPTION_COMPONENT_ID]
+
     def _request_autopilot_version(self) -> None:
-        """MAV_CMD_REQUEST_MESSAGE AUTOPILOT_VERSION to the vehicle (its ack and reply come via _poll)."""
-        v = self.vehicle
-        self._pending_acks.pop(mavlink.MAV_CMD_REQUEST_MESSAGE, None)
-        self.link.send_one(
-            self.link.encoder.command_long_encode(
-                v.system_id,
-                v.component_id,
-                mavlink.MAV_CMD_REQUEST_MESSAGE,
-                0,
-                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-            )
-        )
+        """MAV_CMD_REQUEST_MESSAGE AUTOPILOT_VERSION to the vehicle and to a perception component, if one is
+        there (their acks and replies come via _poll)."""
+        for component in self._version_components():
+            self._send_command(component, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
 
     def _version_pending(self) -> bool:
-        """True while AUTOPILOT_VERSION may still come (not received, request not refused)."""
-        ack = self._pending_acks.get(mavlink.MAV_CMD_REQUEST_MESSAGE)
-        return not self.vehicle.version_seen and (ack is None or ack == mavlink.MAV_RESULT_ACCEPTED)
+        """True while an AUTOPILOT_VERSION that matters may still come: the vehicle's, and the perception's once
+        the perception is known to be there (it answered a parameter)."""
+        wanted = [self.vehicle.component_id]
+        if self.params_from_perception:
+            wanted.append(protocol.PERCEPTION_COMPONENT_ID)
+        for component in wanted:
+            ack = self._pending_acks.get((component, mavlink.MAV_CMD_REQUEST_MESSAGE))
+            if component not in self.vehicle.versions_seen and (ack is None or ack == mavlink.MAV_RESULT_ACCEPTED):
+                return True
+        return False
 
     def _check_vehicle_map(self) -> None:
         """Refuse a model trained for another map than the one the vehicle names (qnav sim's uid2 tag)."""
@@ -247,7 +260,9 @@ class VehicleHandshake:
                 self._request_autopilot_version()
                 deadline = time.monotonic() + self.options.param_timeout_s
             self._poll(min(0.05, max(0.0, deadline - time.monotonic())))
-        self._pending_acks.pop(mavlink.MAV_CMD_REQUEST_MESSAGE, None)
+        for component in self._version_components():
+            self._awaited_acks.discard((component, mavlink.MAV_CMD_REQUEST_MESSAGE))
+            self._pending_acks.pop((component, mavlink.MAV_CMD_REQUEST_MESSAGE), None)
         self._check_vehicle_map()
         params = self.vehicle_params
         meta = self.meta
@@ -295,7 +310,7 @@ class VehicleHandshake:
         if not v.in_offboard_mode():
             result = self._set_mode(PX4_MAIN_OFFBOARD if v.is_px4 else RoverMode.GUIDED)
             if result != mavlink.MAV_RESULT_ACCEPTED:
-                raise RunError(f"vehicle refused {'OFFBOARD' if v.is_px4 else 'GUIDED'}: {_result_name(result)}")
+                raise RunError(f"vehicle refused {'OFFBOARD' if v.is_px4 else 'GUIDED'}: {result_name(result)}")
         if not v.armed:
             self._arm()
         v.custom_mode = (PX4_MAIN_OFFBOARD << 16) if v.is_px4 else int(RoverMode.GUIDED)
@@ -320,7 +335,7 @@ class VehicleHandshake:
                 if last == mavlink.MAV_RESULT_ACCEPTED:
                     return
             if time.monotonic() > deadline:
-                why = "EKF has no position yet" if not ekf_ok else _result_name(last)
+                why = "EKF has no position yet" if not ekf_ok else result_name(last)
                 hint = f" (vehicle says: {v.texts[-1]})" if v.texts else ""
                 raise RunError(f"vehicle did not arm within {self.options.arm_timeout_s:g} s: {why}{hint}")
             end = time.monotonic() + 1.0
@@ -350,7 +365,7 @@ def _builtin_map_name(hash_prefix: str) -> str | None:
     return None
 
 
-def _result_name(result: int | None) -> str:
+def result_name(result: int | None) -> str:
     if result is None:
         return "no COMMAND_ACK"
     entry = mavlink.enums["MAV_RESULT"].get(result)

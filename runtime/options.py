@@ -44,6 +44,14 @@ STREAM_REQUESTS = (
 EKF_POSITION_FLAGS = mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS
 
 
+#: Outcomes that end a run normally: the vehicle is left holding (HOLD / AUTO.LOITER) always.
+NORMAL_ENDS = frozenset({"goal", "max_steps", "interrupted"})
+#: Outcomes where the vehicle is no longer ours to command: a pilot took over, or it disarmed.
+HANDED_BACK_ENDS = frozenset({"takeover", "disarmed"})
+#: ``--abnormal-end`` choices (:attr:`RunOptions.abnormal_end`).
+ABNORMAL_END_CHOICES = ("hold", "leave")
+
+
 class RunError(QnavError):
     """The run could not start (no vehicle, refused commands, no goal, ...)."""
 
@@ -73,6 +81,12 @@ class RunOptions:
     obstacle_max_age_ms: int = 500
     #: Map content hash the vehicle's map must have (from ``--map``), checked before connecting.
     map_hash: str | None = None
+    #: The world's sensors (range readings) older than this many wall seconds while the vehicle still reports
+    #: positions: the perception is lost and the run ends ("world_lost").
+    world_timeout_s: float = 3.0
+    #: What an abnormal end (collision, world or link lost, timeout, runtime error) leaves the vehicle in:
+    #: "hold" commands HOLD (PX4: AUTO.LOITER) before stopping; "leave" only stops sending setpoints.
+    abnormal_end: str = "hold"
     #: Called after every step with a :class:`Progress`.
     progress: Callable[[Progress], None] | None = None
     #: Called once with a one-line notice when the vehicle tracks more obstacles than the model was
@@ -93,6 +107,10 @@ class RunOptions:
         positive("--connect-timeout", self.connect_timeout_s)
         positive("--arm-timeout", self.arm_timeout_s)
         positive("--resend-hz", self.resend_hz, allow_zero=True)
+        positive("--world-timeout", self.world_timeout_s)
+        if self.abnormal_end not in ABNORMAL_END_CHOICES:
+            choices = ", ".join(ABNORMAL_END_CHOICES)
+            raise QnavError(f"--abnormal-end must be one of {choices}, got {self.abnormal_end!r}")
         if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
             raise QnavError(f"--max-steps must be a positive integer, got {self.max_steps!r}")
         if self.goal_px is not None and not all(math.isfinite(v) for v in self.goal_px):

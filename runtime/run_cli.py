@@ -86,6 +86,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="stop when the vehicle's heartbeat is gone for S seconds (default 3)",
     )
     p.add_argument(
+        "--world-timeout",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="end the run (world_lost) when the range sensors are gone for S seconds while the vehicle still "
+        "reports positions (default 3)",
+    )
+    p.add_argument(
+        "--abnormal-end",
+        choices=("hold", "leave"),
+        default="hold",
+        help="after a collision, a lost world or link, a timeout or an error: command HOLD (PX4: AUTO.LOITER) "
+        "before stopping (hold, the default) or only stop sending setpoints (leave)",
+    )
+    p.add_argument(
         "--connect-timeout",
         type=float,
         default=10.0,
@@ -143,6 +158,8 @@ def options_from_args(args: argparse.Namespace, progress=None):
         max_steps=args.max_steps,
         telemetry_timeout_s=args.telemetry_timeout,
         heartbeat_timeout_s=args.heartbeat_timeout,
+        world_timeout_s=args.world_timeout,
+        abnormal_end=args.abnormal_end,
         connect_timeout_s=args.connect_timeout,
         arm_timeout_s=args.arm_timeout,
         resend_hz=args.resend_hz,

@@ -87,6 +87,8 @@ class Telemetry:
         self.position_wall = -math.inf
         self.ranges = [self.d_max] * S.N_RANGES
         self.range_time_ms = [-1] * S.N_RANGES
+        #: Wall time (monotonic s) the last range reading arrived.
+        self.ranges_wall = math.inf
         self.tracks: dict[int, list] = {}
         self.goal: tuple[float, float] | None = None
         self.goal_radius: float | None = None
@@ -142,6 +144,7 @@ class Telemetry:
                 reading = self.d_max
         self.ranges[i] = reading
         self.range_time_ms[i] = int(msg.time_boot_ms)
+        self.ranges_wall = time.monotonic()
 
     def on_obstacle(self, msg) -> None:
         if msg.frame != mavlink.MAV_FRAME_LOCAL_NED:

@@ -146,14 +146,17 @@ class SimEnvironment:
         ok = True
         if sc.start is not None:
             ok &= bool(np.all(np.linalg.norm(b - np.array(sc.start), axis=1) >= r + model.START_BALL_GAP))
-        if sc.goal is not None:
-            ok &= bool(np.all(np.linalg.norm(b - np.array(sc.goal), axis=1) >= r + model.GOAL_BALL_GAP))
+        goals = ([] if sc.goal is None else [sc.goal]) + [change.goal for change in sc.goal_changes]
+        for goal in goals:  # clear of every goal the scenario will set, not only the first
+            ok &= bool(np.all(np.linalg.norm(b - np.array(goal), axis=1) >= r + model.GOAL_BALL_GAP))
         return ok
 
-    def apply_goal_changes(self, time_s: float) -> list[np.ndarray]:
-        """Apply the scenario's goal changes due at the current step; returns the new goals."""
+    def apply_goal_changes(self, time_s: float, step: int | None = None) -> list[np.ndarray]:
+        """Apply the scenario's goal changes due at world step ``step`` (default: the current step) or sim
+        time ``time_s``; returns the new goals."""
         changed = []
-        while self._pending_changes and self._pending_changes[0].due(self.step_index, time_s):
+        step = self.step_index if step is None else step
+        while self._pending_changes and self._pending_changes[0].due(step, time_s):
             change = self._pending_changes.pop(0)
             self.set_goal(np.array(change.goal))
             changed.append(np.array(change.goal))
@@ -165,10 +168,20 @@ class SimEnvironment:
             self.current.goals.append([self.step_index, *_round(goal_px)])
 
     # ---------------------------------------------------------------------------------- stepping
-    def step(self, move_px: np.ndarray, noise: bool, time_boot_ms: int) -> StepResult:
-        """One world step with the robot commanded by ``move_px`` (clipped per axis to ±B)."""
+    def step(self, move_px: np.ndarray, noise: bool, time_boot_ms: int, balls_move: bool = True) -> StepResult:
+        """One world step with the robot commanded by ``move_px`` (clipped per axis to ±B); with
+        ``balls_move`` False the balls stand still for it (perception: the robot's part of a step only)."""
         self.world.noise[0] = bool(noise and self.noise_enabled)
-        result = self.world.step_moves(np.asarray(move_px, dtype=np.float64).reshape(1, 2))
+        move = np.asarray(move_px, dtype=np.float64).reshape(1, 2)
+        if balls_move:
+            result = self.world.step_moves(move)
+        else:
+            kappa = float(self.world.kappa[0])
+            self.world.kappa[0] = 0.0
+            try:
+                result = self.world.step_moves(move)
+            finally:
+                self.world.kappa[0] = kappa
         self.step_index += 1
         self._record_step(self.step_index, time_boot_ms)
         return result

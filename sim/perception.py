@@ -8,12 +8,21 @@ OBSTACLE_DISTANCE_3D and the goal as DEBUG_VECT "GOAL" (same units and order as 
 
 It is also a small MAVLink router between the vehicle link and the ``--mavlink`` link (where the runtime
 or a GCS listens): frames are forwarded unchanged both ways (signatures intact), except those addressed
-to the perception component itself. For every vehicle LOCAL_POSITION_NED with time T the world advances
-one step (balls move per eq. 4, the vehicle's displacement since the last report is swept for
-collisions), the world set stamped T is sent, and then the LOCAL_POSITION_NED itself is forwarded — so
-the runtime's rule "LOCAL_POSITION_NED T closes the sensor set of step T" holds in both modes. The world
-steps at the vehicle's reporting rate; at start the component asks the vehicle for LOCAL_POSITION_NED
-every ``step_period_s`` (MAV_CMD_SET_MESSAGE_INTERVAL) until reports arrive.
+to the perception component itself — and parameter questions sent to every component (target component
+0) about its own parameters, which it answers instead of the autopilot. The world set goes only to the
+``--mavlink`` side, where it is consumed: an autopilot that re-sends what it hears never echoes it back.
+
+The world keeps the trained world's proportions beside a vehicle that drives at its own speed and
+reports at its own rate. For every vehicle LOCAL_POSITION_NED with time T the vehicle's displacement
+since the last report is swept for collisions, the world set stamped T is sent, and then the
+LOCAL_POSITION_NED itself is forwarded — so the runtime's rule "LOCAL_POSITION_NED T closes the sensor set
+of step T" holds in both modes. The balls take one step (eq. 4: κ in a random one of 8 directions) per
+:data:`TRAVEL_PER_STEP_PX` (B = 30 px) of the vehicle's travel, as in training where the robot moves B per
+axis each step: ball motion relative to the vehicle is the trained one whatever the vehicle's speed or
+report rate. Nothing moves and no scenario clock runs before the vehicle is armed: timed goal changes count
+from engagement (the first report while armed), step-counted ones in world steps. The component asks the
+vehicle for LOCAL_POSITION_NED every ``step_period_s`` (MAV_CMD_SET_MESSAGE_INTERVAL), re-sent every
+:data:`REQUEST_RETRY_S` until the vehicle acknowledges it.
 
 Collisions here are virtual: they are reported (STATUSTEXT from component 158) and recorded, but the
 real vehicle is not stopped — that is the runtime's (or a human's) decision.
@@ -39,8 +48,10 @@ from qnav.sim.environment import SimEnvironment
 from qnav.sim.scenario import Scenario, load_scenario
 from qnav.sim.service import Param, ParamTable, SimService, world_params
 
-#: Re-ask the vehicle for LOCAL_POSITION_NED this often (wall s) until it reports.
-STREAM_REQUEST_PERIOD_S = 1.0
+#: Re-send the LOCAL_POSITION_NED interval request this often (wall s) until the vehicle acknowledges it.
+REQUEST_RETRY_S = 1.0
+#: Vehicle travel (px) per world step: the trained robot's reach per step and axis, B.
+TRAVEL_PER_STEP_PX = float(model.B_GAIN)
 
 
 @dataclass
@@ -98,6 +109,15 @@ class PerceptionSim(SimService):
         self._goal_reached = False
         self._last_hb_wall = -1e9
         self._last_request_wall = -1e9
+        #: COMMAND_ACK result of the LOCAL_POSITION_NED interval request (None: not acknowledged yet).
+        self.stream_ack: int | None = None
+        self.stream_requests = 0
+        self.vehicle_armed = False
+        #: Vehicle time (ms) of the first report while armed: the scenario clock's zero.
+        self.engaged_ms: int | None = None
+        self.world_steps = 0
+        self._travel_px = 0.0
+        self.echoes_dropped = 0
         self.reports = 0
         self.forwarded = {"to_runtime": 0, "to_vehicle": 0}
         self.vehicle_seen = False
@@ -129,6 +149,10 @@ class PerceptionSim(SimService):
                 "ranges_px": self.env.ranges,
                 "forwarded": dict(self.forwarded),
                 "vehicle_seen": self.vehicle_seen,
+                "vehicle_armed": self.vehicle_armed,
+                "world_steps": self.world_steps,
+                "stream_ack": self.stream_ack,
+                "stream_requests": self.stream_requests,
                 "outcome": self.env.current.outcome,
             }
 
@@ -139,8 +163,8 @@ class PerceptionSim(SimService):
     # -------------------------------------------------------------------------------- timers
     def _next_wakeup(self, now: float) -> float:
         t = self._last_hb_wall + protocol.HEARTBEAT_PERIOD_S
-        if self.reports == 0:
-            t = min(t, self._last_request_wall + STREAM_REQUEST_PERIOD_S)
+        if self.stream_ack is None:
+            t = min(t, self._last_request_wall + REQUEST_RETRY_S)
         return t
 
     def _timers(self, now: float) -> None:
@@ -159,26 +183,32 @@ class PerceptionSim(SimService):
                         )
                     ]
                 )
-        if self.reports == 0 and now - self._last_request_wall >= STREAM_REQUEST_PERIOD_S:
-            self._last_request_wall = now
-            mav = self.vehicle_link.encoder
-            self.vehicle_link.send(
-                [
-                    mav.command_long_encode(
-                        self.system_id,
-                        protocol.VEHICLE_COMPONENT_ID,
-                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                        0,
-                        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                        round(self.config.step_period_s * 1e6),
-                        0,
-                        0,
-                        0,
-                        0,
-                        0,
-                    )
-                ]
-            )
+        if self.stream_ack is None and now - self._last_request_wall >= REQUEST_RETRY_S:
+            self._request_stream(now)
+
+    def _request_stream(self, now: float) -> None:
+        """Ask the vehicle for LOCAL_POSITION_NED every step period (counted only when it went out)."""
+        self._last_request_wall = now
+        mav = self.vehicle_link.encoder
+        sent = self.vehicle_link.send(
+            [
+                mav.command_long_encode(
+                    self.system_id,
+                    protocol.VEHICLE_COMPONENT_ID,
+                    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    self.stream_requests % 256,  # confirmation: the retry count
+                    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                    round(self.config.step_period_s * 1e6),
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+            ]
+        )
+        if sent:
+            self.stream_requests += 1
 
     # ----------------------------------------------------------------------------- receiving
     def _handle(self, incoming: Incoming) -> None:
@@ -191,21 +221,25 @@ class PerceptionSim(SimService):
             self._runtime_peers = peers
         if self._for_me(msg):
             self._serve(incoming)
-            return
+            if not self._also_forward(msg):
+                return
         if from_vehicle:
-            if (
-                msg.get_type() == "LOCAL_POSITION_NED"
-                and msg.get_srcSystem() == self.system_id
-                and msg.get_srcComponent() == protocol.VEHICLE_COMPONENT_ID
-            ):
+            src = (msg.get_srcSystem(), msg.get_srcComponent())
+            if src == (self.system_id, self.component_id):
+                self.echoes_dropped += 1  # our own frame, re-sent by the autopilot: never loop it back
+                return
+            if self.stream_ack is None and self.stream_requests == 0:
+                self._request_stream(time.monotonic())  # the vehicle's address is known now (udpin)
+            kind = msg.get_type()
+            if kind == "LOCAL_POSITION_NED" and src == (self.system_id, protocol.VEHICLE_COMPONENT_ID):
                 self._on_vehicle_position(msg)
                 self._last_lpn_frame = incoming.frame
-            elif msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == self.system_id:
+            elif kind == "HEARTBEAT" and src == (self.system_id, protocol.VEHICLE_COMPONENT_ID):
                 self.vehicle_seen = True
-            self.runtime_link.send_frames([incoming.frame])
-            self.forwarded["to_runtime"] += 1
-        else:
-            self.vehicle_link.send_frames([incoming.frame])
+                self.vehicle_armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            if self.runtime_link.send_frames([incoming.frame]):
+                self.forwarded["to_runtime"] += 1
+        elif self.vehicle_link.send_frames([incoming.frame]):
             self.forwarded["to_vehicle"] += 1
 
     def _greet(self) -> None:
@@ -216,10 +250,27 @@ class PerceptionSim(SimService):
         self.runtime_link.send_frames([self._last_lpn_frame])
 
     def _for_me(self, msg) -> bool:
-        return (
-            getattr(msg, "target_system", None) == self.system_id
-            and getattr(msg, "target_component", None) == self.component_id
-        )
+        """Addressed to this component, or a parameter question to every component about one of its own."""
+        if getattr(msg, "target_system", None) not in (self.system_id, 0):
+            return False
+        target = getattr(msg, "target_component", None)
+        if target == self.component_id and msg.target_system == self.system_id:
+            return True
+        if target != 0:
+            return False
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_LIST":
+            return True
+        if kind == "PARAM_SET":
+            return self.params.index_of(msg.param_id) is not None
+        if kind == "PARAM_REQUEST_READ":  # by name (an index names another component's table)
+            return msg.param_index < 0 and self.params.index_of(msg.param_id) is not None
+        return False
+
+    @staticmethod
+    def _also_forward(msg) -> bool:
+        """A broadcast PARAM_REQUEST_LIST is answered here and by the autopilot: it goes on as well."""
+        return msg.get_type() == "PARAM_REQUEST_LIST" and msg.target_component == 0
 
     def _serve(self, incoming: Incoming) -> None:
         link = incoming.link
@@ -227,13 +278,20 @@ class PerceptionSim(SimService):
         kind = msg.get_type()
         if kind.startswith("PARAM_"):
             link.send(self.param_reply(link, incoming))
+        elif kind == "COMMAND_ACK":
+            if incoming.link is self.vehicle_link and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.stream_ack = int(msg.result)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             command = int(msg.command)
             result = mavlink.MAV_RESULT_UNSUPPORTED
             after = None
+            extra = []
             if command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and msg.param1 == 1.0:
                 result, after = mavlink.MAV_RESULT_ACCEPTED, self.reset_episode
-            link.send([self.command_ack(link.encoder, incoming, command, result)])
+            elif command == mavlink.MAV_CMD_REQUEST_MESSAGE and msg.param1 == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                # The map is the world's: its tag lets a runtime refuse a model made for another map.
+                result, extra = mavlink.MAV_RESULT_ACCEPTED, [self.autopilot_version(link.encoder, self.env.map.hash)]
+            link.send([self.command_ack(link.encoder, incoming, command, result), *extra])
             if after is not None:
                 after()
 
@@ -255,10 +313,14 @@ class PerceptionSim(SimService):
             return
         events: list[tuple[EventKind, str]] = []
         if self._last_pos is None or self._last_time_ms is None or t_ms < self._last_time_ms:
-            self.env.place_robot(q)
-            self._first_time_ms = t_ms
+            self.env.place_robot(q)  # the first report, or the vehicle rebooted
         elif t_ms > self._last_time_ms:
-            events = self._step_to(q, t_ms)
+            if self.vehicle_armed:
+                if self.engaged_ms is None:
+                    self.engaged_ms = self._last_time_ms
+                events = self._step_to(q, t_ms)
+            else:  # not driving: the world waits (balls stand, the scenario clock does not run)
+                self.env.place_robot(q)
         self._last_pos, self._last_time_ms = q, t_ms
         self._publish(events, t_ms)
 
@@ -271,8 +333,13 @@ class PerceptionSim(SimService):
         reach = np.clip(delta, -model.B_GAIN, model.B_GAIN)
         if not np.array_equal(reach, delta):  # faster than one action per report: sweep the last reach only
             env.place_robot(q - reach)
+        self._travel_px += float(np.hypot(delta[0], delta[1]))
+        balls_step = self._travel_px >= TRAVEL_PER_STEP_PX - 1e-6  # float32 positions: 3 × 10 px is a step
+        if balls_step:  # one ball step per B of travel (a longer report carries the rest over)
+            self._travel_px -= TRAVEL_PER_STEP_PX
+            self.world_steps += 1
         balls_before = env.balls
-        result = env.step(reach, noise=False, time_boot_ms=t_ms)
+        result = env.step(reach, noise=False, time_boot_ms=t_ms, balls_move=balls_step)
         outcome = int(result.outcome[0])
         events: list[tuple[EventKind, str]] = []
         if Outcome(outcome).is_collision:
@@ -291,8 +358,8 @@ class PerceptionSim(SimService):
                     env.set_outcome("goal")
         if not np.allclose(env.pos, q, rtol=0.0, atol=1e-9):
             env.place_robot(q)
-        elapsed_s = (t_ms - (self._first_time_ms or 0)) / 1000.0
-        for goal in env.apply_goal_changes(elapsed_s):
+        elapsed_s = (t_ms - self.engaged_ms) / 1000.0
+        for goal in env.apply_goal_changes(elapsed_s, step=self.world_steps):
             self._goal_reached = False
             if env.current.outcome == "goal":
                 env.set_outcome("running")
@@ -301,11 +368,10 @@ class PerceptionSim(SimService):
         return events
 
     def _publish(self, events: list[tuple[EventKind, str]], t_ms: int) -> None:
-        for link in self.links:
-            mav = link.encoder
-            msgs = [self.statustext(mav, k, d) for k, d in events]
-            msgs += self.env.world_set(mav, t_ms)
-            link.send(msgs)
+        """The events and the world set, to the runtime side only (where they are consumed)."""
+        link = self.runtime_link
+        mav = link.encoder
+        link.send([*(self.statustext(mav, k, d) for k, d in events), *self.env.world_set(mav, t_ms)])
         for k, d in events:
             self.env.record_event(t_ms, k.name, d)
 
@@ -325,6 +391,11 @@ class PerceptionSim(SimService):
             "episodes": env.summary(),
             "stats": {
                 "reports": self.reports,
+                "world_steps": self.world_steps,
+                "engaged_ms": self.engaged_ms,
+                "stream_requests": self.stream_requests,
+                "stream_ack": self.stream_ack,
+                "echoes_dropped": self.echoes_dropped,
                 "forwarded": dict(self.forwarded),
                 "vehicle_link": self.vehicle_link.stats.as_dict(),
                 "runtime_link": self.runtime_link.stats.as_dict(),

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from qnav.core import model
 from qnav.core.errors import QnavError
+from qnav.core.version import qnav_version
 from qnav.link import protocol
 from qnav.link.link import Incoming, MavlinkLink, Waker, wait_readable
 from qnav.link.protocol import EventKind, mavlink
@@ -241,6 +242,17 @@ class SimService:
         self.commands_acked += 1
         return mav.command_ack_encode(
             command, result, 0, 0, incoming.msg.get_srcSystem(), incoming.msg.get_srcComponent()
+        )
+
+    def autopilot_version(self, mav, map_hash: str | None):
+        """AUTOPILOT_VERSION: capabilities, qnav's version, uid "QNAV" and, in uid2, the map tag of
+        ``map_hash`` (:func:`qnav.link.protocol.encode_map_uid2`; zeros for None)."""
+        parts = [int(p) if p.isdigit() else 0 for p in qnav_version().split("+")[0].split(".")[:3]]
+        parts += [0] * (3 - len(parts))
+        sw = (parts[0] << 24) | (parts[1] << 16) | (parts[2] << 8) | 0xFF  # FIRMWARE_VERSION_TYPE_OFFICIAL
+        uid2 = protocol.encode_map_uid2(map_hash) if map_hash is not None else bytes(protocol.UID2_LEN)
+        return mav.autopilot_version_encode(
+            protocol.CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x514E4156, list(uid2)  # "QNAV"
         )
 
     def param_reply(self, link: MavlinkLink, incoming: Incoming) -> list:

@@ -449,32 +449,11 @@ class VehicleSim(VehicleCommands, SimService):
         return bits, bits, healthy
 
     def _autopilot_version(self):
-        """AUTOPILOT_VERSION: capabilities, qnav's version, uid "QNAV" and the map tag in uid2.
-
-        uid2 names the map the vehicle runs (:func:`qnav.link.protocol.encode_map_uid2`), so that a runtime
-        can refuse a model trained for another one. Without the world (``publish_world=False``, a bare
-        autopilot stand-in) it is zeros, like a real autopilot's: the world's map is not this vehicle's.
-        """
-        parts = [int(p) if p.isdigit() else 0 for p in qnav_version().split("+")[0].split(".")[:3]]
-        parts += [0] * (3 - len(parts))
-        sw = (parts[0] << 24) | (parts[1] << 16) | (parts[2] << 8) | 0xFF  # FIRMWARE_VERSION_TYPE_OFFICIAL
-        uid2 = (
-            protocol.encode_map_uid2(self.env.map.hash) if self.config.publish_world else bytes(protocol.UID2_LEN)
-        )
-        return self.mav.autopilot_version_encode(
-            protocol.CAPABILITIES,
-            sw,
-            0,
-            0,
-            0,
-            [0] * 8,
-            [0] * 8,
-            [0] * 8,
-            0,
-            0,
-            0x514E4156,  # "QNAV"
-            list(uid2),
-        )
+        """AUTOPILOT_VERSION (:meth:`~qnav.sim.service.SimService.autopilot_version`) naming the map the vehicle
+        runs, so that a runtime can refuse a model trained for another one. Without the world
+        (``publish_world=False``, a bare autopilot stand-in) uid2 is zeros, like a real autopilot's: the
+        world's map is not this vehicle's (a perception component beside it names it)."""
+        return self.autopilot_version(self.mav, self.env.map.hash if self.config.publish_world else None)
 
     # ------------------------------------------------------------------------------- summary
     def summary(self) -> dict:

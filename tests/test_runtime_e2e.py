@@ -21,6 +21,7 @@ from _runtime_helpers import (
     start_sim,
     tlog_messages,
 )
+from qnav.core.maps import load_map
 from qnav.link import protocol
 from qnav.link.protocol import mavlink
 from qnav.runtime.options import RunOptions
@@ -301,7 +302,10 @@ def test_runtime_through_the_perception_component_beside_a_bare_vehicle(policy):
         vehicle.stop()
     assert summary["outcome"] == "goal"
     assert summary["vehicle"]["component_id"] == 1  # the autopilot, not the perception component
-    assert summary["vehicle"]["map_hash"] is None  # a bare autopilot names no map (the world is the component's)
+    # The world's map and parameters are the perception component's: it answers for them beside any autopilot.
+    assert summary["vehicle"]["map_hash"] == load_map("default").hash[:16]
+    assert summary["vehicle"]["params"]["SIM_SCALE"] == pytest.approx(0.1)
+    assert summary["world"]["component"] == protocol.PERCEPTION_COMPONENT_ID
     assert summary["lockstep"] is False
     assert perception.env.current.outcome == "goal"
 

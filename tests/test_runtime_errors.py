@@ -121,6 +121,53 @@ def test_model_that_does_not_fit_the_vehicle_commands_nothing(capsys, tmp_path, 
     assert_nothing_commanded(sim)
 
 
+@pytest.mark.parametrize(
+    ("change", "words"), [({"px_to_m": 0.2}, "m/px"), ({"d_max": 100.0}, "range sensors")]
+)
+def test_model_that_does_not_fit_the_world_beside_another_autopilot_is_refused(capsys, tmp_path, change, words):
+    """Perception mode: the autopilot (here a bare qnav sim standing in for ArduPilot or PX4) has no SIM_*
+    parameters; the perception component answers the runtime's questions about its own, so the check runs."""
+    from qnav.sim.perception import PerceptionConfig, PerceptionSim
+
+    path = modified_model(tmp_path, **change)
+    vehicle = start_sim(SCENARIO.with_overrides(obstacles=0), lockstep=False, publish_world=False,
+                        log_dir=tmp_path / "sim")
+    perception = PerceptionSim(
+        PerceptionConfig(scenario=SCENARIO, vehicle=runtime_url(vehicle), mavlink="udpin:127.0.0.1:0")
+    ).start()
+    try:
+        url = f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}"
+        err = one_line_error(capsys, ["run", "--model", path, "--connect", url, "--quiet"])
+    finally:
+        perception.stop()
+        vehicle.stop()
+    assert words in err
+    snap = vehicle.snapshot()
+    assert vehicle.setpoints_received == 0 and not snap["armed"] and snap["mode"] == 4
+
+
+def test_model_for_another_map_than_the_perception_names_is_refused(capsys, tmp_path):
+    """Perception mode: the world's map is the perception component's; its AUTOPILOT_VERSION names it."""
+    from qnav.sim.perception import PerceptionConfig, PerceptionSim
+
+    model = model_path()
+    trained_on = OnnxPolicy(model).metadata
+    other = "corridor" if load_map("corridor").hash != trained_on.map_hash else "empty"
+    vehicle = start_sim(Scenario(map="empty", obstacles=0, kappa=0.0), lockstep=False, publish_world=False)
+    perception = PerceptionSim(
+        PerceptionConfig(scenario=Scenario(map=other, seed=1, obstacles=0, kappa=0.0), vehicle=runtime_url(vehicle),
+                         mavlink="udpin:127.0.0.1:0")
+    ).start()
+    try:
+        url = f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}"
+        err = one_line_error(capsys, ["run", "--model", str(model), "--connect", url, "--quiet"])
+    finally:
+        perception.stop()
+        vehicle.stop()
+    assert f"the vehicle's map is {other!r}" in err
+    assert vehicle.setpoints_received == 0 and not vehicle.snapshot()["armed"]
+
+
 def test_model_for_another_map_than_the_vehicle_names_is_refused(capsys, tmp_path):
     """No --map: the sim names its map in AUTOPILOT_VERSION.uid2 and the runtime refuses before engaging."""
     model = model_path()

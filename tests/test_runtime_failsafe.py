@@ -80,12 +80,14 @@ def set_interval(client: SimClient, msg_id: int, interval_us: float) -> None:
     )
 
 
-def run(sim, policy, tlog, **options) -> dict:
+def run(sim, policy, tlog, keep: bool = False, **options) -> dict:
+    """Drive ``sim`` with the policy; the sim is stopped afterwards unless ``keep``."""
     options.setdefault("connect_timeout_s", 10.0)
     try:
         return drive(policy, runtime_url(sim), RunOptions(**options), tlog_path=tlog)
     finally:
-        sim.stop()
+        if not keep:
+            sim.stop()
 
 
 def test_telemetry_stopped_mid_run_holds_within_the_configured_age(policy, long_episode, tmp_path):
@@ -345,3 +347,122 @@ def test_a_vehicle_goal_outside_the_map_is_refused_and_counted():
     north, east = frame.to_ned(np.array([300.0, 200.0]))
     assert tel.on_goal_vect(mav.debug_vect_encode(b"GOAL", 0, float(north), float(east), 3.0))
     assert tel.vehicle_goal == pytest.approx((300.0, 200.0))
+
+
+# ------------------------------------------------------------------------------- abnormal ends
+@pytest.mark.parametrize("abnormal_end", ["hold", "leave"])
+def test_a_lost_world_ends_the_run_and_holds_the_vehicle(policy, abnormal_end):
+    """The world's range sensors stop while the vehicle keeps reporting positions (a dead perception): the run
+    ends world_lost and the vehicle is commanded to HOLD; with abnormal_end "leave" it is left as it is. (Down
+    the open corridor between the map's polygons, so the steps on the last ranges hit nothing.)"""
+    corridor = Scenario(map="default", obstacles=0, kappa=0.0, start=(40.0, 290.0), goal=(560.0, 290.0))
+    sim = start_sim(corridor, lockstep=False, speedup=1.0, failsafe_timeout_s=0.0)
+    gcs = SimClient(port_of(sim))
+
+    def at_step(p) -> None:
+        if p.step == 3:
+            set_interval(gcs, mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, -1)
+
+    try:
+        summary = run(sim, policy, None, progress=at_step, world_timeout_s=0.5,
+                      abnormal_end=abnormal_end, keep=True)
+        snap = sim.snapshot()
+    finally:
+        gcs.close()
+        sim.stop()
+    assert summary["outcome"] == "world_lost" and summary["steps"] >= 3
+    if abnormal_end == "hold":
+        assert summary["end_hold"] == "MAV_RESULT_ACCEPTED" and snap["mode"] == RoverMode.HOLD and snap["armed"]
+    else:
+        assert summary["end_hold"] is None and snap["mode"] == RoverMode.GUIDED
+
+
+@pytest.mark.parametrize("abnormal_end", ["hold", "leave"])
+def test_an_error_in_the_loop_holds_the_vehicle_then_stops(policy, long_episode, abnormal_end):
+    """A runtime error mid-drive (here raised by the progress callback) commands HOLD before the error
+    propagates, unless abnormal_end is "leave"."""
+    sim = start_sim(long_episode, lockstep=False, speedup=1.0, failsafe_timeout_s=0.0)
+
+    def at_step(p) -> None:
+        if p.step == 3:
+            raise RuntimeError("injected failure")
+
+    try:
+        with pytest.raises(RuntimeError, match="injected failure"):
+            drive(policy, runtime_url(sim), RunOptions(progress=at_step, abnormal_end=abnormal_end,
+                                                       connect_timeout_s=10.0))
+        snap = sim.snapshot()
+    finally:
+        sim.stop()
+    if abnormal_end == "hold":
+        assert snap["mode"] == RoverMode.HOLD and snap["armed"]
+    else:
+        assert snap["mode"] == RoverMode.GUIDED
+
+
+@pytest.mark.parametrize(
+    ("outcome", "hold", "leave"),
+    [
+        ("goal", True, True), ("max_steps", True, True), ("interrupted", True, True),
+        ("collision", True, False), ("timeout", True, False), ("world_lost", True, False),
+        ("link_lost", True, False), ("error", True, False),
+        ("takeover", False, False), ("disarmed", False, False),
+    ],
+)
+def test_which_ends_command_hold(policy, outcome, hold, leave):
+    """Normal ends always hold; abnormal ones hold unless told to leave; a takeover or a disarm never (the
+    vehicle is someone else's then)."""
+    from qnav.link.link import MavlinkLink
+    from qnav.runtime.companion import Companion
+
+    for abnormal_end, expected in (("hold", hold), ("leave", leave)):
+        link = MavlinkLink("udpin:127.0.0.1:0", 1, 191)
+        try:
+            c = Companion(policy, link, RunOptions(abnormal_end=abnormal_end))
+            c.outcome = outcome
+            assert c._should_hold() is expected, (outcome, abnormal_end)
+        finally:
+            link.close()
+
+
+# ----------------------------------------------------------------------------------- world ownership
+def test_the_world_is_taken_only_from_the_component_that_owns_it(policy):
+    """Once a perception component (158) is heard, range sensors, obstacles and the goal from any other
+    component — an autopilot re-sending what it heard, or its own downward range finder — are ignored, and
+    uncounted in the sanitised figures (they are not bad input, just not ours)."""
+    from pymavlink.dialects.v20 import ardupilotmega as dialect
+    from qnav.link import protocol
+    from qnav.link.link import MavlinkLink
+    from qnav.runtime.companion import Companion
+
+    link = MavlinkLink("udpin:127.0.0.1:0", 1, 191)
+    try:
+        c = Companion(policy, link, RunOptions())
+        hb = dialect.MAVLink(None, 1, 1).heartbeat_encode(
+            mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0
+        )
+        autopilot, perception = dialect.MAVLink(None, 1, 1), dialect.MAVLink(None, 1, protocol.PERCEPTION_COMPONENT_ID)
+
+        def msg(mav, m):  # a message as received: packed and decoded with its source ids
+            return dialect.MAVLink(None).parse_char(m.pack(mav))
+
+        c._handle(msg(autopilot, hb), 0)
+        assert c.vehicle.known and c.world_component == 1
+
+        def ranges(mav, cm):
+            return [msg(mav, mav.distance_sensor_encode(5, 0, 1500, cm, 0, i, i, 0)) for i in range(8)]
+
+        for m in ranges(perception, 1000):
+            c._handle(m, 0)
+        assert c.world_component == protocol.PERCEPTION_COMPONENT_ID
+        assert c.telemetry.ranges == pytest.approx([100.0] * 8)
+        for m in ranges(autopilot, 200):  # the autopilot's echo of other values
+            c._handle(m, 0)
+        down = autopilot.distance_sensor_encode(5, 0, 1500, 30, 0, 9, mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0)
+        c._handle(msg(autopilot, down), 0)
+        c._handle(msg(autopilot, autopilot.obstacle_distance_3d_encode(5, 0, mavlink.MAV_FRAME_LOCAL_NED, 3,
+                                                                       10.0, 10.0, 0.0, 0.0, 100.0)), 0)
+        assert c.telemetry.ranges == pytest.approx([100.0] * 8) and c.telemetry.tracks == {}
+        assert c.ignored_world_messages == 10 and "range_unknown_orientation" not in c.telemetry.sanitised
+    finally:
+        link.close()

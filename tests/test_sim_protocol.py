@@ -187,3 +187,36 @@ def test_map_uid2_round_trips_and_ignores_untagged_ids():
     for bad in ("", "28a601f6", "zz" * 8):
         with pytest.raises(ValueError, match="hex digits"):
             protocol.encode_map_uid2(bad)
+
+
+@pytest.mark.parametrize(
+    ("autopilot", "custom_mode", "name"),
+    [
+        (mavlink.MAV_AUTOPILOT_PX4, 50593792, "AUTO.LOITER"),  # what PX4 SIH reports at the end of a drive
+        (mavlink.MAV_AUTOPILOT_PX4, 6 << 16, "OFFBOARD"),
+        (mavlink.MAV_AUTOPILOT_PX4, (4 << 16) | (4 << 24), "AUTO.MISSION"),
+        (mavlink.MAV_AUTOPILOT_PX4, 99 << 16, "main mode 99"),
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 4, "HOLD"),
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 15, "GUIDED"),
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 77, "custom mode 77"),
+    ],
+)
+def test_modes_are_named_as_their_autopilot_names_them(autopilot, custom_mode, name):
+    assert protocol.mode_name(autopilot, custom_mode) == name
+
+
+def test_a_link_with_nobody_to_send_to_neither_sends_nor_logs(tmp_path):
+    from qnav.link.link import MavlinkLink
+    from qnav.link.tlog import TlogWriter
+
+    tlog = TlogWriter(tmp_path / "x.tlog")
+    link = MavlinkLink("udpin:127.0.0.1:0", 1, 158, tlog=tlog)
+    try:
+        hb = link.encoder.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        assert link.send([hb, hb]) == [] and link.send_one(hb) is None
+        assert link.stats.unsent_no_peer == 3 and link.stats.frames_out == 0
+        assert link.encoder.seq == 0  # nothing was packed either
+    finally:
+        link.close()
+        tlog.close()
+    assert (tmp_path / "x.tlog").stat().st_size == 0
