@@ -15,6 +15,10 @@ SUBCOMMANDS = {
     "latency": ("qnav.bench.latency",
                 "per-step latency of the runtime: state build, inference, full step (p50/p99, ratios)"),
     "tables": ("qnav.bench.tables", "reproduce the paper's comparison tables (DQN vs sampling-based planners)"),
+    "autopilot": ("qnav.bench.autopilot",
+                  "drive a real ArduPilot or PX4 SITL beside the perception component, tabulate every drive"),
+    "cluster": ("qnav.bench.cluster_bench",
+                "the same tables run by --jobs 2 and by --ray local: wall times, results, Ray's cost per task"),
 }
 
 
