@@ -10,8 +10,10 @@ Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one
 * **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.step.StepPlanner`: state,
   inference, loop guard, setpoint → LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED encode; no network) with
   each inference back end plugged in; the torch-eager step is the baseline of the ratios;
-* **cadence** — the runtime step and the torch-eager step again, timed at the live loop's 10 Hz (the
-  thread sleeps between calls as the runtime does between steps): what a step costs with cold caches;
+* **cadence** — the runtime step and the torch-eager and numpy steps again, timed at the live loop's 10 Hz
+  (the thread sleeps between calls as the runtime does between steps): what a step costs with cold caches;
+* **paper-sized** (``--paper-model``, by default the shipped paper-sized model when ``--model`` is another
+  one, e.g. the distilled default) — its inference and runtime step, hot and at 10 Hz, in the same run;
 * **decode** — one step's telemetry datagram (8 DISTANCE_SENSOR, 4 OBSTACLE_DISTANCE_3D, DEBUG_VECT,
   LOCAL_POSITION_NED) through the runtime link's decoder: what precedes a step in the live loop;
 * **width** (``--widths 128,256``) — inference and the whole step again with the shipped graph's hidden
@@ -44,7 +46,12 @@ CADENCE_CALLS = 50
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", metavar="FILE", help="exported .onnx model (default: the shipped model)")
+    p.add_argument("--model", metavar="FILE",
+                   help="exported .onnx model (default: the shipped model, models/qnav-distilled.onnx)")
+    p.add_argument("--paper-model", metavar="FILE",
+                   help="the paper-sized model timed beside it in the same run (default: the shipped "
+                        "models/qnav-default.onnx when --model is another model)")
+    add_switch(p, "paper", True, "the paper-sized model's rows (default on)")
     p.add_argument(
         "--steps", type=int, default=DEFAULT_STEPS, metavar="N", help=f"timed calls per row ({DEFAULT_STEPS})"
     )
@@ -172,7 +179,8 @@ def folded_layers(model_path: str | Path):
     from onnx import numpy_helper
 
     inits = {i.name: numpy_helper.to_array(i) for i in onnx.load(str(model_path)).graph.initializer}
-    return [(inits[f"layer{i}.weight"], inits[f"layer{i}.bias"]) for i in range(3)]
+    count = sum(1 for name in inits if name.endswith(".weight"))
+    return [(inits[f"layer{i}.weight"], inits[f"layer{i}.bias"]) for i in range(count)]
 
 
 def torch_sequential(layers):
@@ -222,8 +230,9 @@ def build_cases(
     rrt_iterations: int = RRT_ITERATIONS,
     cadence: bool = False,
     widths: list[int] | tuple[int, ...] = (),
+    paper_model: str | Path | None = None,
 ) -> list[Case]:
-    """Every row of the table, ready to time."""
+    """Every row of the table, ready to time (``paper_model``: also the paper-sized model's rows)."""
     import numpy as np
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
     from qnav.core import state as S
@@ -276,6 +285,7 @@ def build_cases(
                 float(arch.get("height", 600.0)),
                 float(meta.d_max),
                 bool(arch.get("relative_features", False)),
+                int(arch.get("depth", 2)),
             )
         )
         dueling.state[:] = ort_runner.state
@@ -301,13 +311,23 @@ def build_cases(
     for label, runner in runners.items():
         step = step_of(runner)
         cases.append(Case(f"step: {label}", step))
-        if cadence and label in ("onnxruntime (runtime)", "torch eager"):
+        if cadence:
             # The same step at the live loop's rate: between calls the thread sleeps as the runtime does
             # between telemetry steps, so caches, TLBs and branch predictors have gone cold.
             cases.append(
                 Case(f"cadence: step, {label}, {CADENCE_HZ:g} Hz", step, _sleeper(1.0 / CADENCE_HZ),
                      calls=CADENCE_CALLS)
             )
+
+    if paper_model is not None:
+        paper = OnnxPolicy(paper_model).single_state_runner()
+        paper.state[:] = ort_runner.state
+        cases.append(Case("paper-sized: inference, onnxruntime IOBinding", paper.run))
+        step = step_of(paper)
+        cases.append(Case("paper-sized: step, onnxruntime (runtime)", step))
+        if cadence:
+            cases.append(Case(f"paper-sized: cadence, step, onnxruntime, {CADENCE_HZ:g} Hz", step,
+                              _sleeper(1.0 / CADENCE_HZ), calls=CADENCE_CALLS))
 
     if widths:
         import tempfile
@@ -481,12 +501,37 @@ def format_table(rows: list[dict], label: str) -> str:
 
 def default_model() -> Path:
     from qnav.core.errors import QnavError
-    from qnav.core.shipped import shipped_model_path
+    from qnav.core.shipped import SHIPPED_MODEL, shipped_model_path
 
     path = shipped_model_path()
     if path is None:
-        raise QnavError("the shipped model models/qnav-default.onnx is missing: pass --model FILE")
+        raise QnavError(f"the shipped model {SHIPPED_MODEL} is missing: pass --model FILE")
     return path
+
+
+def _described(path: Path) -> str:
+    """``models/x.onnx (24-256-256-8 (folded))``."""
+    from qnav.runtime.policy import OnnxPolicy
+
+    return f"{path} ({OnnxPolicy(path).metadata.architecture.get('layers', '?')})"
+
+
+def paper_baseline(model_path: Path, given: str | None, enabled: bool) -> Path | None:
+    """The paper-sized model of the same run: ``--paper-model``, else the shipped one unless it is the
+    model being measured (None: no such rows)."""
+    from qnav.core.errors import QnavError
+    from qnav.core.shipped import paper_model_path
+
+    if not enabled:
+        return None
+    if given is not None:
+        if not Path(given).is_file():
+            raise QnavError(f"paper-sized model not found: {given}")
+        return Path(given)
+    found = paper_model_path()
+    if found is None or found.resolve() == model_path.resolve():
+        return None
+    return found
 
 
 def measure(
@@ -497,16 +542,18 @@ def measure(
     rrt: bool = True,
     cadence: bool = True,
     widths: list[int] | tuple[int, ...] = (),
+    paper_model: str | Path | None = None,
 ) -> dict:
     """Build and time every case; the result as a JSON-ready dict."""
     label = machine()
-    cases = build_cases(model_path, torch, rrt, cadence=cadence, widths=widths)
+    cases = build_cases(model_path, torch, rrt, cadence=cadence, widths=widths, paper_model=paper_model)
     rows = [summarize(c.name, *time_case(c, calls, warmup)) for c in cases]
     add_ratios(rows)
     return {
         "format": "qnav-bench-latency/1",
         "machine": label,
         "model": str(model_path),
+        "paper_model": None if paper_model is None else str(paper_model),
         "calls": calls,
         "rows": rows,
     }
@@ -535,8 +582,10 @@ def run(args: argparse.Namespace) -> int:
             raise QnavError(
                 "the torch rows need the train extra (pip install 'qnav[train]'); or pass --no-torch"
             ) from None
-    result = measure(model_path, args.steps, args.warmup, torch, args.rrt, args.cadence, widths)
+    paper = paper_baseline(model_path, args.paper_model, args.paper)
+    result = measure(model_path, args.steps, args.warmup, torch, args.rrt, args.cadence, widths, paper)
     print(format_table(result["rows"], result["machine"]))
+    print(f"model: {_described(model_path)}" + (f"; paper-sized: {_described(paper)}" if paper else ""))
     if args.json:
         from qnav.link.tlog import atomic_write_json
 

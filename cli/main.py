@@ -46,6 +46,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "train": Subcommand("train a Dueling Double DQN planner", "qnav.train.cli", "add_train_arguments", "cmd_train"),
     "eval": Subcommand("evaluate a model (.pt or .onnx) on seeded episodes", "qnav.train.cli", "add_eval_arguments",
                        "cmd_eval"),
+    "distill": Subcommand("distil a trained model into a small dueling network (the deployment model)",
+                          "qnav.train.cli", "add_distill_arguments", "cmd_distill"),
     "sweep": Subcommand("train over seeds x config overrides (on Ray with --ray), a model card per run, the best "
                         "by held-out evaluation", "qnav.train.sweep", "add_sweep_arguments", "cmd_sweep"),
     "export": Subcommand("export a checkpoint to a verified, self-describing ONNX model", "qnav.export.cli",

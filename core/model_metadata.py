@@ -15,6 +15,8 @@ Fields (all required unless marked optional)::
                            and ``ball_counts``: the ball counts of the training episodes
     train_config_hash      hash of the TrainConfig; seed
     eval                   the model card's evaluation results (optional: {} if none)
+    distillation           a distilled model's teacher (file sha256, config hash, layers) and its argmax
+                           agreement with it (optional: {} for a model trained by `qnav train`)
     qnav_version           version of qnav that exported it
 
 :func:`check_fits` is what the runtime calls before it drives anything.
@@ -59,6 +61,7 @@ class ModelMetadata:
     seed: int
     qnav_version: str
     eval: dict[str, Any] = field(default_factory=dict)
+    distillation: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -76,7 +79,7 @@ class ModelMetadata:
                 f"{source}: unknown qnav metadata schema {data.get('schema')!r} (this runtime reads {METADATA_SCHEMA})"
             )
         names = set(cls.__dataclass_fields__)
-        required = names - {"eval"}
+        required = names - {"eval", "distillation"}
         missing = sorted(required - set(data))
         if missing:
             raise ModelMetadataError(f"{source}: qnav metadata lacks field(s): {', '.join(missing)}")

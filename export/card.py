@@ -1,4 +1,5 @@
-"""``qnav card RUN --out models``: turn a finished training run into the shipped model and its card.
+"""``qnav card RUN --out models``: turn a finished training run into the shipped model and its card (a
+``qnav distill`` run's ``student.pt`` gets the distilled model's card, export/distill_card.py).
 
 Writes ``<name>.pt`` (weights-only checkpoint: network, config, map, counters — no optimizer or replay,
 so it stays small), ``<name>.onnx`` (exported and verified), ``<name>.json`` and ``<name>.md`` (the model
@@ -15,12 +16,7 @@ import platform
 from pathlib import Path
 
 from qnav.core.cliargs import add_deprecated_positional, add_out_dir, take_positional
-
-SCENARIOS = {
-    "static": {"noise": False, "kappa": 0.0},
-    "noise": {"noise": True, "kappa": 0.0},
-    "moving_noise": {"noise": True, "kappa": 5.0},
-}
+from qnav.train.evaluate import SCENARIOS
 
 
 def add_card_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,6 +44,10 @@ def cmd_card(args: argparse.Namespace, exact=None) -> int:
     run = Path(args.run)
     src = run / args.checkpoint
     ck = load_checkpoint(src)
+    if ck.get("kind") == "distilled":  # a `qnav distill` run: its own card (export/distill_card.py)
+        from qnav.export.distill_card import distilled_card
+
+        return distilled_card(args, run, ck, exact)
     net = network_from_checkpoint(ck, str(src))
     cfg = ck["config"]
     out = Path(args.out_dir)
@@ -147,29 +147,6 @@ def evaluate_card(policy, map_name: str, episodes: int, exact=None) -> dict:
 
 
 def render_markdown(card: dict) -> str:
-    e = card["eval"]
-
-    def row(name: str, label: str) -> str:
-        s = e[name]
-        lat = s.get("mean_cost_over_lattice")
-        rom = s.get("cost_ratio_of_means")
-        exact = s.get("mean_cost_over_exact")
-        plain = s["without_loop_guard"]
-        return (f"| {label} | {100 * s['success']:.1f} % | {100 * s['collision']:.1f} % "
-                f"(ball {100 * s['collision_ball']:.1f}, polygon {100 * s['collision_polygon']:.1f}, "
-                f"wall {100 * s['collision_wall']:.1f}) | {100 * s['timeout']:.1f} % | {s['mean_steps']:.1f} | "
-                f"{'-' if lat is None else f'{lat:.4f} / {rom:.4f}'} | {'-' if exact is None else f'{exact:.4f}'} | "
-                f"{100 * plain['success']:.1f} % |")
-
-    def pct(x: float) -> str:
-        return f"{100 * x:.1f} %"
-
-    count_rows = []
-    for count, scen in e.get("by_count", {}).items():
-        cells = [f"{pct(scen[n]['success'])} ({pct(scen[n]['without_loop_guard']['success'])})" for n in SCENARIOS]
-        lat = scen["static"].get("mean_cost_over_lattice")
-        count_rows.append(f"| {count} | " + " | ".join(cells) + f" | {'-' if lat is None else f'{lat:.4f}'} |")
-
     t95 = card.get("time_to_95_static_success_s")
     lines = [
         f"# Model card: {card['name']}",
@@ -184,12 +161,50 @@ def render_markdown(card: dict) -> str:
         f"{card['config'].get('eval_episodes', 500)} held-out episodes, full map): "
         f"{'not reached' if t95 is None else f'{t95:.0f} s'}",
         f"- machine: {card['machine']}; torch {card['torch']}",
-        f"- ONNX: `{card['onnx']['file']}`, max |ΔQ| vs torch {card['onnx']['max_abs_dq']:.1e} over "
-        f"{card['onnx']['verified_states']:,} states, {card['onnx']['argmax_mismatches']} argmax mismatches",
+        onnx_line(card["onnx"]),
         "",
         f"- trained on ball counts {card.get('ball_counts', '-')} per episode "
         f"(weights {card['config'].get('ball_count_weights') or '-'})",
         "",
+    ]
+    return "\n".join(lines + eval_tables(card["eval"]))
+
+
+def onnx_line(onnx: dict) -> str:
+    return (f"- ONNX: `{onnx['file']}`, max |ΔQ| vs torch {onnx['max_abs_dq']:.1e} over "
+            f"{onnx['verified_states']:,} states, {onnx['argmax_mismatches']} argmax mismatches")
+
+
+def pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def six_ball_row(s: dict, label: str) -> str:
+    """One scenario's row of the six-ball table."""
+    lat = s.get("mean_cost_over_lattice")
+    rom = s.get("cost_ratio_of_means")
+    exact = s.get("mean_cost_over_exact")
+    plain = s["without_loop_guard"]
+    return (f"| {label} | {100 * s['success']:.1f} % | {100 * s['collision']:.1f} % "
+            f"(ball {100 * s['collision_ball']:.1f}, polygon {100 * s['collision_polygon']:.1f}, "
+            f"wall {100 * s['collision_wall']:.1f}) | {100 * s['timeout']:.1f} % | {s['mean_steps']:.1f} | "
+            f"{'-' if lat is None else f'{lat:.4f} / {rom:.4f}'} | {'-' if exact is None else f'{exact:.4f}'} | "
+            f"{100 * plain['success']:.1f} % |")
+
+
+#: The six-ball table's row labels.
+SCENARIO_LABELS = {"static": "static, no noise", "noise": "static, noise P_w = 5 I",
+                   "moving_noise": "moving balls (κ = 5), noise"}
+
+
+def eval_tables(e: dict) -> list[str]:
+    """The card's evaluation section: the six-ball table and the table by ball count (markdown lines)."""
+    count_rows = []
+    for count, scen in e.get("by_count", {}).items():
+        cells = [f"{pct(scen[n]['success'])} ({pct(scen[n]['without_loop_guard']['success'])})" for n in SCENARIOS]
+        lat = scen["static"].get("mean_cost_over_lattice")
+        count_rows.append(f"| {count} | " + " | ".join(cells) + f" | {'-' if lat is None else f'{lat:.4f}'} |")
+    lines = [
         f"Evaluation: `qnav eval`, {e['episodes']} episodes each, seeds {e['seed']} + i (disjoint from training), "
         "full map (no λ bound), the deployed planner (Q-network + guard, runtime/loop_guard.py; the last column the "
         "bare network).",
@@ -199,9 +214,7 @@ def render_markdown(card: dict) -> str:
         "| scenario | success | collision | timeout | mean steps | cost / lattice (mean ratio / ratio of means) "
         "| cost / exact optimum | success without the guard |",
         "|---|---|---|---|---|---|---|---|",
-        row("static", "static, no noise"),
-        row("noise", "static, noise P_w = 5 I"),
-        row("moving_noise", "moving balls (κ = 5), noise"),
+        *(six_ball_row(e[name], label) for name, label in SCENARIO_LABELS.items()),
         "",
         "Cost / exact optimum: each successful static episode's path until it first enters the goal ball over "
         "the exact shortest path into the ball (tangent visibility graph), mean of per-episode ratios.",
@@ -217,7 +230,7 @@ def render_markdown(card: dict) -> str:
             *count_rows,
             "",
         ]
-    return "\n".join(lines)
+    return lines
 
 
 def _write(path: Path, text: str) -> None:

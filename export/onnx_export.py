@@ -1,8 +1,9 @@
 """Export a trained Q-network to a self-describing ONNX model, and verify it against torch.
 
 The graph is written directly with ``onnx.helper`` from the checkpoint's weights — no tracing — so it is
-exactly three Gemm layers: the fixed input normalisation is folded into the first layer and the dueling
-aggregation ``Q = V + A − mean(A)`` (linear in the last hidden layer) into the output layer::
+exactly depth + 1 Gemm layers (three for the paper's network): the fixed input normalisation is folded
+into the first layer and the dueling aggregation ``Q = V + A − mean(A)`` (linear in the last hidden layer)
+into the output layer::
 
     state [N, 24] ─Gemm(24→512)─Relu─Gemm(512→512)─Relu─Gemm(512→8)─► q [N, 8] ─ArgMax─► action [N]
 
@@ -32,18 +33,24 @@ class ExportError(QnavError):
 
 
 def folded_weights(state_dict: dict, arch: dict) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The three (W [in, out], b [out]) layers of the exported graph, from a DuelingQNet state dict."""
+    """The depth + 1 (W [in, out], b [out]) layers of the exported graph, from a DuelingQNet state dict."""
     g = {k: v.detach().cpu().double().numpy() if hasattr(v, "detach") else np.asarray(v, dtype=np.float64)
          for k, v in state_dict.items()}
     w_in, b_in = g["in_weight"], g["in_bias"]  # (24, F), (F,)
     w1, b1 = g["fc1.weight"], g["fc1.bias"]  # (H, F)
-    layer1 = (w_in @ w1.T, b_in @ w1.T + b1)
-    layer2 = (g["fc2.weight"].T, g["fc2.bias"])
+    layers = [(w_in @ w1.T, b_in @ w1.T + b1)]
+    layers += [(g[f"fc{i}.weight"].T, g[f"fc{i}.bias"]) for i in range(2, int(arch.get("depth", 2)) + 1)]
     wv, bv = g["value.weight"], g["value.bias"]  # (1, H), (1,)
     wa, ba = g["advantage.weight"], g["advantage.bias"]  # (8, H), (8,)
     w_head = (wv + wa - wa.mean(axis=0, keepdims=True)).T  # (H, 8)
     b_head = bv + ba - ba.mean()
-    return [layer1, layer2, (w_head, b_head)]
+    return [*layers, (w_head, b_head)]
+
+
+def layer_description(arch: dict) -> str:
+    """``24-512-512-8 (folded)``: the exported graph's layer widths."""
+    hidden = "-".join([str(arch["hidden"])] * int(arch.get("depth", 2)))
+    return f"{S.STATE_DIM}-{hidden}-8 (folded)"
 
 
 def build_model(layers: list[tuple[np.ndarray, np.ndarray]], metadata: ModelMetadata, opset: int = DEFAULT_OPSET):
@@ -164,11 +171,11 @@ def export_checkpoint(
         map_name=world_map.name, map_hash=world_map.hash, obstacle_slots=S.N_OBSTACLE_SLOTS,
         pad_point=list(S.PAD_POINT), d_max=float(net.arch["d_max"]), goal_radius=M.GOAL_RADIUS,
         architecture={"type": "dueling-double-dqn", **net.arch,
-                      "layers": f"24-{net.arch['hidden']}-{net.arch['hidden']}-8 (folded)",
+                      "layers": layer_description(net.arch),
                       "n_balls": int(cfg.get("n_balls", 4)),
                       "ball_counts": trained_ball_counts(cfg)},
         train_config_hash=str(ckpt.get("config_hash", "")), seed=int(cfg.get("seed", 0)),
-        qnav_version=qnav_version(), eval=card_eval or {},
+        qnav_version=qnav_version(), eval=card_eval or {}, distillation=ckpt.get("distillation") or {},
     )
     model_proto = build_model(folded_weights(net.state_dict(), net.arch), meta, opset)
     data = model_proto.SerializeToString()

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from qnav.core.cliargs import add_switch
 from qnav.core.errors import QnavError
+from qnav.core.shipped import PAPER_MODEL, SHIPPED_MODEL
 from qnav.link.signing import add_signing_arguments
 
 DEFAULT_BUDGET_MS = 10.0
@@ -34,7 +35,9 @@ def parse_goal(text: str) -> tuple[float, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``qnav run`` flags."""
     p.add_argument(
-        "--model", required=True, metavar="FILE", help="exported model (.onnx, from `qnav export`)"
+        "--model", metavar="FILE",
+        help=f"exported model (.onnx, from `qnav export`; default: the shipped {SHIPPED_MODEL}, the "
+        f"paper-sized one is {PAPER_MODEL})",
     )
     p.add_argument(
         "--connect",
@@ -290,6 +293,13 @@ def run(args: argparse.Namespace) -> int:
     from qnav.link.signing import signing_from_args
     from qnav.link.tlog import prepare_log_dir
 
+    if args.model is None:
+        from qnav.core.shipped import shipped_model_path
+
+        found = shipped_model_path()
+        if found is None:
+            raise QnavError(f"the shipped model {SHIPPED_MODEL} is missing: pass --model FILE")
+        args.model = str(found)
     policy = load_onnx_policy(args.model)
     options = options_from_args(args, None if args.quiet else progress_printer())
     check_map(policy, args.map, options)

@@ -69,6 +69,52 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The committed distillation config (``make distilled``), the default of ``qnav distill --config``.
+DISTILL_CONFIG = Path(__file__).resolve().parent / "configs" / "distill.toml"
+
+
+def add_distill_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("teacher_positional", nargs="?", metavar="TEACHER",
+                   help="the teacher: a .pt checkpoint or a training run folder (its best.pt), e.g. "
+                        "models/qnav-default.pt")
+    p.add_argument("--teacher", metavar="FILE|DIR", help="the teacher, as an option (the same as TEACHER)")
+    p.add_argument("--config", default=None,
+                   help="distillation config TOML (default: the committed train/configs/distill.toml)")
+    p.add_argument("--width", type=int, help="override the student's hidden width (config key width)")
+    p.add_argument("--layers", type=int, help="override the student's number of hidden layers (config key depth)")
+    add_out_dir(p, None, "the distillation run into (config, metrics, checkpoints, student.pt), e.g. runs/NAME")
+    p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out-dir from its checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, VALUE in TOML syntax (e.g. --set dagger_rounds=2); repeatable")
+    add_quiet(p, "progress bar")
+
+
+def cmd_distill(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from qnav.train.distill import DistillConfig, distill, summary_line
+
+    if args.teacher is not None and args.teacher_positional is not None:
+        raise QnavError("give the teacher once (TEACHER or --teacher)")
+    teacher = args.teacher if args.teacher is not None else args.teacher_positional
+    if teacher is None:
+        raise QnavError("the teacher is required: qnav distill TEACHER (a .pt checkpoint or a run folder)")
+    if args.out_dir is None:
+        raise QnavError("--out-dir is required (the run folder, e.g. runs/NAME)")
+    cfg = DistillConfig.load(args.config or DISTILL_CONFIG)
+    overrides = config_overrides(args.set)
+    for key, value in (("width", args.width), ("depth", args.layers), ("seed", args.seed)):
+        if value is not None:
+            overrides[key] = value
+    cfg = DistillConfig.from_dict(dataclasses.asdict(cfg) | overrides, "command line")
+    summary = distill(cfg, teacher, args.out_dir, resume=args.resume, progress=not args.quiet)
+    print(summary_line(summary))
+    print(f"student: {Path(args.out_dir) / 'student.pt'} (ship it: qnav card --run {args.out_dir} "
+          "--checkpoint student.pt --name NAME)")
+    return 0
+
+
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="a .pt checkpoint or an exported .onnx model")
     p.add_argument("--episodes", type=int, default=1000, help="episodes to evaluate (default 1000)")

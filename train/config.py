@@ -18,18 +18,76 @@ import textwrap
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, Self, get_type_hints
 
 from qnav.core import model
 from qnav.core.errors import QnavError
 
 
 class ConfigError(QnavError):
-    """A training config that cannot be used."""
+    """A config (training or distillation) that cannot be used."""
+
+
+class TomlConfig:
+    """A typed config dataclass with a TOML round trip: unknown keys and wrong types are one-line errors, every
+    field documents itself (its attribute docstring, :func:`field_docs`). :class:`TrainConfig` and the
+    distillation's ``DistillConfig`` are such configs."""
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` for values the config cannot be used with (the subclass's checks)."""
+
+    # --- TOML round trip -------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> Self:
+        hints = get_type_hints(cls)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{source}: unknown config key(s): {', '.join(unknown)}")
+        values = {}
+        for name, value in data.items():
+            values[name] = _coerce(name, value, hints[name], source)
+        cfg = cls(**values)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def load(cls, path: str | Path) -> Self:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: malformed TOML: {exc}") from None
+        flat: dict[str, Any] = {}
+        for key, value in data.items():  # allow [sections] for readability: they are flattened
+            if isinstance(value, dict):
+                flat.update(value)
+            else:
+                flat[key] = value
+        return cls.from_dict(flat, str(p))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)  # type: ignore[call-overload]
+
+    def to_toml(self) -> str:
+        docs = field_docs(type(self))
+        lines = []
+        for f in fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            lines.append(f"# {docs.get(f.name, '')}")
+            lines.append(f"{f.name} = {_toml_value(value)}")
+        return "\n".join(lines) + "\n"
+
+    def hash(self) -> str:
+        """Stable hash of the config (recorded in checkpoints and ONNX metadata)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(TomlConfig):
     """Dueling Double DQN with prioritized replay and a λ curriculum (the paper's Sec. 4; docs/model.md)."""
 
     # --- environment -----------------------------------------------------------------------------
@@ -179,55 +237,6 @@ class TrainConfig:
             if not ok:
                 raise ConfigError(f"invalid config: {msg}")
 
-    # --- TOML round trip -------------------------------------------------------------------------
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
-        hints = get_type_hints(cls)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"{source}: unknown config key(s): {', '.join(unknown)}")
-        values = {}
-        for name, value in data.items():
-            values[name] = _coerce(name, value, hints[name], source)
-        cfg = cls(**values)
-        cfg.validate()
-        return cfg
-
-    @classmethod
-    def load(cls, path: str | Path) -> TrainConfig:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: malformed TOML: {exc}") from None
-        flat: dict[str, Any] = {}
-        for key, value in data.items():  # allow [sections] for readability: they are flattened
-            if isinstance(value, dict):
-                flat.update(value)
-            else:
-                flat[key] = value
-        return cls.from_dict(flat, str(p))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def to_toml(self) -> str:
-        docs = field_docs()
-        lines = []
-        for f in fields(self):
-            value = getattr(self, f.name)
-            lines.append(f"# {docs.get(f.name, '')}")
-            lines.append(f"{f.name} = {_toml_value(value)}")
-        return "\n".join(lines) + "\n"
-
-    def hash(self) -> str:
-        """Stable hash of the config (recorded in checkpoints and ONNX metadata)."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, default=str).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
-
 
 def _coerce(name: str, value: Any, hint: Any, source: str) -> Any:
     def bad(kind: str) -> ConfigError:
@@ -276,9 +285,9 @@ def trained_ball_counts(cfg: dict) -> list[int]:
     return [int(cfg.get("n_balls", 4))]
 
 
-def field_docs() -> dict[str, str]:
-    """Attribute docstrings of :class:`TrainConfig`, by field name."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(TrainConfig)))
+def field_docs(cls: type = TrainConfig) -> dict[str, str]:
+    """Attribute docstrings of a config dataclass (default :class:`TrainConfig`), by field name."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs = {}
     for node, nxt in itertools.pairwise(body):

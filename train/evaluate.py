@@ -22,6 +22,12 @@ from qnav.sim.world import BatchWorld, WorldConfig
 EVAL_SEED = 2**41
 #: Seeds of the fixed held-out episodes used for periodic evaluation during training.
 PERIODIC_EVAL_SEED = 2**40
+#: The model card's three scenarios (world options beside the ball count): static, noise, moving + noise.
+SCENARIOS = {
+    "static": {"noise": False, "kappa": 0.0},
+    "noise": {"noise": True, "kappa": 0.0},
+    "moving_noise": {"noise": True, "kappa": 5.0},
+}
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 #: ``exact(world, env, path) -> (path cost to the goal ball, exact optimum)`` of one successful episode:

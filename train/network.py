@@ -1,5 +1,8 @@
 """The dueling Q-network (paper §4): 24 → 512 → 512 (ReLU) → V (1) and A (8), Q = V + A − mean(A).
 
+``hidden`` and ``depth`` (hidden layers, the paper's 2) size it: the distilled deployment model
+(``qnav distill``, docs/model.md) is the same network, narrower.
+
 Observation normalisation lives inside the module (and so inside the exported ONNX graph): the input is
 the raw 24-d state in px. The fixed input map is affine: every coordinate becomes (x − c)/s with c and s
 from the arena size and d_max; with ``relative_features`` it also appends goal − robot and
@@ -53,8 +56,11 @@ class DuelingQNet(nn.Module):
         height: float = 600.0,
         d_max: float = model.D_MAX,
         relative_features: bool = False,
+        depth: int = 2,
     ):
         super().__init__()
+        if depth < 1:
+            raise ValueError(f"depth must be ≥ 1, got {depth}")
         w, b = input_map(width, height, d_max, relative_features)
         self.register_buffer("in_weight", torch.from_numpy(w))
         self.register_buffer("in_bias", torch.from_numpy(b))
@@ -65,13 +71,18 @@ class DuelingQNet(nn.Module):
             "d_max": d_max,
             "relative_features": relative_features,
         }
-        self.fc1 = nn.Linear(w.shape[1], hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
+        if depth != 2:  # the paper's two layers stay implicit, so its checkpoints and metadata are unchanged
+            self.arch["depth"] = depth
+        self.depth = depth
+        # fc1 … fc<depth>: the paper's network keeps its state-dict names (fc1, fc2)
+        for i in range(1, depth + 1):
+            setattr(self, f"fc{i}", nn.Linear(w.shape[1] if i == 1 else hidden, hidden))
         self.value = nn.Linear(hidden, 1)
         self.advantage = nn.Linear(hidden, model.N_ACTIONS)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        x = state @ self.in_weight + self.in_bias
-        h = torch.relu(self.fc2(torch.relu(self.fc1(x))))
+        h = state @ self.in_weight + self.in_bias
+        for i in range(1, self.depth + 1):
+            h = torch.relu(getattr(self, f"fc{i}")(h))
         adv = self.advantage(h)
         return self.value(h) + adv - adv.mean(dim=1, keepdim=True)

@@ -1,0 +1,184 @@
+"""The model card of a distilled model (``qnav card --run RUN --checkpoint student.pt`` of a ``qnav distill`` run).
+
+The same files as any shipped model (``<name>.pt``, ``.onnx`` exported and verified, ``.json``, ``.md``) and the
+same evaluations (:func:`qnav.export.card.evaluate_card`), plus what distillation adds: the teacher (file,
+sha256, config hash), the student's argmax agreement with it, the teacher evaluated on the same six-ball
+episodes beside it, and the acceptance bar (docs/model.md, "Distillation") with each check's result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+#: The bar a distilled model meets to be the shipped default: success within 0.5 points of its teacher in
+#: each six-ball scenario, argmax agreement ≥ 99 % on the states it visits, static cost / lattice within 0.01.
+SUCCESS_POINTS = 0.5
+MIN_AGREEMENT = 0.99
+COST_TOLERANCE = 0.01
+
+
+def acceptance(student: dict, teacher: dict, agreement: dict) -> dict:
+    """Each check of the bar: the figures compared and whether it holds; ``meets_bar`` for all of them."""
+    from qnav.train.evaluate import SCENARIOS
+
+    checks: dict = {}
+    for name in SCENARIOS:
+        gap = 100 * (student[name]["success"] - teacher[name]["success"])
+        checks[f"success_{name}"] = {"student": student[name]["success"], "teacher": teacher[name]["success"],
+                                     "points": round(gap, 2), "ok": gap >= -SUCCESS_POINTS}
+    s_cost = student["static"].get("mean_cost_over_lattice")
+    t_cost = teacher["static"].get("mean_cost_over_lattice")
+    checks["cost_over_lattice"] = {"student": s_cost, "teacher": t_cost,
+                                   "ok": s_cost is not None and t_cost is not None
+                                   and s_cost - t_cost <= COST_TOLERANCE}
+    checks["agreement"] = {"student_visited": agreement["student_visited"], "min": MIN_AGREEMENT,
+                           "ok": agreement["student_visited"] >= MIN_AGREEMENT}
+    return {"checks": checks, "meets_bar": all(c["ok"] for c in checks.values())}
+
+
+def evaluate_six_balls(policy, map_name: str, episodes: int) -> dict:
+    """The card's three six-ball scenarios with the guard (static also against the lattice) — what the
+    teacher is re-evaluated on beside its student."""
+    import math
+
+    from qnav.core import model as M
+    from qnav.sim.world import WorldConfig
+    from qnav.train import evaluate as ev
+
+    out = {}
+    for name, opts in ev.SCENARIOS.items():
+        wc = WorldConfig(map=map_name, n_balls=M.DEFAULT_BALLS, lam=math.inf, **opts)
+        out[name], _ = ev.evaluate(ev.guarded(policy, episodes).act, wc, episodes, seed=ev.EVAL_SEED,
+                                   with_lattice=name == "static")
+    return out
+
+
+def distilled_card(args: argparse.Namespace, run: Path, ck: dict, exact=None) -> int:
+    """``qnav card`` of a distillation run's checkpoint (see the module docstring)."""
+    import torch
+    from qnav.core import model as M
+    from qnav.core.errors import QnavError
+    from qnav.core.fileio import machine_description
+    from qnav.export.card import _write, evaluate_card
+    from qnav.export.onnx_export import export_checkpoint
+    from qnav.train import evaluate as ev
+    from qnav.train.checkpoint import save_checkpoint
+    from qnav.train.config import trained_ball_counts
+    from qnav.train.distill import file_sha256, layers_of, resolve_teacher
+    from qnav.train.dqn import TorchPolicy, load_torch_policy, network_from_checkpoint
+
+    src = run / args.checkpoint
+    if "distillation" not in ck:
+        raise QnavError(f"{src}: the distillation run has not finished (no agreement figures yet)")
+    net = network_from_checkpoint(ck, str(src))
+    cfg, dist = ck["config"], ck["distillation"]
+    teacher_id = dist["teacher"]
+    teacher_path = resolve_teacher(teacher_id["file"])
+    if file_sha256(teacher_path) != teacher_id["sha256"]:
+        raise QnavError(f"{teacher_path}: not the teacher this model was distilled from (sha256 differs)")
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results = evaluate_card(TorchPolicy(net), cfg["map"], args.episodes, exact)
+    teacher_results = evaluate_six_balls(load_torch_policy(teacher_path)[0], cfg["map"], args.episodes)
+    bar = acceptance(results, teacher_results, dist["agreement"])
+    card = {
+        "name": args.name,
+        "kind": "distilled",
+        "produced_by": (f"make distilled: qnav distill {teacher_id['file']} --config train/configs/distill.toml "
+                        f"--out-dir {run}; qnav card --run {run} --checkpoint {args.checkpoint} --name {args.name}"),
+        "layers": layers_of(net.arch),
+        "config": cfg,
+        "config_hash": ck.get("config_hash"),
+        "seed": cfg["seed"],
+        "map": ck.get("map"),
+        "checkpoint": args.checkpoint,
+        "teacher": teacher_id,
+        "agreement": dist["agreement"],
+        "updates": int(dist["updates"]),
+        "states_collected": int(dist["states_collected"]),
+        "wall_time_s": dist["wall_time_s"],
+        "machine": machine_description(),
+        "python": platform.python_version(),
+        "torch": str(torch.__version__),
+        "eval": {"episodes": args.episodes, "seed": ev.EVAL_SEED, "n_balls": M.DEFAULT_BALLS, **results},
+        "teacher_eval": {"episodes": args.episodes, "seed": ev.EVAL_SEED, "n_balls": M.DEFAULT_BALLS,
+                         **teacher_results},
+        "acceptance": bar,
+        "ball_counts": trained_ball_counts(cfg),
+    }
+    slim = {k: ck[k] for k in ("kind", "arch", "model", "config", "config_hash", "map", "counters", "teacher",
+                               "distillation")}
+    pt = out / f"{args.name}.pt"
+    save_checkpoint(pt, slim)
+    rep = export_checkpoint(pt, out / f"{args.name}.onnx", card_eval=card["eval"])
+    card["onnx"] = {"file": f"{args.name}.onnx", "max_abs_dq": rep.verification.max_abs_dq,
+                    "verified_states": rep.verification.states,
+                    "argmax_mismatches": rep.verification.argmax_mismatches}
+    _write(out / f"{args.name}.json", json.dumps(card, indent=1, default=str))
+    _write(out / f"{args.name}.md", render_markdown(card))
+    verdict = "meets" if bar["meets_bar"] else "does NOT meet"
+    print(f"wrote {pt}, {out / (args.name + '.onnx')}, {out / (args.name + '.json')}, {out / (args.name + '.md')}; "
+          f"the student {verdict} the bar (docs/model.md, \"Distillation\")")
+    return 0
+
+
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:.4f}"
+
+
+def render_markdown(card: dict) -> str:
+    from qnav.export.card import SCENARIO_LABELS, eval_tables, onnx_line, pct
+
+    a, t, c = card["agreement"], card["teacher"], card["config"]
+    e, te, checks = card["eval"], card["teacher_eval"], card["acceptance"]["checks"]
+
+    def ok(check: dict) -> str:
+        return "yes" if check["ok"] else "**no**"
+
+    rows = []
+    for name, label in SCENARIO_LABELS.items():
+        ch = checks[f"success_{name}"]
+        rows.append(f"| success, {label} | {pct(e[name]['success'])} | {pct(te[name]['success'])} | "
+                    f"{ch['points']:+.1f} points (≥ −{SUCCESS_POINTS}) | {ok(ch)} |")
+    cost = checks["cost_over_lattice"]
+    s_cost, t_cost = cost["student"], cost["teacher"]
+    diff = "-" if s_cost is None or t_cost is None else f"{s_cost - t_cost:+.4f}"
+    rows.append(f"| static cost / lattice | {_num(s_cost)} | {_num(t_cost)} | {diff} (≤ +{COST_TOLERANCE}) | "
+                f"{ok(cost)} |")
+    ag = checks["agreement"]
+    rows.append(f"| argmax agreement, {a['states']:,} states the student visits | {100 * a['student_visited']:.2f} % "
+                f"| | ≥ {100 * MIN_AGREEMENT:.0f} % | {ok(ag)} |")
+    lines = [
+        f"# Model card: {card['name']}",
+        "",
+        f"A {card['layers']} dueling network distilled from the Dueling Double DQN planner "
+        f"`{Path(t['file']).name}` (sha256 `{t['sha256'][:16]}…`, {t['layers']}, config hash `{t['config_hash']}`) "
+        f"for map `{card['map']['name']}` (hash `{card['map']['hash'][:16]}`), produced by `{card['produced_by']}`.",
+        "",
+        f"- distillation config hash `{card['config_hash']}`, seed {card['seed']}; {card['updates']:,} updates "
+        f"(minibatch {c['batch_size']}) on {card['states_collected']:,} collected states (round 0 from the "
+        f"teacher's rollouts, {c['dagger_rounds']} DAgger rounds from the student's), {card['wall_time_s']:.0f} s "
+        "wall time",
+        f"- loss: {c['q_weight']:g} · Huber(δ = {c['huber_delta']:g}) on the eight Q-values + {c['rank_weight']:g} · "
+        f"τ · KL of the softmax at τ = {c['temperature']:g} (docs/model.md, \"Distillation\")",
+        f"- argmax agreement with the teacher: **{100 * a['student_visited']:.2f} %** on {a['states']:,} held-out "
+        f"states the student visits, {100 * a['teacher_visited']:.2f} % on {a['states']:,} the teacher visits "
+        f"(guarded greedy rollouts, the three scenarios below, {a['n_balls']} balls, seeds {a['seed']} + i)",
+        f"- machine: {card['machine']}; torch {card['torch']}",
+        onnx_line(card["onnx"]),
+        f"- collected on ball counts {card.get('ball_counts', '-')} per episode (weights "
+        f"{c.get('ball_count_weights') or '-'}), noise in {c['noise_fraction']:.0%} of the envs, moving balls "
+        f"(κ = {c['kappa_moving']:g}) in {c['moving_fraction']:.0%}, ε up to {c['epsilon']:g}",
+        "",
+        f"**Against the teacher** (the same {e['episodes']} six-ball episodes per scenario, both with the guard): "
+        f"the bar is {'met' if card['acceptance']['meets_bar'] else '**not met**'}.",
+        "",
+        "| check | student | teacher | difference (bar) | met |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+    return "\n".join(lines + eval_tables(e))

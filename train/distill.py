@@ -1,0 +1,534 @@
+"""Policy distillation: a trained Q-network (the teacher) into a small dueling network (the student).
+
+Read top to bottom (docs/model.md, "Distillation"): :func:`distill` loads the teacher and builds the student
+from one :class:`DistillConfig`, then runs rounds of collect → label → learn:
+
+* **round 0** collects states from the *teacher's* own rollouts; **rounds 1…R** (DAgger: the learner's own
+  visited states, labelled by the expert) collect them from the *student's* rollouts, so the states the
+  student drives itself into are covered too;
+* the rollouts run in the batch world with the training preset's mix — a ball count 0–6 drawn per episode,
+  a share of the envs with noise and a share with moving balls — through the deployed guard
+  (runtime/loop_guard.py), and env i of n takes a uniform random action with probability ε·i/(n − 1), so
+  the first envs are on the policy and the last ones off it;
+* every collected state is labelled with the teacher's Q-values and kept (a FIFO of ``buffer_size``);
+* after each collection the student is trained on minibatches drawn uniformly from everything kept, with
+
+  ``loss = q_weight · Huber(Q_s − Q_t) + rank_weight · τ · KL(softmax(Q_t / τ) ‖ softmax(Q_s / τ))``
+
+  — the Huber term on all eight Q-values (the guard ranks every action, not only the best one), the
+  cross-entropy at a low temperature τ on the ranking (it weighs the gaps between the best actions, a few
+  hundredths of a Q unit where the teacher hesitates, far more than their absolute level); scaled by τ, its
+  gradient in Q units is at most ``rank_weight``.
+
+After the last round the student's argmax agreement with the teacher is measured on 100 000 held-out states
+visited by the student (and 100 000 visited by the teacher): guarded greedy rollouts in the model card's
+three scenarios at six balls. A run folder holds ``config.toml``, ``metrics.csv``, ``checkpoint.pt``
+(atomic, every ``checkpoint_every_s`` and after each round; ``--resume`` continues from it), the collected
+rounds ``data/round-K.npy`` and, at the end, ``student.pt`` (``qnav card``/``qnav export`` take it) and
+``distill.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import io
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from qnav.core import model
+from qnav.core.errors import QnavError
+from qnav.core.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text, machine_description
+from qnav.core.maps import load_map
+from qnav.runtime.loop_guard import LoopGuard
+from qnav.sim.world import BatchWorld, WorldConfig
+from qnav.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from qnav.train.config import ConfigError, TomlConfig
+from qnav.train.evaluate import SCENARIOS
+from qnav.train.network import DuelingQNet
+
+#: Collection env i of round r of a run with seed s uses world seed 2⁴³ + (s·2¹⁰ + r)·2²⁰ + i: disjoint from
+#: training (s·2²⁰ + i), the periodic evaluation (2⁴⁰ + i), `qnav eval` and the card (2⁴¹ + i).
+COLLECT_SEED = 2**43
+#: Seeds of the held-out agreement rollouts (2⁴² + i), and of the per-round validation (a fresh block).
+AGREEMENT_SEED = 2**42
+VALIDATION_SEED = 2**42 + 2**32
+#: The ball count of the agreement rollouts: the paper's six, like the card's headline evaluation.
+AGREEMENT_BALLS = model.DEFAULT_BALLS
+#: Envs per scenario of the agreement rollouts.
+AGREEMENT_ENVS = 256
+CHECKPOINT_KIND = "distilled"
+
+
+@dataclass
+class DistillConfig(TomlConfig):
+    """Policy distillation of a trained Q-network into a small dueling network (docs/model.md)."""
+
+    # --- student ---------------------------------------------------------------------------------
+    width: int = 256
+    """Width of the student's hidden layers (the teacher's: 512)."""
+    depth: int = 2
+    """Number of the student's hidden layers (the teacher's: 2)."""
+
+    # --- collection worlds -----------------------------------------------------------------------
+    map: str = ""
+    """Map of the collection worlds; empty: the teacher's (a map other than the teacher's is refused)."""
+    n_balls: int = model.DEFAULT_BALLS
+    """Most balls an episode has (0..6); the count is drawn per episode with ``ball_count_weights``."""
+    ball_count_weights: list[float] = dataclasses.field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0, 1.0, 2.0, 3.0])
+    """Relative weights of the ball counts 0, 1, …, n_balls per episode (n_balls + 1 values; the fast
+    training preset's: six 30 %, five 20 %, each other count 10 %)."""
+    noise_fraction: float = 0.5
+    """Fraction of the collection envs with process noise P_w = 5 I (spread evenly over the envs)."""
+    moving_fraction: float = 0.25
+    """Fraction of the collection envs (the last ones) whose balls move with ``kappa_moving``."""
+    kappa_moving: float = model.KAPPA_MOVING
+    """κ of the moving-ball envs (px per step)."""
+    max_steps: int = model.MAX_STEPS
+    """Episode step limit of the collection worlds."""
+    n_envs: int = 256
+    """Episodes stepped together in a collection world."""
+    epsilon: float = 0.2
+    """ε of the most exploring env: env i of n takes a uniform random action with probability ε·i/(n − 1)."""
+    guard: bool = True
+    """Behaviour policies act through the deployed guard (runtime/loop_guard.py), as `qnav eval` and
+    `qnav run` do, so the states are the ones the deployed planner visits."""
+
+    # --- rounds ----------------------------------------------------------------------------------
+    teacher_states: int = 1_000_000
+    """States collected in round 0 from the teacher's rollouts."""
+    dagger_rounds: int = 4
+    """Rounds after round 0 that collect from the student's rollouts (DAgger)."""
+    dagger_states: int = 250_000
+    """States collected in each DAgger round."""
+    buffer_size: int = 2_000_000
+    """States kept for training (first in, first out once full)."""
+    teacher_updates: int = 40_000
+    """Gradient updates after round 0."""
+    dagger_updates: int = 15_000
+    """Gradient updates after each DAgger round."""
+
+    # --- loss and optimiser ----------------------------------------------------------------------
+    batch_size: int = 1024
+    """States per minibatch (drawn uniformly from the kept states)."""
+    lr: float = 1e-3
+    """Adam learning rate at the start."""
+    lr_final: float = 1e-5
+    """Learning rate at the last update (linear decay over all updates)."""
+    q_weight: float = 1.0
+    """Weight of the Huber loss on all eight Q-values."""
+    huber_delta: float = 1.0
+    """Huber threshold δ (Q units)."""
+    rank_weight: float = 1.0
+    """Weight of the ranking loss τ·KL(softmax(Q_t/τ) ‖ softmax(Q_s/τ))."""
+    temperature: float = 0.02
+    """Temperature τ of the ranking loss (Q units)."""
+
+    # --- evaluation, checkpoints -----------------------------------------------------------------
+    agreement_states: int = 100_000
+    """Held-out visited states of the final argmax agreement (student's and teacher's rollouts each)."""
+    validation_states: int = 30_000
+    """Held-out states of the per-round agreement check (the student's rollouts)."""
+    checkpoint_every_s: float = 120.0
+    """Checkpoint period in seconds (and after every round)."""
+    torch_threads: int = 1
+    """torch intra-op threads (1: these 2-core machines usually run another job beside it)."""
+    seed: int = 0
+    """Seed of everything: collection worlds, exploration, minibatches, the student's initial weights."""
+
+    def validate(self) -> None:
+        checks = [
+            (self.width >= 1 and self.depth >= 1, "width and depth must be ≥ 1"),
+            (0 <= self.n_balls <= model.MAX_BALLS, f"n_balls must be in 0..{model.MAX_BALLS}"),
+            (not self.ball_count_weights or (len(self.ball_count_weights) == self.n_balls + 1
+                                             and all(math.isfinite(w) and w >= 0 for w in self.ball_count_weights)
+                                             and sum(self.ball_count_weights) > 0),
+             "ball_count_weights needs n_balls + 1 finite weights ≥ 0, not all 0"),
+            (0 <= self.noise_fraction <= 1 and 0 <= self.moving_fraction <= 1, "fractions must be in [0, 1]"),
+            (self.kappa_moving >= 0, "kappa_moving must be ≥ 0"),
+            (self.max_steps >= 1 and self.n_envs >= 2, "max_steps must be ≥ 1 and n_envs ≥ 2"),
+            (0 <= self.epsilon <= 1, "epsilon must be in [0, 1]"),
+            (self.teacher_states >= 1 and self.dagger_rounds >= 0 and self.dagger_states >= 1,
+             "teacher_states and dagger_states must be ≥ 1, dagger_rounds ≥ 0"),
+            (self.buffer_size >= self.batch_size >= 1, "need buffer_size ≥ batch_size ≥ 1"),
+            (self.teacher_updates >= 0 and self.dagger_updates >= 0, "updates must be ≥ 0"),
+            (self.lr > 0 and self.lr_final >= 0, "lr must be > 0 and lr_final ≥ 0"),
+            (self.q_weight >= 0 and self.rank_weight >= 0 and self.q_weight + self.rank_weight > 0,
+             "q_weight and rank_weight must be ≥ 0, not both 0"),
+            (self.huber_delta > 0 and self.temperature > 0, "huber_delta and temperature must be > 0"),
+            (self.agreement_states >= 3 and self.validation_states >= 3, "agreement states must be ≥ 3"),
+            (self.torch_threads >= 1, "torch_threads must be ≥ 1"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(f"invalid distillation config: {msg}")
+
+    @property
+    def total_updates(self) -> int:
+        return self.teacher_updates + self.dagger_rounds * self.dagger_updates
+
+
+# ----------------------------------------------------------------------------- the teacher
+def resolve_teacher(path: str | Path) -> Path:
+    """A teacher checkpoint: a ``.pt`` file, or a run folder (its ``best.pt``, else its ``checkpoint.pt``)."""
+    p = Path(path)
+    if p.is_dir():
+        for name in ("best.pt", "checkpoint.pt"):
+            if (p / name).is_file():
+                return p / name
+        raise QnavError(f"teacher {p}: a run folder without best.pt or checkpoint.pt")
+    if not p.exists():
+        raise QnavError(f"teacher not found: {p}")
+    if p.suffix != ".pt":
+        raise QnavError(f"teacher {p}: expected a .pt checkpoint or a run folder (an .onnx model has no torch weights)")
+    return p
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 of a file (hex): what ``sha256sum`` prints."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def layers_of(arch: dict) -> str:
+    """``24-512-512-8``: a network's layer widths."""
+    return "-".join(["24", *[str(arch["hidden"])] * int(arch.get("depth", 2)), "8"])
+
+
+def load_teacher(path: str | Path) -> tuple[DuelingQNet, dict, dict]:
+    """The teacher's network, checkpoint and identity (file, sha256, config hash, layers)."""
+    from qnav.train.dqn import network_from_checkpoint
+
+    p = resolve_teacher(path)
+    ck = load_checkpoint(p)
+    net = network_from_checkpoint(ck, str(p))
+    identity = {"file": str(p), "sha256": file_sha256(p), "config_hash": str(ck.get("config_hash", "")),
+                "layers": layers_of(net.arch), "map": ck.get("map", {})}
+    return net, ck, identity
+
+
+def q_function(net: DuelingQNet):
+    """``q(states (N, 24)) -> (N, 8)`` of a torch network, in inference mode."""
+    def q(states: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return net(torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32))).numpy()
+
+    return q
+
+
+# ----------------------------------------------------------------------------- states
+def collection_world(cfg: DistillConfig, seeds: list[int]) -> BatchWorld:
+    """The collection world: the training preset's mix of ball counts, noise and moving balls, full map."""
+    wc = WorldConfig(map=cfg.map, n_balls=cfg.n_balls, ball_count_weights=tuple(cfg.ball_count_weights),
+                     lam=math.inf, max_steps=cfg.max_steps)
+    world = BatchWorld(len(seeds), wc, seeds=seeds, autoreset=True)
+    i = np.arange(world.n)
+    world.noise[:] = np.floor((i + 1) * cfg.noise_fraction) > np.floor(i * cfg.noise_fraction)
+    n_moving = round(cfg.moving_fraction * world.n)
+    if n_moving:
+        world.kappa[world.n - n_moving:] = cfg.kappa_moving
+    return world
+
+
+def rollout_states(
+    world: BatchWorld, act_q, n_states: int, epsilon: np.ndarray | None = None, guard: bool = True,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, dict]:
+    """The first ``n_states`` states of ``act_q``'s rollouts in ``world`` (auto-reset), with the guard and
+    per-env ε; also the finished episodes' count and success rate."""
+    n = world.n
+    g = LoopGuard(n, model.ACTIONS, model.B_GAIN) if guard else None
+    chunks, count, episodes, goals = [], 0, 0, 0
+    obs = world.obs.copy()
+    while count < n_states:
+        chunks.append(obs)
+        count += n
+        q = act_q(obs)
+        actions = g.choose(q, obs) if g is not None else q.argmax(axis=1)
+        if epsilon is not None and rng is not None:
+            explore = rng.random(n) < epsilon
+            actions = np.where(explore, rng.integers(0, model.N_ACTIONS, n), actions)
+        r = world.step(np.asarray(actions, dtype=np.int64))
+        done = r.terminated | r.truncated
+        if done.any():
+            episodes += int(done.sum())
+            goals += int((r.outcome[done] == model.Outcome.GOAL).sum())
+            if g is not None:
+                g.reset(np.flatnonzero(done))
+        obs = r.obs.copy()
+    states = np.concatenate(chunks)[:n_states]
+    return states, {"episodes": episodes, "success": goals / episodes if episodes else None}
+
+
+def collect_round(cfg: DistillConfig, round_: int, teacher_q, student_q, n_states: int) -> tuple[np.ndarray, dict]:
+    """Round ``round_``'s states (the teacher's rollouts in round 0, the student's after), labelled by the
+    teacher: an (n, 24 + 8) float32 array of state and teacher Q-values."""
+    seeds = [COLLECT_SEED + (cfg.seed * 2**10 + round_) * 2**20 + i for i in range(cfg.n_envs)]
+    world = collection_world(cfg, seeds)
+    epsilon = cfg.epsilon * np.arange(cfg.n_envs) / (cfg.n_envs - 1)
+    rng = np.random.default_rng([cfg.seed, round_])
+    actor = teacher_q if round_ == 0 else student_q
+    states, stats = rollout_states(world, actor, n_states, epsilon, cfg.guard, rng)
+    labels = np.concatenate([teacher_q(states[i:i + 65536]) for i in range(0, len(states), 65536)])
+    return np.concatenate([states, labels], axis=1).astype(np.float32), stats
+
+
+def visited_states(act_q, map_name: str, n_states: int, seed: int = AGREEMENT_SEED) -> np.ndarray:
+    """``n_states`` held-out states visited by ``act_q``'s guarded greedy rollouts: a third in each of the
+    model card's scenarios (static, noise, moving κ = 5 + noise), six balls, full map."""
+    per = [n_states // len(SCENARIOS) + (k < n_states % len(SCENARIOS)) for k in range(len(SCENARIOS))]
+    out = []
+    for k, (opts, n) in enumerate(zip(SCENARIOS.values(), per, strict=True)):
+        wc = WorldConfig(map=map_name, n_balls=AGREEMENT_BALLS, lam=math.inf, **opts)
+        world = BatchWorld(AGREEMENT_ENVS, wc, seeds=[seed + k * 2**20 + i for i in range(AGREEMENT_ENVS)],
+                           autoreset=True)
+        out.append(rollout_states(world, act_q, n)[0])
+    return np.concatenate(out)
+
+
+def argmax_agreement(q_student: np.ndarray, q_teacher: np.ndarray) -> float:
+    """Fraction of states where the student's greedy action is the teacher's (ties: the lowest index, as
+    argmax and the guard break them)."""
+    return float(np.mean(np.argmax(q_student, axis=1) == np.argmax(q_teacher, axis=1)))
+
+
+def agreement_on(states: np.ndarray, student_q, teacher_q) -> float:
+    return argmax_agreement(student_q(states), teacher_q(states))
+
+
+# ----------------------------------------------------------------------------- the kept states
+class StateBuffer:
+    """The kept (state, teacher Q) rows, first in first out once full."""
+
+    def __init__(self, capacity: int):
+        self.rows = np.zeros((capacity, 32), dtype=np.float32)
+        self.size = self.head = 0
+
+    def add(self, rows: np.ndarray) -> None:
+        rows = rows[-len(self.rows):]
+        end = self.head + len(rows)
+        first = min(len(rows), len(self.rows) - self.head)
+        self.rows[self.head:self.head + first] = rows[:first]
+        self.rows[:end - self.head - first] = rows[first:]
+        self.head = end % len(self.rows)
+        self.size = min(len(self.rows), self.size + len(rows))
+
+
+def distill_loss(q_s: torch.Tensor, q_t: torch.Tensor, cfg: DistillConfig) -> tuple[torch.Tensor, float, float]:
+    """The loss of the module docstring, and its two terms."""
+    huber = F.smooth_l1_loss(q_s, q_t, beta=cfg.huber_delta)
+    tau = cfg.temperature
+    p_t = torch.softmax(q_t / tau, dim=1)
+    kl = (p_t * (torch.log_softmax(q_t / tau, dim=1) - torch.log_softmax(q_s / tau, dim=1))).sum(dim=1).mean()
+    loss = cfg.q_weight * huber + cfg.rank_weight * tau * kl
+    return loss, float(huber.detach()), float(kl.detach())
+
+
+# ----------------------------------------------------------------------------- the run
+@dataclass
+class Counters:
+    rounds_collected: int = 0
+    updates: int = 0
+    states_collected: int = 0
+    wall_time: float = 0.0
+
+
+def _round_file(out: Path, round_: int) -> Path:
+    return out / "data" / f"round-{round_}.npy"
+
+
+def _save_rows(path: Path, rows: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    np.save(buf, rows)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_rows(path: Path) -> np.ndarray:
+    try:
+        rows = np.load(path)
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"cannot read {path}: {type(exc).__name__}") from None
+    if rows.ndim != 2 or rows.shape[1] != 32:
+        raise CheckpointError(f"{path}: not a round of distillation states")
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def resolve_config(cfg: DistillConfig, teacher_ck: dict) -> DistillConfig:
+    """The config with its map filled in from the teacher (another map than the teacher's is refused)."""
+    teacher_map = teacher_ck.get("config", {}).get("map", "default")
+    if not cfg.map:
+        return dataclasses.replace(cfg, map=teacher_map)
+    if load_map(cfg.map).hash != teacher_ck.get("map", {}).get("hash"):
+        raise ConfigError(f"map {cfg.map!r} is not the one the teacher was trained on ({teacher_map!r})")
+    return cfg
+
+
+def distill(cfg: DistillConfig, teacher_path: str | Path, out: str | Path, resume: bool = False,
+            progress: bool = True) -> dict:
+    """Distil the teacher into a student network in ``out`` (module docstring); returns the summary."""
+    cfg.validate()
+    out = Path(out)
+    teacher, teacher_ck, teacher_id = load_teacher(teacher_path)
+    cfg = resolve_config(cfg, teacher_ck)
+    ckpt_path = out / "checkpoint.pt"
+    if not resume and ckpt_path.exists():
+        raise QnavError(f"{out} already holds a distillation run; use --resume or another --out-dir")
+    if resume and not ckpt_path.is_file():
+        raise QnavError(f"--resume: no checkpoint in {out}")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    arch = teacher.arch
+    student = DuelingQNet(cfg.width, arch["width"], arch["height"], arch["d_max"], arch["relative_features"],
+                          depth=cfg.depth)
+    optimizer = torch.optim.Adam(student.parameters(), lr=cfg.lr)
+    rng = np.random.default_rng([cfg.seed, 2**20])
+    c = Counters()
+    metrics: list[dict] = []
+    buffer = StateBuffer(min(cfg.buffer_size, cfg.teacher_states + cfg.dagger_rounds * cfg.dagger_states))
+    if resume:
+        ck = load_checkpoint(ckpt_path)
+        if ck.get("config_hash") != cfg.hash() or ck.get("teacher", {}).get("sha256") != teacher_id["sha256"]:
+            raise CheckpointError(f"{ckpt_path}: made with another config or teacher")
+        student.load_state_dict(ck["model"])
+        optimizer.load_state_dict(ck["optimizer"])
+        rng.bit_generator.state = ck["rng"]
+        c = Counters(**ck["counters"])
+        for r in range(c.rounds_collected):
+            buffer.add(_load_rows(_round_file(out, r)))
+        if (out / "metrics.csv").is_file():
+            with open(out / "metrics.csv") as fh:
+                metrics = list(csv.DictReader(fh))
+    atomic_write_text(out / "config.toml", cfg.to_toml())
+    teacher_q, student_q = q_function(teacher.eval()), q_function(student)
+    validation_teacher = visited_states(teacher_q, cfg.map, cfg.validation_states, VALIDATION_SEED)
+    bar = _progress(cfg, progress, c.updates)
+    t0 = time.perf_counter() - c.wall_time
+    last_ckpt = time.perf_counter()
+
+    def payload(full: bool) -> dict:
+        c.wall_time = time.perf_counter() - t0
+        p = {"kind": CHECKPOINT_KIND, "arch": student.arch, "model": student.state_dict(),
+             "config": cfg.to_dict(), "config_hash": cfg.hash(), "map": teacher_ck.get("map", {}),
+             "teacher": teacher_id, "counters": dataclasses.asdict(c),
+             "qnav_train": {"torch": str(torch.__version__)}}
+        if full:
+            p.update(optimizer=optimizer.state_dict(), rng=rng.bit_generator.state)
+        return p
+
+    huber = kl = float("nan")
+    collected: dict[int, float | None] = {}  # the behaviour's success rate in each round collected now
+    try:
+        for round_ in range(cfg.dagger_rounds + 1):
+            # ---- collect: the teacher's rollouts (round 0) or the student's (DAgger), labelled by the teacher
+            if round_ >= c.rounds_collected:
+                if bar is not None:
+                    bar.set_description(f"qnav distill: collecting round {round_}")
+                student.eval()
+                n = cfg.teacher_states if round_ == 0 else cfg.dagger_states
+                rows, stats = collect_round(cfg, round_, teacher_q, student_q, n)
+                collected[round_] = stats["success"]
+                _save_rows(_round_file(out, round_), rows)
+                buffer.add(rows)
+                c.rounds_collected, c.states_collected = round_ + 1, c.states_collected + len(rows)
+                save_checkpoint(ckpt_path, payload(True))
+            # ---- learn: minibatches from every kept state
+            if bar is not None:
+                bar.set_description(f"qnav distill: round {round_}")
+            student.train()
+            target = cfg.teacher_updates + round_ * cfg.dagger_updates
+            while c.updates < target:
+                frac = c.updates / max(1, cfg.total_updates)
+                for group in optimizer.param_groups:
+                    group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
+                rows = torch.from_numpy(buffer.rows[rng.integers(0, buffer.size, cfg.batch_size)])
+                loss, huber, kl = distill_loss(student(rows[:, :24]), rows[:, 24:], cfg)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                c.updates += 1
+                if bar is not None:
+                    bar.update(1)
+                    if c.updates % 100 == 0:
+                        bar.set_postfix_str(f"huber {huber:.4f} kl {kl:.4f}")
+                if cfg.checkpoint_every_s and time.perf_counter() - last_ckpt >= cfg.checkpoint_every_s:
+                    last_ckpt = time.perf_counter()
+                    save_checkpoint(ckpt_path, payload(True))
+            # ---- check: agreement on held-out states of the teacher's and the student's rollouts
+            if len(metrics) <= round_:
+                student.eval()
+                row = {"round": round_, "updates": c.updates, "states": buffer.size,
+                       "wall_time": round(time.perf_counter() - t0, 1), "huber": round(huber, 6), "kl": round(kl, 6),
+                       "agreement_teacher_visited": round(agreement_on(validation_teacher, student_q, teacher_q), 5),
+                       "agreement_student_visited": round(agreement_on(
+                           visited_states(student_q, cfg.map, cfg.validation_states, VALIDATION_SEED + 2**30),
+                           student_q, teacher_q), 5),
+                       "collect_success": collected.get(round_, "")}
+                metrics.append(row)
+                _write_csv(out / "metrics.csv", metrics)
+                if bar is not None:
+                    bar.write(f"round {round_}: {c.updates} updates, agreement {row['agreement_student_visited']:.4f} "
+                              f"(student's states) / {row['agreement_teacher_visited']:.4f} (teacher's)")
+                save_checkpoint(ckpt_path, payload(True))
+    finally:
+        if bar is not None:
+            bar.close()
+    # ---- the final figures: 100 000 held-out visited states each
+    student.eval()
+    agreement = {
+        "student_visited": agreement_on(visited_states(student_q, cfg.map, cfg.agreement_states), student_q,
+                                        teacher_q),
+        "teacher_visited": agreement_on(visited_states(teacher_q, cfg.map, cfg.agreement_states), student_q,
+                                        teacher_q),
+        "states": cfg.agreement_states, "seed": AGREEMENT_SEED, "n_balls": AGREEMENT_BALLS,
+        "scenarios": list(SCENARIOS), "guard": True,
+    }
+    wall = time.perf_counter() - t0
+    distillation = {"teacher": teacher_id, "agreement": agreement, "config_hash": cfg.hash(),
+                    "updates": c.updates, "states_collected": c.states_collected, "wall_time_s": round(wall, 1)}
+    final = payload(False) | {"distillation": distillation}
+    save_checkpoint(out / "student.pt", final)
+    save_checkpoint(ckpt_path, payload(True) | {"distillation": distillation})
+    summary = {"distillation": distillation, "counters": dataclasses.asdict(c), "wall_time_s": round(wall, 1),
+               "machine": machine_description(), "config": cfg.to_dict()}
+    atomic_write_json(out / "distill.json", summary)
+    return summary
+
+
+def _progress(cfg: DistillConfig, enabled: bool, initial: int):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        print("qnav distill: note: no progress bar (tqdm is not installed)", file=sys.stderr)
+        return None
+    return tqdm(total=cfg.total_updates, initial=initial, unit="upd", dynamic_ncols=True, desc="qnav distill")
+
+
+def summary_line(summary: dict) -> str:
+    d = summary["distillation"]
+    a = d["agreement"]
+    return (f"done: {d['updates']} updates on {d['states_collected']} collected states, {d['wall_time_s']:.0f} s; "
+            f"argmax agreement with the teacher {100 * a['student_visited']:.2f} % on {a['states']} states the "
+            f"student visited, {100 * a['teacher_visited']:.2f} % on the teacher's")
+
