@@ -21,7 +21,6 @@ import contextlib
 import hashlib
 import os
 import socket
-import sys
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -43,13 +42,23 @@ class ClusterError(QnavError):
     """A Ray address that is malformed or cannot be reached, Ray missing, or a task lost for good."""
 
 
+class _RayAction(argparse.Action):
+    """``--ray [ADDRESS]`` stores the address ('' when bare), ``--no-ray`` stores False."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if option_string == "--no-ray":
+            if values is not None:
+                parser.error(f"--no-ray takes no address (got {values!r})")
+            values = False
+        setattr(namespace, self.dest, "" if values is None else values)
+
+
 def add_ray_arguments(p: argparse.ArgumentParser, what: str) -> None:
-    """``--ray [ADDRESS]`` and ``--no-ray`` (read them with :func:`ray_address`)."""
-    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+    """``--ray [ADDRESS] / --no-ray`` (read it with :func:`ray_address`)."""
+    p.add_argument("--ray", "--no-ray", dest="ray", nargs="?", default=None, action=_RayAction, metavar="ADDRESS",
                    help=f"run {what} on Ray: `local` (a Ray for this machine), `auto` (the cluster this machine "
-                        f"is part of) or HEAD:PORT; bare --ray: ${ENV_VAR}, else auto (docs/cluster.md)")
-    p.add_argument("--no-ray", dest="ray", action="store_const", const=False,
-                   help=f"run on this machine even when ${ENV_VAR} is set")
+                        f"is part of) or HEAD:PORT; bare --ray: ${ENV_VAR}, else auto; --no-ray: here, even when "
+                        f"${ENV_VAR} is set (docs/cluster.md)")
 
 
 def ray_address(value: str | bool | None) -> str | None:
@@ -212,9 +221,3 @@ def _reachable(address: str, timeout_s: float = 5.0) -> None:
         raise ClusterError(f"cannot reach the Ray cluster at {address}: {reason} (is `ray start --head` "
                            "running there?)") from None
 
-
-def progress_printer(enabled: bool, prefix: str) -> Callable[[str], None] | None:
-    """A one-line-per-message progress callback on stderr (None when ``enabled`` is false)."""
-    if not enabled:
-        return None
-    return lambda message: print(f"{prefix}: {message}", file=sys.stderr, flush=True)

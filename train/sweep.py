@@ -61,7 +61,7 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     add_switch(p, "exact", True, "the cards' static episodes also against the exact optimum (needs scipy; default on)")
     p.add_argument("--resume", action="store_true",
                    help="keep the runs OUT already holds finished (same config, same card episodes); run the rest")
-    add_ray_arguments(p, "the runs (one task each)")
+    add_ray_arguments(p, "the runs, one task each,")
     add_quiet(p, "progress lines")
 
 
