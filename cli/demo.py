@@ -178,15 +178,15 @@ def _demo(
             f"model {model}",
             flush=True,
         )
-    run_parser = argparse.ArgumentParser(prog="qnav run")
-    add_run_arguments(run_parser)
-    run_args = run_parser.parse_args(  # `qnav run`'s own defaults, with the demo's few changes
-        ["--model", str(model), "--connect", f"udpout:127.0.0.1:{port}", "--max-steps", str(args.max_steps),
-         "--connect-timeout", "15", "--arm-timeout", "10"]
-    )
-    options = options_from_args(run_args, None if quiet else progress_printer())
-    options.arena_px = (float(world_map.width), float(world_map.height))
     try:
+        run_parser = argparse.ArgumentParser(prog="qnav run")
+        add_run_arguments(run_parser)
+        run_args = run_parser.parse_args(  # `qnav run`'s own defaults, with the demo's few changes
+            ["--model", str(model), "--connect", f"udpout:127.0.0.1:{port}", "--max-steps", str(args.max_steps),
+             "--connect-timeout", "15", "--arm-timeout", "10"]
+        )
+        options = options_from_args(run_args, None if quiet else progress_printer())
+        options.arena_px = (float(world_map.width), float(world_map.height))
         summary = drive(
             policy,
             f"udpout:127.0.0.1:{port}",

@@ -1,0 +1,482 @@
+"""``qnav bench autopilot``: drive a real autopilot SITL (ArduPilot Rover or PX4 SIH rover) with a model
+beside ``qnav sim --perception``, over scenarios across the map, and tabulate every drive.
+
+One autopilot process serves all drives (its EKF takes ~45 s to converge on ArduPilot). Per drive:
+
+1. a control link (the autopilot's spare port) drives the vehicle to the drive's start with plain GUIDED /
+   OFFBOARD position targets (the world is virtual, so it crosses the polygons freely), holds and disarms it;
+2. a perception component starts around the vehicle with the drive's scenario (six balls; static, or moving
+   at κ = 5 — the trained ratio, one ball step per B of travel);
+3. the runtime (``qnav run``'s loop, in this process) connects to the perception, checks the model against
+   it, engages (GUIDED or OFFBOARD, arm) and drives until an outcome;
+4. the control link watches the vehicle for :data:`SETTLE_S` after the end: how far it still moved.
+
+The same scenarios then run in ``qnav sim`` lockstep (the point robot of training), and the outcome
+agreement between the two is reported. Results go to ``OUT/drives.json`` and ``OUT/drives.md``.
+Nothing of the autopilot is in this repository: pass its binary (docs/runtime.md has the build notes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from qnav.core.cliargs import add_out_dir, add_quiet
+from qnav.core.errors import QnavError
+from qnav.core.fileio import atomic_write_text, machine_description
+from qnav.core.frames import MapFrame
+from qnav.core.shipped import shipped_model_path
+from qnav.link import protocol
+from qnav.link.link import MavlinkLink
+from qnav.link.protocol import RoverMode, mavlink
+
+#: How long the vehicle is watched after a drive ended (s): it must not keep moving.
+SETTLE_S = 6.0
+#: A vehicle that moved less than this (m) in the last second of the settle window has stopped.
+STILL_M = 0.25
+#: WP_RADIUS the harness sets on an ArduPilot Rover (m): below the runtime's 3 m carrot distance.
+ROVER_WP_RADIUS_M = 0.5
+#: How close (m) repositioning must bring the vehicle to a drive's start; the drive starts where it is.
+GOTO_TOLERANCE_M = 1.5
+#: WP_SPEED the harness sets (m/s): rover.parm's 5 m/s turns a car too wide for 3 m carrots near polygons.
+ROVER_WP_SPEED_MS = 2.0
+#: The harness approaches each start from this far behind it (m), along the start → goal line, so that a
+#: car-like vehicle begins the drive facing its goal as the point robot of training may.
+APPROACH_M = 4.0
+#: Map px of the autopilot's home (its EKF origin, LOCAL_NED 0, 0): the centre of the default map.
+HOME_PX = (300.0, 300.0)
+PX4_OFFBOARD = 6 << 16
+PX4_LOITER = (4 << 16) | (3 << 24)
+
+
+class AutopilotError(QnavError):
+    """The autopilot SITL could not be started or driven."""
+
+
+@dataclass
+class Drive:
+    """One drive's scenario and what happened."""
+
+    index: int
+    kind: str  # "static" | "moving"
+    seed: int
+    start_px: list[float]
+    goal_px: list[float]
+    balls_px: list[list[float]]
+    kappa: float
+    outcome: str = ""
+    world_outcome: str = ""
+    steps: int = 0
+    time_s: float = 0.0
+    latency_p50_us: float | None = None
+    latency_p99_us: float | None = None
+    over_budget: int = 0
+    #: Where the drive really began (repositioning stops within GOTO_TOLERANCE_M of the start).
+    actual_start_px: list[float] | None = None
+    moved_after_end_m: float | None = None
+    #: Metres moved in the last second of the settle window: ≈ 0 for a vehicle that stopped.
+    moved_last_second_m: float | None = None
+    mode_after_end: str = ""
+    lockstep_outcome: str = ""
+    world_steps: int = 0
+    reports: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------------------------------ autopilots
+class Autopilot:
+    """A SITL process and the two endpoints qnav uses: the perception's and the harness's control link."""
+
+    name = ""
+    perception_url = ""
+    control_url = ""
+
+    def __init__(self, binary: Path, workdir: Path):
+        if not binary.is_file() or not os.access(binary, os.X_OK):
+            raise AutopilotError(f"{binary}: not an executable autopilot SITL binary")
+        self.binary, self.workdir = binary, workdir
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+class ArduPilotRover(Autopilot):
+    """``ardurover --model rover`` with Tools/autotest/default_params/rover.parm; SERIAL1 (tcp 5762) for the
+    perception, SERIAL2 (tcp 5763) for the control link; ``--serial0 tcp:0`` so it does not wait on 5760."""
+
+    name = "ArduPilot Rover"
+    perception_url = "tcp:127.0.0.1:5762"
+    control_url = "tcp:127.0.0.1:5763"
+
+    def start(self) -> None:
+        tree = self.binary.resolve().parents[3]
+        parm = tree / "Tools" / "autotest" / "default_params" / "rover.parm"
+        if not parm.is_file():
+            raise AutopilotError(f"{parm}: missing (the binary should be build/sitl/bin/ardurover of its tree)")
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        cmd = [str(self.binary), "--model", "rover", "--speedup", "1", "--defaults", str(parm), "-I0",
+               "--serial0", "tcp:0", "-w"]
+        log = open(self.workdir / "autopilot.log", "w")  # noqa: SIM115 (the process keeps it)
+        self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT)
+
+
+class Px4Sih(Autopilot):
+    """PX4 SITL with the SIH Ackermann rover (no external simulator): the onboard link (it sends to UDP
+    14540) for the perception, the GCS link (to UDP 14550) for the control link."""
+
+    name = "PX4 SIH rover"
+    perception_url = "udpin:127.0.0.1:14540"
+    control_url = "udpin:127.0.0.1:14550"
+
+    def start(self) -> None:
+        rootfs = self.binary.resolve().parent.parent / "rootfs"
+        if not rootfs.is_dir():
+            raise AutopilotError(f"{rootfs}: missing (the binary should be build/px4_sitl_default/bin/px4)")
+        for stale in rootfs.glob("parameters*.bson"):
+            stale.unlink()
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ, PX4_SIM_MODEL="sihsim_rover_ackermann", PX4_SIMULATOR="sihsim")
+        log = open(self.workdir / "autopilot.log", "w")  # noqa: SIM115 (the process keeps it)
+        self.proc = subprocess.Popen([str(self.binary), "-d"], cwd=rootfs, env=env, stdout=log,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+AUTOPILOTS = {"ardupilot": ArduPilotRover, "px4": Px4Sih}
+
+
+# ------------------------------------------------------------------------------------------ control
+class Control:
+    """The harness's own link to the autopilot: repositioning between drives and watching after them."""
+
+    def __init__(self, url: str, frame: MapFrame, timeout_s: float = 120.0):
+        self.frame = frame
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.link = MavlinkLink(url, 255, 190)
+                break
+            except QnavError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(1.0)
+        self.autopilot = None
+        self.custom_mode = -1
+        self.armed = False
+        self.ne: tuple[float, float] | None = None
+        self.ekf_flags = 0
+        self.acks: dict[int, int] = {}
+        hb = self.link.encoder.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        while self.autopilot is None:
+            if time.monotonic() > deadline:
+                raise AutopilotError(f"no autopilot heartbeat on {url}")
+            self.link.send_one(hb)
+            self.poll(0.5)
+        for msg_id, us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000),
+                           (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1_000_000)):
+            self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, us, wait=False)
+        self.params: dict[str, float] = {}
+        if not self.px4:
+            # A Rover's guided target counts as reached within WP_RADIUS (3 m with rover.parm): the carrots are
+            # 3 m ahead, so with it at 3 m the rover would stop at each new carrot. Half a metre, as the recipe
+            # in docs/runtime.md says.
+            self.set_param("WP_RADIUS", ROVER_WP_RADIUS_M)
+            self.set_param("WP_SPEED", ROVER_WP_SPEED_MS)
+
+    def set_param(self, name: str, value: float, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.link.send_one(self.link.encoder.param_set_encode(1, 1, name.encode(), value,
+                                                                  mavlink.MAV_PARAM_TYPE_REAL32))
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                self.poll(0.1)
+                if abs(self.params.get(name, math.nan) - value) < 1e-4:
+                    return
+        raise AutopilotError(f"the autopilot did not take {name} = {value:g}")
+
+    def drain(self) -> None:
+        """Handle everything already waiting on the link (the backlog of a drive the harness sat out)."""
+        for _ in range(10_000):
+            batch = self.link.poll(0.0)
+            if not batch:
+                return
+            self._take(batch)
+
+    @property
+    def px4(self) -> bool:
+        return self.autopilot == mavlink.MAV_AUTOPILOT_PX4
+
+    def poll(self, timeout: float) -> None:
+        self._take(self.link.poll(timeout))
+
+    def _take(self, batch) -> None:
+        for inc in batch:
+            m = inc.msg
+            kind = m.get_type()
+            if m.get_srcComponent() != protocol.VEHICLE_COMPONENT_ID:
+                continue
+            if kind == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                self.autopilot, self.custom_mode = m.autopilot, m.custom_mode
+                self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            elif kind == "LOCAL_POSITION_NED" and math.isfinite(m.x) and math.isfinite(m.y):
+                self.ne = (float(m.x), float(m.y))
+            elif kind == "EKF_STATUS_REPORT":
+                self.ekf_flags = int(m.flags)
+            elif kind == "COMMAND_ACK":
+                self.acks[int(m.command)] = int(m.result)
+            elif kind == "PARAM_VALUE":
+                name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+                self.params[name.rstrip("\x00")] = float(m.param_value)
+
+    def command(self, command: int, *params: float, wait: bool = True, timeout: float = 2.0) -> int | None:
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.acks.pop(command, None)
+        self.link.send_one(self.link.encoder.command_long_encode(1, 1, command, 0, *p))
+        if not wait:
+            return None
+        deadline = time.monotonic() + timeout
+        while command not in self.acks and time.monotonic() < deadline:
+            self.poll(0.05)
+        return self.acks.get(command)
+
+    def setpoint(self, north: float, east: float) -> None:
+        self.link.send_one(self.link.encoder.set_position_target_local_ned_encode(
+            0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, protocol.SETPOINT_TYPE_MASK, north, east, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        ))
+
+    def set_mode(self, drive: bool) -> int | None:
+        flag = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.px4:
+            mode = PX4_OFFBOARD if drive else PX4_LOITER
+            return self.command(mavlink.MAV_CMD_DO_SET_MODE, flag, (mode >> 16) & 0xFF, (mode >> 24) & 0xFF)
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE, flag, RoverMode.GUIDED if drive else RoverMode.HOLD)
+
+    def goto(self, target_px: tuple[float, float], timeout_s: float = 120.0, tol_m: float = GOTO_TOLERANCE_M,
+             disarm: bool = True) -> None:
+        """Drive to map px ``target_px`` (streaming position targets); then hold and disarm there, or (not
+        ``disarm``) go straight on to the next target."""
+        north, east = (float(v) for v in self.frame.to_ned(np.asarray(target_px, dtype=np.float64)))
+        self.drain()
+        deadline = time.monotonic() + timeout_s
+        while self.ne is None and time.monotonic() < deadline:
+            self.poll(0.2)
+        last_try = -math.inf
+        while time.monotonic() < deadline:
+            self.setpoint(north, east)
+            self.poll(0.1)
+            if self.ne is not None and math.hypot(self.ne[0] - north, self.ne[1] - east) < tol_m:
+                break
+            if time.monotonic() - last_try > 2.0:  # (re)enter GUIDED/OFFBOARD and arm until it takes
+                last_try = time.monotonic()
+                self.set_mode(True)
+                if not self.armed:
+                    self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        else:
+            raise AutopilotError(f"the vehicle did not reach map px {target_px} within {timeout_s:g} s")
+        if not disarm:
+            return
+        self.set_mode(False)
+        settle = time.monotonic() + 2.0
+        while time.monotonic() < settle:
+            self.poll(0.1)
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+
+    def watch(self, seconds: float) -> tuple[float, float, str]:
+        """Over the next ``seconds``: (metres moved, metres moved in its last second, mode name) — a vehicle
+        that stopped has braked (the first figure) and then stands (the second ≈ 0)."""
+        self.drain()
+        track: list[tuple[float, tuple[float, float]]] = []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.poll(0.1)
+            if self.ne is not None:
+                track.append((time.monotonic(), self.ne))
+        if not track:
+            return math.nan, math.nan, protocol.mode_name(self.autopilot or 0, self.custom_mode)
+        (_, a), (t_end, b) = track[0], track[-1]
+        moved = max(math.hypot(p[0] - a[0], p[1] - a[1]) for _, p in track)
+        last = next(p for t, p in track if t >= t_end - 1.0)
+        return moved, math.hypot(b[0] - last[0], b[1] - last[1]), protocol.mode_name(self.autopilot or 0,
+                                                                                       self.custom_mode)
+
+    def close(self) -> None:
+        self.link.close()
+
+
+# ------------------------------------------------------------------------------------------ scenarios
+def drive_scenarios(n_static: int, n_moving: int, obstacles: int, seed: int, kappa: float) -> list[Drive]:
+    """Starts, goals and balls as training draws them (the held-out eval seeds), across the map."""
+    from qnav.sim.environment import SimEnvironment
+    from qnav.sim.scenario import Scenario
+
+    drives = []
+    for i in range(n_static + n_moving):
+        moving = i >= n_static
+        env = SimEnvironment(Scenario(map="default", seed=seed + i, obstacles=obstacles, kappa=0.0), record=False)
+        drives.append(Drive(i, "moving" if moving else "static", seed + i, env.pos.tolist(), env.goal.tolist(),
+                            env.balls.tolist(), kappa if moving else 0.0))
+    return drives
+
+
+def scenario_of(d: Drive):
+    from qnav.sim.scenario import Scenario
+
+    return Scenario(map="default", seed=d.seed, obstacles=len(d.balls_px), kappa=d.kappa, start=tuple(d.start_px),
+                    goal=tuple(d.goal_px), balls=tuple(tuple(b) for b in d.balls_px))
+
+
+def lockstep_outcome(policy, d: Drive) -> str:
+    """The same scenario with ``qnav sim``'s point robot in lockstep."""
+    from qnav.runtime.options import RunOptions
+    from qnav.runtime.run_cli import drive
+    from qnav.sim.sitl import SimConfig, VehicleSim
+
+    sim = VehicleSim(SimConfig(scenario=scenario_of(d).with_overrides(max_steps=300), mavlink="udpin:127.0.0.1:0",
+                               lockstep=True, lockstep_timeout_s=0.0)).start()
+    try:
+        summary = drive(policy, f"udpout:127.0.0.1:{sim.endpoint.rsplit(':', 1)[1]}", RunOptions(connect_timeout_s=20))
+    finally:
+        sim.stop()
+    return str(summary["outcome"])
+
+
+# ------------------------------------------------------------------------------------------ one drive
+def run_drive(policy, autopilot: Autopilot, control: Control, d: Drive, origin_ned, max_steps: int) -> None:
+    from qnav.runtime.options import RunOptions
+    from qnav.runtime.run_cli import drive
+    from qnav.sim.perception import PerceptionConfig, PerceptionSim
+
+    start, goal = np.asarray(d.start_px), np.asarray(d.goal_px)
+    heading = (goal - start) / max(1e-9, float(np.linalg.norm(goal - start)))
+    for attempt in range(3):  # a car that overshot may circle its target: approach again from behind
+        try:
+            control.goto(tuple(start - heading * APPROACH_M / control.frame.scale), disarm=False)
+            control.goto(tuple(d.start_px))
+            break
+        except AutopilotError:
+            if attempt == 2:
+                raise
+    here = control.frame.to_px(np.asarray(control.ne))
+    d.actual_start_px = [round(float(v), 2) for v in here]
+    perception = PerceptionSim(PerceptionConfig(
+        scenario=scenario_of(d), vehicle=autopilot.perception_url, mavlink="udpin:127.0.0.1:0",
+        map_origin_ned=origin_ned,
+    )).start()
+    t0 = time.monotonic()
+    try:
+        url = f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}"
+        summary = drive(policy, url, RunOptions(map_origin_ned=origin_ned, arm_timeout_s=120.0, connect_timeout_s=60.0,
+                                                max_steps=max_steps))
+        d.time_s = round(time.monotonic() - t0, 2)
+        moved, still, d.mode_after_end = control.watch(SETTLE_S)
+        d.moved_after_end_m, d.moved_last_second_m = round(moved, 3), round(still, 3)
+    finally:
+        snap = perception.snapshot()
+        perception.stop()
+    d.outcome, d.steps = str(summary["outcome"]), int(summary["steps"])
+    d.world_outcome, d.world_steps, d.reports = str(snap["outcome"]), int(snap["world_steps"]), int(snap["reports"])
+    lat = summary["latency_us"]["telemetry_in_to_setpoint_out"]
+    d.latency_p50_us, d.latency_p99_us = lat["p50"], lat["p99"]
+    d.over_budget = int(summary["misses"]["hold_over_budget"])
+    if summary.get("outcome_detail"):
+        d.notes.append(str(summary["outcome_detail"]))
+
+
+# ------------------------------------------------------------------------------------------ report
+def report(drives: list[Drive], autopilot: str, machine: str) -> str:
+    reached = sum(d.outcome == "goal" for d in drives)
+    moving_on = sum(d.moved_last_second_m is not None and not d.moved_last_second_m < STILL_M
+                    for d in drives if d.outcome not in ("goal", "max_steps"))
+    agree = sum((d.outcome == "goal") == (d.lockstep_outcome == "goal") for d in drives if d.lockstep_outcome)
+    compared = sum(bool(d.lockstep_outcome) for d in drives)
+    lines = [
+        f"{autopilot}: {reached}/{len(drives)} drives reached the goal "
+        f"({100.0 * reached / max(1, len(drives)):.1f} %); {moving_on} kept moving after an abnormal end; "
+        f"outcome agreement with `qnav sim` lockstep {agree}/{compared}. Machine: {machine}.",
+        "",
+        "| # | kind | start → goal (px) | outcome | lockstep | steps | time s | world steps | in→out p50 / p99 µs "
+        "| braked m / last s m | mode after |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for d in drives:
+        s, g = d.start_px, d.goal_px
+        lines.append(
+            f"| {d.index} | {d.kind} | ({s[0]:.0f}, {s[1]:.0f}) → ({g[0]:.0f}, {g[1]:.0f}) | {d.outcome} "
+            f"| {d.lockstep_outcome} | {d.steps} | {d.time_s:.1f} | {d.world_steps} "
+            f"| {d.latency_p50_us} / {d.latency_p99_us} | {d.moved_after_end_m} / {d.moved_last_second_m} "
+            f"| {d.mode_after_end} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--autopilot", choices=sorted(AUTOPILOTS), required=True, help="which SITL the binary is")
+    p.add_argument("--binary", required=True, metavar="PATH",
+                   help="the SITL binary (ArduPilot build/sitl/bin/ardurover, PX4 build/px4_sitl_default/bin/px4)")
+    p.add_argument("--model", metavar="FILE", help="model to drive with (default: the shipped one)")
+    p.add_argument("--static", type=int, default=20, metavar="N", help="drives with static balls (default 20)")
+    p.add_argument("--moving", type=int, default=10, metavar="N", help="drives with moving balls (default 10)")
+    p.add_argument("--kappa", type=float, default=5.0, help="ball step of the moving drives, px (default 5)")
+    p.add_argument("--obstacles", type=int, default=6, metavar="K", help="balls per drive (default 6)")
+    p.add_argument("--seed", type=int, default=1000, help="first scenario seed (default 1000)")
+    p.add_argument("--max-steps", type=int, default=900, metavar="N", help="runtime step limit (default 900)")
+    add_out_dir(p, "runs/autopilot", "drives.json, drives.md and the autopilot's log")
+    add_quiet(p, "progress lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    from qnav.runtime.run_cli import load_onnx_policy
+
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    model = args.model or shipped_model_path()
+    if model is None:
+        raise AutopilotError("no model: pass --model FILE (no shipped models/qnav-default.onnx here)")
+    policy = load_onnx_policy(str(model))
+    frame = MapFrame.for_map(600)
+    origin = (-(600.0 - HOME_PX[1]) * frame.scale, -HOME_PX[0] * frame.scale)
+    frame = MapFrame.for_map(600, offset_ne=origin)
+    drives = drive_scenarios(args.static, args.moving, args.obstacles, args.seed, args.kappa)
+    autopilot = AUTOPILOTS[args.autopilot](Path(args.binary), out / "sitl")
+    machine = machine_description(load=True)
+    autopilot.start()
+    control = None
+    try:
+        control = Control(autopilot.control_url, frame)
+        for d in drives:
+            try:
+                run_drive(policy, autopilot, control, d, origin, args.max_steps)
+            except QnavError as exc:
+                d.outcome, d.notes = "error", [str(exc)]
+            d.lockstep_outcome = lockstep_outcome(policy, d)
+            if not args.quiet:
+                print(f"drive {d.index} ({d.kind}): {d.outcome} in {d.steps} steps, {d.time_s:.1f} s; "
+                      f"lockstep {d.lockstep_outcome}; moved {d.moved_after_end_m} m after", flush=True)
+            atomic_write_text(out / "drives.json", json.dumps(
+                {"autopilot": autopilot.name, "machine": machine, "drives": [asdict(x) for x in drives]}, indent=1))
+    finally:
+        if control is not None:
+            control.close()
+        autopilot.stop()
+    text = report([d for d in drives if d.outcome], autopilot.name, machine)
+    atomic_write_text(out / "drives.md", text)
+    if not args.quiet:
+        print(text)
+    return 0
