@@ -358,7 +358,10 @@ def lockstep_outcome(policy, d: Drive) -> str:
 
 
 # ------------------------------------------------------------------------------------------ one drive
-def run_drive(policy, autopilot: Autopilot, control: Control, d: Drive, origin_ned, max_steps: int) -> None:
+def run_drive(
+    policy, autopilot: Autopilot, control: Control, d: Drive, origin_ned, max_steps: int, progress=None
+) -> dict:
+    """Reposition, drive ``d`` and watch the vehicle after; fills ``d`` and returns the run summary."""
     from qnav.runtime.options import RunOptions
     from qnav.runtime.run_cli import drive
     from qnav.sim.perception import PerceptionConfig, PerceptionSim
@@ -383,7 +386,7 @@ def run_drive(policy, autopilot: Autopilot, control: Control, d: Drive, origin_n
     try:
         url = f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}"
         summary = drive(policy, url, RunOptions(map_origin_ned=origin_ned, arm_timeout_s=120.0, connect_timeout_s=60.0,
-                                                max_steps=max_steps))
+                                                max_steps=max_steps, progress=progress))
         d.time_s = round(time.monotonic() - t0, 2)
         moved, still, d.mode_after_end = control.watch(SETTLE_S)
         d.moved_after_end_m, d.moved_last_second_m = round(moved, 3), round(still, 3)
@@ -397,6 +400,7 @@ def run_drive(policy, autopilot: Autopilot, control: Control, d: Drive, origin_n
     d.over_budget = int(summary["misses"]["hold_over_budget"])
     if summary.get("outcome_detail"):
         d.notes.append(str(summary["outcome_detail"]))
+    return summary
 
 
 # ------------------------------------------------------------------------------------------ report
@@ -441,6 +445,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_quiet(p, "progress lines")
 
 
+def session_frame() -> tuple[MapFrame, tuple[float, float]]:
+    """The map frame of a session: the autopilot's home (EKF origin) at map px :data:`HOME_PX`."""
+    scale = MapFrame.for_map(600).scale
+    origin = (-(600.0 - HOME_PX[1]) * scale, -HOME_PX[0] * scale)
+    return MapFrame.for_map(600, offset_ne=origin), origin
+
+
 def run(args: argparse.Namespace) -> int:
     from qnav.runtime.run_cli import load_onnx_policy
 
@@ -450,9 +461,7 @@ def run(args: argparse.Namespace) -> int:
     if model is None:
         raise AutopilotError("no model: pass --model FILE (no shipped models/qnav-default.onnx here)")
     policy = load_onnx_policy(str(model))
-    frame = MapFrame.for_map(600)
-    origin = (-(600.0 - HOME_PX[1]) * frame.scale, -HOME_PX[0] * frame.scale)
-    frame = MapFrame.for_map(600, offset_ne=origin)
+    frame, origin = session_frame()
     drives = drive_scenarios(args.static, args.moving, args.obstacles, args.seed, args.kappa)
     autopilot = AUTOPILOTS[args.autopilot](Path(args.binary), out / "sitl")
     machine = machine_description(load=True)

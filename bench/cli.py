@@ -15,6 +15,8 @@ SUBCOMMANDS = {
     "latency": ("qnav.bench.latency",
                 "per-step latency of the runtime: state build, inference, full step (p50/p99, ratios)"),
     "tables": ("qnav.bench.tables", "reproduce the paper's comparison tables (DQN vs sampling-based planners)"),
+    "hostile": ("qnav.bench.hostile",
+                "hostile and broken links at qnav sim and qnav run: fuzzing, floods, obstacle spam, a soak"),
     "autopilot": ("qnav.bench.autopilot",
                   "drive a real ArduPilot or PX4 SITL beside the perception component, tabulate every drive"),
     "cluster": ("qnav.bench.cluster_bench",

@@ -9,94 +9,18 @@ arrive complete, and the vehicle's state and parameters must be untouched.
 
 from __future__ import annotations
 
-import math
 import socket
-import struct
 
 import numpy as np
 import pytest
 from _sim_client import SimClient
-from qnav.link.protocol import mavlink
+from qnav.bench.hostile import hostile_datagrams, templates
 from qnav.sim.scenario import Scenario
 from qnav.sim.sitl import SimConfig, VehicleSim
 
 STEPS = 1000
 PER_STEP = 100
 SCENARIO = Scenario(map="default", obstacles=4, kappa=5.0, noise=True, seed=21)
-
-
-def _templates() -> list[bytes]:
-    """Valid frames to mutate: ours, other targets, other senders, NaN fields, MAVLink 1."""
-    out = []
-    for sysid, compid in ((255, 190), (1, 1), (42, 7), (0, 0)):
-        m = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        out += [
-            m.heartbeat_encode(6, 8, 0, 0, 0).pack(m),
-            m.command_long_encode(7, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(m),
-            m.command_long_encode(1, 9, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 15, 0, 0, 0, 0, 0).pack(m),
-            m.set_position_target_local_ned_encode(
-                0, 3, 1, 1, 0x0DF8, 5.0, 5.0, 0, 0, 0, 0, 0, 0, 0, 0, 0
-            ).pack(m),
-            m.param_set_encode(2, 1, b"SIM_KAPPA", 0.0, 9).pack(m),
-        ]
-    nan = math.nan
-    m = mavlink.MAVLink(None, srcSystem=200, srcComponent=1)
-    out += [  # addressed to the vehicle, but with NaN fields: must be refused
-        m.set_position_target_local_ned_encode(0, 1, 1, 1, 0x0DF8, nan, 5.0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(
-            m
-        ),
-        m.set_position_target_local_ned_encode(
-            0, 1, 1, 1, 0x0DF8, 5.0, math.inf, 0, 0, 0, 0, 0, 0, 0, 0, 0
-        ).pack(m),
-        m.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, nan, nan, 0, 0, 0, 0, 0).pack(m),
-        m.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, nan, nan, 0, 0, 0, 0, 0).pack(m),
-        m.command_long_encode(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, nan, nan, 0, 0, 0, 0, 0).pack(m),
-        m.command_int_encode(1, 1, 0, mavlink.MAV_CMD_DO_SET_MODE, 0, 0, nan, nan, 0, 0, 0, 0, 0).pack(m),
-        m.param_set_encode(1, 1, b"SIM_KAPPA", nan, 9).pack(m),
-        m.param_set_encode(1, 1, b"GUID_TIMEOUT", -math.inf, 9).pack(m),
-    ]
-    v1 = mavlink.MAVLink(None, srcSystem=9, srcComponent=9)
-    out.append(v1.heartbeat_encode(6, 8, 0, 0, 0).pack(v1, force_mavlink1=True))
-    return out
-
-
-def _unknown_id(rng: np.random.Generator) -> bytes:
-    payload = rng.bytes(int(rng.integers(0, 40)))
-    msgid = int(rng.integers(60000, 1 << 24))
-    header = struct.pack("<BBBBBBB", 0xFD, len(payload), 0, 0, 0, 255, 190) + msgid.to_bytes(3, "little")
-    return header + payload + rng.bytes(2)
-
-
-def hostile_datagrams(rng: np.random.Generator, n: int, templates: list[bytes]) -> list[bytes]:
-    out = []
-    for _ in range(n):
-        kind = int(rng.integers(0, 10))
-        t = templates[int(rng.integers(0, len(templates)))]
-        if kind == 0:  # random bytes
-            d = rng.bytes(int(rng.integers(1, 300)))
-        elif kind == 1:  # truncated frame
-            d = t[: int(rng.integers(1, len(t)))]
-        elif kind == 2:  # bad CRC / flipped bits
-            b = bytearray(t)
-            for _ in range(int(rng.integers(1, 4))):
-                b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
-            d = bytes(b)
-        elif kind == 3:  # unknown message id
-            d = _unknown_id(rng)
-        elif kind == 4:  # bad incompatibility flags / absurd length
-            b = bytearray(t)
-            if b[0] == 0xFD:
-                b[2] = int(rng.integers(2, 256))
-            b[1] = 255
-            d = bytes(b)
-        elif kind == 5:  # junk around a valid frame, several frames per datagram
-            d = rng.bytes(int(rng.integers(0, 30))) + t + b"\xfd" + rng.bytes(5) + t[: len(t) // 2]
-        elif kind == 6:  # oversized datagram, now and then
-            d = rng.bytes(int(rng.integers(1000, 4000)))
-        else:  # valid frames of other systems, or NaN fields for ours
-            d = t
-        out.append(d)
-    return out
 
 
 def _drive(with_garbage: bool) -> tuple[np.ndarray, np.ndarray, dict, VehicleSim]:
@@ -108,7 +32,7 @@ def _drive(with_garbage: bool) -> tuple[np.ndarray, np.ndarray, dict, VehicleSim
     hostile = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     hostile.bind(("127.0.0.1", 0))
     rng = np.random.default_rng(1234)
-    templates = _templates()
+    frames = templates()
     try:
         client.heartbeat()
         first = client.collect_step(after_ms=-1)
@@ -119,7 +43,7 @@ def _drive(with_garbage: bool) -> tuple[np.ndarray, np.ndarray, dict, VehicleSim
         sent = 0
         for k in range(STEPS):
             if with_garbage:
-                for d in hostile_datagrams(rng, PER_STEP, templates):
+                for d in hostile_datagrams(rng, PER_STEP, frames):
                     hostile.sendto(d, ("127.0.0.1", port))
                 sent += PER_STEP
             s = client.step_to(first.ne[0] + targets[k, 0], first.ne[1] + targets[k, 1], timeout=30.0)

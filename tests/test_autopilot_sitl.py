@@ -1,0 +1,87 @@
+"""The shipped model drives a real autopilot SITL beside the perception component (``qnav bench autopilot``'s
+harness): ArduPilot Rover where ``QNAV_ARDUPILOT_SITL=path/to/ardurover`` is given, PX4 SIH rover where
+``QNAV_PX4_SITL=path/to/px4`` is. Skipped otherwise (never in CI's way): the autopilots are built outside the
+repository (docs/runtime.md).
+
+Each drive: the vehicle repositioned to a start, six balls (static, or moving at the trained ratio), the
+runtime engaging the autopilot itself; asserted: the goal reached, the vehicle left holding and still.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from _runtime_helpers import model_path
+from qnav.bench import autopilot as ap
+from qnav.runtime.run_cli import load_onnx_policy
+
+ARDUPILOT = os.environ.get("QNAV_ARDUPILOT_SITL")
+PX4 = os.environ.get("QNAV_PX4_SITL")
+
+
+def _session(kind: str, binary: str, tmp_path: Path):
+    frame, origin = ap.session_frame()
+    autopilot = ap.AUTOPILOTS[kind](Path(binary), tmp_path / "sitl")
+    autopilot.start()
+    try:
+        control = ap.Control(autopilot.control_url, frame)
+    except BaseException:
+        autopilot.stop()
+        raise
+    return autopilot, control, origin
+
+
+def _drives_reach_their_goals(kind: str, binary: str, tmp_path: Path) -> None:
+    policy = load_onnx_policy(str(model_path()))
+    autopilot, control, origin = _session(kind, binary, tmp_path)
+    try:
+        for d in ap.drive_scenarios(2, 1, 6, 1000, 5.0):
+            ap.run_drive(policy, autopilot, control, d, origin, 900)
+            assert d.outcome == "goal" and d.world_outcome == "goal", (d.index, d.outcome, d.notes)
+            assert d.moved_last_second_m < ap.STILL_M and d.mode_after_end in ("HOLD", "AUTO.LOITER")
+    finally:
+        control.close()
+        autopilot.stop()
+
+
+@pytest.mark.timeout(1800)
+@pytest.mark.skipif(not ARDUPILOT, reason="set QNAV_ARDUPILOT_SITL=path/to/ardurover to drive ArduPilot Rover SITL")
+def test_ardupilot_rover_drives_to_the_goal_with_static_and_moving_balls(tmp_path):
+    _drives_reach_their_goals("ardupilot", ARDUPILOT, tmp_path)
+
+
+@pytest.mark.timeout(1800)
+@pytest.mark.skipif(not PX4, reason="set QNAV_PX4_SITL=path/to/px4 to drive PX4 SIH rover")
+def test_px4_sih_rover_drives_to_the_goal_with_static_and_moving_balls(tmp_path):
+    _drives_reach_their_goals("px4", PX4, tmp_path)
+
+
+@pytest.mark.timeout(1800)
+@pytest.mark.skipif(not PX4, reason="set QNAV_PX4_SITL=path/to/px4 to drive PX4 SIH rover")
+def test_px4_takeover_and_link_loss_stop_the_runtime(tmp_path):
+    """A pilot switching PX4 to AUTO.LOITER mid-drive ends the run (takeover, named as PX4 names it) and no
+    setpoint follows; PX4 killed mid-drive ends the next one as link_lost."""
+    policy = load_onnx_policy(str(model_path()))
+    autopilot, control, origin = _session("px4", PX4, tmp_path)
+    try:
+        first, second = ap.drive_scenarios(2, 0, 6, 1100, 5.0)
+
+        def take_over(p) -> None:
+            if p.step == 30:
+                control.set_mode(False)
+
+        summary = ap.run_drive(policy, autopilot, control, first, origin, 900, progress=take_over)
+        assert summary["outcome"] == "takeover" and "AUTO.LOITER" in summary["outcome_detail"]
+        assert first.mode_after_end == "AUTO.LOITER" and first.moved_last_second_m < ap.STILL_M
+
+        def kill(p) -> None:
+            if p.step == 30:
+                autopilot.proc.kill()
+
+        summary = ap.run_drive(policy, autopilot, control, second, origin, 900, progress=kill)
+        assert summary["outcome"] == "link_lost" and summary["failsafes"]["stale_holds"] >= 1
+    finally:
+        control.close()
+        autopilot.stop()
