@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from qnav.core.errors import QnavError
 
 MAX_UDP_PEERS = 8
+#: A ``tcpin:`` server keeps at most this many clients; more are accepted and closed at once.
+MAX_TCP_CLIENTS = 8
 #: UDP datagrams are filled with whole frames up to this size.
 MAX_DATAGRAM = 1400
 #: Datagrams read per socket and poll, so one flooding peer cannot starve the loop.
@@ -296,6 +298,7 @@ class TcpServerTransport(Transport):
         self._listener.setblocking(False)
         self.spec = EndpointSpec(spec.kind, spec.host, self._listener.getsockname()[1])
         self._clients: dict[socket.socket, tuple] = {}
+        self.refused_clients = 0
 
     def sockets(self) -> list[socket.socket]:
         return [self._listener, *self._clients]
@@ -305,6 +308,11 @@ class TcpServerTransport(Transport):
             try:
                 conn, addr = self._listener.accept()
             except OSError:
+                return []
+            if len(self._clients) >= MAX_TCP_CLIENTS:  # a peer cannot open sockets without bound
+                with contextlib.suppress(OSError):
+                    conn.close()
+                self.refused_clients += 1
                 return []
             conn.settimeout(2.0)
             self._clients[conn] = addr

@@ -22,9 +22,12 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.link import signing
-from qnav.link.endpoint import EndpointSpec, open_transport, parse_endpoint
+from qnav.link.endpoint import MAX_TCP_CLIENTS, EndpointSpec, open_transport, parse_endpoint
 from qnav.link.framing import MAX_PENDING, FrameScanner, LinkStats
 from qnav.link.tlog import TlogWriter
+
+#: Unfinished-frame buffers kept for stream peers before those of peers that are gone are dropped.
+MAX_STREAM_PEERS = 2 * MAX_TCP_CLIENTS
 
 
 @dataclass
@@ -122,6 +125,10 @@ class MavlinkLink:
         if not (transport.stream if stream is None else stream):
             self.scanner.scan(data, deliver, final=True)
             return
+        if peer not in self._pending and len(self._pending) >= MAX_STREAM_PEERS:
+            live = set(map(repr, transport.peers))  # forget peers that are gone (closed TCP clients)
+            for gone in [k for k in self._pending if repr(k) not in live]:
+                del self._pending[gone]
         buf = self._pending.setdefault(peer, bytearray())
         buf += data
         del buf[: self.scanner.scan(buf, deliver, final=False)]

@@ -66,6 +66,8 @@ from qnav.runtime.policy import OnnxPolicy
 from qnav.runtime.step import StepPlanner
 from qnav.runtime.telemetry import LatencyRecorder, Telemetry, finite
 
+#: The run summary keeps the first goal and at most this many in all (a GCS may change the goal without end).
+MAX_GOAL_RECORDS = 256
 #: The world's messages (taken only from :attr:`Companion.world_component`).
 _WORLD_IDS = frozenset(
     {
@@ -112,6 +114,7 @@ class Companion(VehicleHandshake):
         self.goal_source = "--goal" if options.goal_px is not None else None
         self.goal_radius = float(self.meta.goal_radius)
         self.goals: list[list] = []
+        self.goals_dropped = 0
         self.latency = LatencyRecorder()
         self.path: list[list] = []
         self.steps = 0
@@ -290,6 +293,9 @@ class Companion(VehicleHandshake):
         self.goal_source = source
         self._goal_event = False
         self.goals.append([self.steps, round(self.goal[0], 4), round(self.goal[1], 4), source])
+        if len(self.goals) > MAX_GOAL_RECORDS:  # the first goal and the newest ones are kept
+            del self.goals[1]
+            self.goals_dropped += 1
 
     def _send_setpoint(self, time_ms: int, x: float, y: float) -> bytes | None:
         """Pack and send a setpoint at map px (x, y) (not logged: callers log); never a non-finite one."""
@@ -500,6 +506,7 @@ class Companion(VehicleHandshake):
             "goal_px": None if self.goal is None else [round(self.goal[0], 4), round(self.goal[1], 4)],
             "goal_radius_px": self.goal_radius,
             "goals": self.goals,
+            "goals_dropped": self.goals_dropped,
             "obstacles": {
                 "max_tracked": self.max_tracked,
                 "max_trained": self.meta.max_trained_balls,

@@ -88,3 +88,31 @@ def test_a_stream_keeps_an_unfinished_frame_for_the_next_read():
     used = scanner.scan(b"\x00" + frame[:7], lambda m, f: got.append(f), final=False)
     assert used == 1 and got == []
     assert scanner.scan(frame, lambda m, f: got.append(f), final=False) == len(frame) and got == [frame]
+
+
+def test_a_tcp_server_keeps_a_bounded_number_of_clients():
+    import socket
+    import time
+
+    from qnav.link.endpoint import MAX_TCP_CLIENTS
+    from qnav.link.link import MavlinkLink
+
+    link = MavlinkLink("tcpin:127.0.0.1:0", 1, 1)
+    port = int(link.url.rsplit(":", 1)[1])
+    clients = []
+    try:
+        for _ in range(MAX_TCP_CLIENTS + 5):
+            c = socket.create_connection(("127.0.0.1", port))
+            clients.append(c)
+            c.sendall(b"\xfd\x09")  # half a frame each: a pending buffer per client
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and len(link.peers) < min(len(clients), MAX_TCP_CLIENTS) \
+                    and link.transport.refused_clients < len(clients) - MAX_TCP_CLIENTS:
+                link.poll(0.05)
+            link.poll(0.05)
+        assert len(link.peers) == MAX_TCP_CLIENTS and link.transport.refused_clients == 5
+        assert len(link._pending) <= MAX_TCP_CLIENTS
+    finally:
+        for c in clients:
+            c.close()
+        link.close()

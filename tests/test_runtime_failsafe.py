@@ -466,3 +466,19 @@ def test_the_world_is_taken_only_from_the_component_that_owns_it(policy):
         assert c.ignored_world_messages == 10 and "range_unknown_orientation" not in c.telemetry.sanitised
     finally:
         link.close()
+
+
+def test_the_goal_record_of_a_run_is_bounded(policy):
+    """A GCS may move the goal without end: the summary keeps the first goal and the newest ones."""
+    from qnav.link.link import MavlinkLink
+    from qnav.runtime.companion import MAX_GOAL_RECORDS, Companion
+
+    link = MavlinkLink("udpin:127.0.0.1:0", 1, 191)
+    try:
+        c = Companion(policy, link, RunOptions())
+        for k in range(3 * MAX_GOAL_RECORDS):
+            c._set_goal((100.0 + k % 300, 200.0), "gcs")
+        assert len(c.goals) == MAX_GOAL_RECORDS and c.goals[0][1] == 100.0
+        assert c.goals_dropped == 2 * MAX_GOAL_RECORDS and c.goals[-1][1] == 100.0 + (3 * MAX_GOAL_RECORDS - 1) % 300
+    finally:
+        link.close()

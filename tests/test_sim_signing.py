@@ -177,3 +177,17 @@ def test_forged_future_packet_does_not_lock_out_the_genuine_sender_of_the_sim(si
     good.collect_step(after_ms=-1)
     assert good.arm().result == mavlink.MAV_RESULT_ACCEPTED
     assert sim.snapshot()["signing"]["bad_signature"] == 1
+
+
+def test_signing_streams_are_bounded_and_only_a_correct_signature_adds_one():
+    """A peer cannot grow the verifier's per-stream table: forged or unsigned frames add nothing, and genuine
+    new streams beyond the bound push out the oldest (that stream then starts afresh within the window)."""
+    v = SignatureVerifier(KEY, max_streams=16)
+    now = signing.timestamp_now()
+    for link_id in range(200):
+        v.check(signed_frame(OTHER_KEY, link_id % 256, now + link_id))
+        v.check(unsigned_frame())
+    assert v.streams == {}
+    for k in range(100):
+        assert v.check(signed_frame(KEY, k % 256, now + k, sysid=1 + k // 256)) is Verdict.ACCEPTED
+    assert len(v.streams) == 16
