@@ -48,6 +48,9 @@ DEFAULT_BALL_MARGIN = 10.0
 DEVIATION_PX = 1e-3
 #: Obstacle slots with x below this hold the padding point, not a ball.
 _REAL_SLOT_X = S.PAD_POINT[0] / 2
+#: The state indices of the obstacle slots' x, and the action indices (the one-episode path's loops).
+_SLOT_X = tuple(range(S.OBSTACLES.start, S.OBSTACLES.stop, 2))
+_ACTIONS8 = tuple(range(model.N_ACTIONS))
 
 
 def _sensor_of(actions: np.ndarray) -> list[int]:
@@ -131,8 +134,7 @@ class LoopGuard:
         if one is None:
             one = self._one = _OneEpisode(self.horizon)
         x, y = state[0], state[1]
-        balls = [(state[k], state[k + 1]) for k in range(S.OBSTACLES.start, S.OBSTACLES.stop, 2)
-                 if state[k] > _REAL_SLOT_X]
+        balls = [(state[k], state[k + 1]) for k in _SLOT_X if state[k] > _REAL_SLOT_X]
         if one.last is not None and not one.uncertain:
             lx, ly, la = one.last
             mx, my = self._move_list[la]
@@ -141,17 +143,27 @@ class LoopGuard:
             elif balls:
                 before = one.last_balls
                 one.uncertain = any(b not in before for b in balls)
-        order = sorted(range(8), key=q.__getitem__, reverse=True)  # best first; stable: ties by index
-        best, best_rank = order[0], 4
-        for a in order:
-            rank = 2 * self._tabu(a, x, y, one.history) + (one.uncertain and self._unsafe(a, x, y, state, balls))
-            if rank < best_rank:
-                best, best_rank = a, rank
-                if rank == 0:
+        uncertain = one.uncertain
+        # The greedy action first (max: ties by index, like argmax); the rest are ranked only when it fails.
+        best = max(_ACTIONS8, key=q.__getitem__)
+        history = one.history
+        if (uncertain and self._unsafe(best, x, y, state, balls)) or self._tabu(best, x, y, history):
+            order = sorted(_ACTIONS8, key=q.__getitem__, reverse=True)  # best first; stable: ties by index
+            for a in order:  # the first action that is neither unsafe nor tabu
+                if not ((uncertain and self._unsafe(a, x, y, state, balls)) or self._tabu(a, x, y, history)):
+                    best = a
                     break
+            else:  # none: the least (tabu, unsafe), best Q first among equals
+                best_rank = 4
+                for a in order:
+                    rank = 2 * self._tabu(a, x, y, history) + (uncertain and self._unsafe(a, x, y, state, balls))
+                    if rank < best_rank:
+                        best, best_rank = a, rank
         one.history[self.head % self.horizon] = (x, y)
         self.head += 1
-        one.last, one.last_balls = (x, y, best), set(balls)
+        one.last = (x, y, best)
+        if not uncertain:  # the balls seen are compared only while the world still looks deterministic
+            one.last_balls = set(balls)
         return best
 
     def _tabu(self, action: int, x: float, y: float, history: list[tuple[float, float]]) -> bool:
