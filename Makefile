@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 QNAV   := $(VENV)/bin/qnav
 
-.PHONY: setup demo test bench lint model tables clean
+.PHONY: setup demo test bench lint model distilled tables clean
 
 setup: $(VENV)/.installed
 
@@ -30,6 +30,11 @@ model: setup          ## regenerate the shipped model from the committed config 
 	rm -rf runs/default
 	$(QNAV) train --config train/configs/fast.toml --out-dir runs/default
 	$(QNAV) card --run runs/default --out-dir models --name qnav-default --checkpoint best.pt
+
+distilled: setup      ## the distilled deployment model from the shipped paper-sized one, committed config and seed
+	rm -rf runs/distilled
+	$(QNAV) distill models/qnav-default.pt --config train/configs/distill.toml --out-dir runs/distilled
+	$(QNAV) card --run runs/distilled --out-dir models --name qnav-distilled --checkpoint student.pt
 
 tables: setup         ## the paper's comparison tables, full run (resumable: run again to continue)
 	$(QNAV) bench tables --resume --jobs 2 --out-dir runs/tables-full

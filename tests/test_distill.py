@@ -95,6 +95,23 @@ def test_the_committed_config_loads_and_documents_every_field(tmp_path):
         D.DistillConfig(width=0).validate()
 
 
+@pytest.mark.parametrize("depth", [2, 3])
+def test_a_pruned_start_of_the_teachers_width_is_the_teacher(depth):
+    teacher = DuelingQNet(40, relative_features=True, depth=depth)
+    states = (np.random.default_rng(1).random((500, 24)) * 600).astype(np.float32)
+    x = torch.from_numpy(states)
+    same = DuelingQNet(40, relative_features=True, depth=depth)
+    D.init_from_teacher(same, teacher, states)  # every unit kept (in another order): the same function
+    with torch.no_grad():
+        np.testing.assert_allclose(same(x).numpy(), teacher(x).numpy(), atol=1e-4)
+    narrow = DuelingQNet(30, relative_features=True, depth=depth)
+    D.init_from_teacher(narrow, teacher, states)
+    with torch.no_grad():
+        # the units left out enter at their mean: closer to the teacher than a fresh network
+        err = (narrow(x) - teacher(x)).abs().mean()
+        assert err < (DuelingQNet(30, relative_features=True, depth=depth)(x) - teacher(x)).abs().mean()
+
+
 def test_a_three_layer_network_exports_to_four_gemms_equal_to_torch(tmp_path):
     net = DuelingQNet(24, relative_features=True, depth=3)
     assert net.arch["depth"] == 3 and "depth" not in DuelingQNet(24).arch  # the paper's arch stays as it was

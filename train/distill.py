@@ -64,6 +64,8 @@ VALIDATION_SEED = 2**42 + 2**32
 AGREEMENT_BALLS = model.DEFAULT_BALLS
 #: Envs per scenario of the agreement rollouts.
 AGREEMENT_ENVS = 256
+#: Round-0 states whose teacher activations rank the hidden units of a pruned start.
+PRUNE_STATES = 200_000
 CHECKPOINT_KIND = "distilled"
 
 
@@ -76,6 +78,9 @@ class DistillConfig(TomlConfig):
     """Width of the student's hidden layers (the teacher's: 512)."""
     depth: int = 2
     """Number of the student's hidden layers (the teacher's: 2)."""
+    init: str = "pruned"
+    """The student's initial weights: "pruned" (the teacher's most important hidden units, see
+    :func:`init_from_teacher`; a student as deep as the teacher and at most as wide) or "random"."""
 
     # --- collection worlds -----------------------------------------------------------------------
     map: str = ""
@@ -112,7 +117,7 @@ class DistillConfig(TomlConfig):
     """States kept for training (first in, first out once full)."""
     teacher_updates: int = 40_000
     """Gradient updates after round 0."""
-    dagger_updates: int = 15_000
+    dagger_updates: int = 10_000
     """Gradient updates after each DAgger round."""
 
     # --- loss and optimiser ----------------------------------------------------------------------
@@ -126,9 +131,9 @@ class DistillConfig(TomlConfig):
     """Weight of the Huber loss on all eight Q-values."""
     huber_delta: float = 1.0
     """Huber threshold δ (Q units)."""
-    rank_weight: float = 1.0
+    rank_weight: float = 3.0
     """Weight of the ranking loss τ·KL(softmax(Q_t/τ) ‖ softmax(Q_s/τ))."""
-    temperature: float = 0.02
+    temperature: float = 0.01
     """Temperature τ of the ranking loss (Q units)."""
 
     # --- evaluation, checkpoints -----------------------------------------------------------------
@@ -146,6 +151,7 @@ class DistillConfig(TomlConfig):
     def validate(self) -> None:
         checks = [
             (self.width >= 1 and self.depth >= 1, "width and depth must be ≥ 1"),
+            (self.init in ("pruned", "random"), "init must be 'pruned' or 'random'"),
             (0 <= self.n_balls <= model.MAX_BALLS, f"n_balls must be in 0..{model.MAX_BALLS}"),
             (not self.ball_count_weights or (len(self.ball_count_weights) == self.n_balls + 1
                                              and all(math.isfinite(w) and w >= 0 for w in self.ball_count_weights)
@@ -224,6 +230,49 @@ def q_function(net: DuelingQNet):
             return net(torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32))).numpy()
 
     return q
+
+
+def init_from_teacher(student: DuelingQNet, teacher: DuelingQNet, states: np.ndarray) -> None:
+    """Start the student as the teacher with its less important hidden units removed.
+
+    In each hidden layer the ``width`` units with the largest spread of activation (std over ``states``)
+    times the norm of their outgoing weights are kept; a removed unit's mean activation is folded into the
+    next layer's bias, so the pruned network starts close to the teacher (docs/model.md, "Distillation").
+    """
+    depth = student.depth
+    width = student.arch["hidden"]
+    with torch.no_grad():
+        h = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)) @ teacher.in_weight + teacher.in_bias
+        acts = []
+        for i in range(1, depth + 1):
+            h = torch.relu(getattr(teacher, f"fc{i}")(h))
+            acts.append(h)
+        head = torch.cat([teacher.value.weight, teacher.advantage.weight])  # (9, H): what reads the last layer
+        keep = []
+        for i, a in enumerate(acts):
+            outgoing = getattr(teacher, f"fc{i + 2}").weight if i + 1 < depth else head
+            order = torch.argsort(a.std(dim=0) * outgoing.norm(dim=0), descending=True)
+            keep.append((order[:width], order[width:]))
+        prev: tuple | None = None  # (kept, dropped, mean activation of the dropped) of the layer below
+        for i in range(1, depth + 1):
+            src, dst = getattr(teacher, f"fc{i}"), getattr(student, f"fc{i}")
+            kept, dropped = keep[i - 1]
+            w, bias = src.weight[kept], src.bias[kept].clone()
+            if prev is not None:
+                bias += w[:, prev[1]] @ prev[2]
+                w = w[:, prev[0]]
+            dst.weight.copy_(w)
+            dst.bias.copy_(bias)
+            prev = (kept, dropped, acts[i - 1][:, dropped].mean(dim=0))
+        for name in ("value", "advantage"):
+            src, dst = getattr(teacher, name), getattr(student, name)
+            dst.weight.copy_(src.weight[:, prev[0]])
+            dst.bias.copy_(src.bias + src.weight[:, prev[1]] @ prev[2])
+
+
+def can_prune(cfg: DistillConfig, teacher: DuelingQNet) -> bool:
+    """Whether the student can start as the pruned teacher (as deep, at most as wide)."""
+    return cfg.depth == teacher.depth and cfg.width <= teacher.arch["hidden"]
 
 
 # ----------------------------------------------------------------------------- states
@@ -389,6 +438,9 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, out: str | Path, resum
     out = Path(out)
     teacher, teacher_ck, teacher_id = load_teacher(teacher_path)
     cfg = resolve_config(cfg, teacher_ck)
+    if cfg.init == "pruned" and not can_prune(cfg, teacher):
+        raise ConfigError(f"init 'pruned' needs a student as deep as the teacher ({teacher.depth}) and at most as "
+                          f"wide ({teacher.arch['hidden']}): --set init='\"random\"'")
     ckpt_path = out / "checkpoint.pt"
     if not resume and ckpt_path.exists():
         raise QnavError(f"{out} already holds a distillation run; use --resume or another --out-dir")
@@ -447,6 +499,8 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, out: str | Path, resum
                 n = cfg.teacher_states if round_ == 0 else cfg.dagger_states
                 rows, stats = collect_round(cfg, round_, teacher_q, student_q, n)
                 collected[round_] = stats["success"]
+                if round_ == 0 and cfg.init == "pruned":
+                    init_from_teacher(student, teacher, rows[:PRUNE_STATES, :24])
                 _save_rows(_round_file(out, round_), rows)
                 buffer.add(rows)
                 c.rounds_collected, c.states_collected = round_ + 1, c.states_collected + len(rows)
