@@ -209,6 +209,8 @@ def test_a_sweep_on_ray_writes_every_run_its_card_and_a_summary(ray_pool, tmp_pa
         assert card["seed"] == int(run[-1]) and card["env_steps"] == 2048 and card["eval"]["episodes"] == 6
         assert card["produced_by"].startswith("qnav sweep: qnav train")
     assert not [p for p in out.iterdir() if p.name.endswith(".partial")]
+    (tmp_path / "probe").mkdir()  # a run's folder has the mode of any folder made here
+    assert (out / "seed-0").stat().st_mode == (tmp_path / "probe").stat().st_mode
     summary = json.loads((out / "summary.json").read_text())
     assert [r["run"] for r in summary["runs"]] == ["seed-0", "seed-1"] and summary["best"] in ("seed-0", "seed-1")
     best = max(summary["runs"], key=lambda r: r["mean_success"])

@@ -133,7 +133,7 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                "--no-loop-guard evaluates the bare network")
     p.add_argument("--json", help="also write the results as JSON to this file")
     p.add_argument("--episodes-json", help="write per-episode records as JSON to this file")
-    add_ray_arguments(p, "the episodes, in chunks of --chunk-episodes (the same results as here),")
+    add_ray_arguments(p, "the episodes in chunks of --chunk-episodes (the same results as here)")
     p.add_argument("--chunk-episodes", type=int, default=None,
                    help="episodes per Ray task (default: two tasks per CPU of the cluster, at least 100 each)")
     add_quiet(p, "progress lines (with --ray)")

@@ -61,7 +61,7 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     add_switch(p, "exact", True, "the cards' static episodes also against the exact optimum (needs scipy; default on)")
     p.add_argument("--resume", action="store_true",
                    help="keep the runs OUT already holds finished (same config, same card episodes); run the rest")
-    add_ray_arguments(p, "the runs, one task each,")
+    add_ray_arguments(p, "every training run as one task")
     add_quiet(p, "progress lines")
 
 
@@ -177,7 +177,8 @@ def _pack(folder: Path) -> bytes:
 
 def _unpack(archive: bytes, dest: Path) -> None:
     """The run's folder at ``dest``, all at once (unpacked beside it, then renamed)."""
-    partial = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".partial", dir=dest.parent))
+    partial = dest.parent / f".{dest.name}.{os.getpid()}.{time.monotonic_ns()}.partial"
+    partial.mkdir()  # the mode of any folder made here (a temp folder's 0700 would be kept by the rename)
     try:
         with tarfile.open(fileobj=io.BytesIO(archive), mode="r") as tar:
             tar.extractall(partial, filter="data")

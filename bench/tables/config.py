@@ -136,7 +136,7 @@ def add_tables_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="reuse the environments a run with the same options already finished (OUT/partial/)",
     )
-    add_ray_arguments(parser, "the environments, one task each (--jobs unused),")
+    add_ray_arguments(parser, "every environment as one task (--jobs unused)")
 
 
 def config_from_args(args: argparse.Namespace) -> TablesConfig:
