@@ -87,6 +87,10 @@ class Drive:
     lockstep_outcome: str = ""
     world_steps: int = 0
     reports: int = 0
+    #: Metres the vehicle travelled while the world ran (world steps × 3 m, give or take one step).
+    travelled_m: float = 0.0
+    #: The perception's link to the vehicle (a connection string).
+    perception_url: str = ""
     notes: list[str] = field(default_factory=list)
 
 
@@ -144,6 +148,8 @@ class Px4Sih(Autopilot):
     name = "PX4 SIH rover"
     perception_url = "udpin:127.0.0.1:14540"
     control_url = "udpin:127.0.0.1:14550"
+    #: The onboard link the other way round: PX4 listens on 14580 and answers the sender.
+    perception_udpout = "udpout:127.0.0.1:14580"
 
     def start(self) -> None:
         rootfs = self.binary.resolve().parent.parent / "rootfs"
@@ -395,6 +401,8 @@ def run_drive(
         perception.stop()
     d.outcome, d.steps = str(summary["outcome"]), int(summary["steps"])
     d.world_outcome, d.world_steps, d.reports = str(snap["outcome"]), int(snap["world_steps"]), int(snap["reports"])
+    d.travelled_m = round(float(snap["travelled_px"]) * control.frame.scale, 2)
+    d.perception_url = autopilot.perception_url
     lat = summary["latency_us"]["telemetry_in_to_setpoint_out"]
     d.latency_p50_us, d.latency_p99_us = lat["p50"], lat["p99"]
     d.over_budget = int(summary["misses"]["hold_over_budget"])
@@ -415,15 +423,16 @@ def report(drives: list[Drive], autopilot: str, machine: str) -> str:
         f"({100.0 * reached / max(1, len(drives)):.1f} %); {moving_on} kept moving after an abnormal end; "
         f"outcome agreement with `qnav sim` lockstep {agree}/{compared}. Machine: {machine}.",
         "",
-        "| # | kind | start → goal (px) | outcome | lockstep | steps | time s | world steps | in→out p50 / p99 µs "
-        "| braked m / last s m | mode after |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| # | kind | start → goal (px) | outcome | lockstep | steps | time s | reports / world steps "
+        "| m per world step | in→out p50 / p99 µs | braked m / last s m | mode after |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d in drives:
         s, g = d.start_px, d.goal_px
         lines.append(
             f"| {d.index} | {d.kind} | ({s[0]:.0f}, {s[1]:.0f}) → ({g[0]:.0f}, {g[1]:.0f}) | {d.outcome} "
-            f"| {d.lockstep_outcome} | {d.steps} | {d.time_s:.1f} | {d.world_steps} "
+            f"| {d.lockstep_outcome} | {d.steps} | {d.time_s:.1f} | {d.reports} / {d.world_steps} "
+            f"| {d.travelled_m / d.world_steps if d.world_steps else float('nan'):.2f} "
             f"| {d.latency_p50_us} / {d.latency_p99_us} | {d.moved_after_end_m} / {d.moved_last_second_m} "
             f"| {d.mode_after_end} |"
         )
@@ -441,6 +450,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--obstacles", type=int, default=6, metavar="K", help="balls per drive (default 6)")
     p.add_argument("--seed", type=int, default=1000, help="first scenario seed (default 1000)")
     p.add_argument("--max-steps", type=int, default=900, metavar="N", help="runtime step limit (default 900)")
+    p.add_argument("--perception-link", choices=("udpin", "udpout"), default="udpin",
+                   help="PX4 only: the perception listens for PX4's onboard link (udpin:127.0.0.1:14540, "
+                        "default) or sends to it (udpout:127.0.0.1:14580)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the drives OUT/drives.json already holds (same scenarios), drive the rest")
     add_out_dir(p, "runs/autopilot", "drives.json, drives.md and the autopilot's log")
     add_quiet(p, "progress lines")
 
@@ -450,6 +464,23 @@ def session_frame() -> tuple[MapFrame, tuple[float, float]]:
     scale = MapFrame.for_map(600).scale
     origin = (-(600.0 - HOME_PX[1]) * scale, -HOME_PX[0] * scale)
     return MapFrame.for_map(600, offset_ne=origin), origin
+
+
+def _finished_drives(path: Path, drives: list[Drive]) -> dict[int, dict]:
+    """The drives a previous run of the same scenarios finished (index → fields), from its drives.json."""
+    try:
+        old = json.loads(path.read_text())["drives"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    scenario = ("kind", "seed", "start_px", "goal_px", "balls_px", "kappa")
+    by_index = {d.index: d for d in drives}
+    done = {}
+    for rec in old:
+        d = by_index.get(rec.get("index")) if isinstance(rec, dict) else None
+        if d is not None and rec.get("outcome") and rec.get("outcome") != "error" \
+                and all(rec.get(k) == getattr(d, k) for k in scenario):
+            done[d.index] = {k: v for k, v in rec.items() if k in vars(d)}
+    return done
 
 
 def run(args: argparse.Namespace) -> int:
@@ -464,12 +495,23 @@ def run(args: argparse.Namespace) -> int:
     frame, origin = session_frame()
     drives = drive_scenarios(args.static, args.moving, args.obstacles, args.seed, args.kappa)
     autopilot = AUTOPILOTS[args.autopilot](Path(args.binary), out / "sitl")
+    if args.perception_link == "udpout":
+        if not isinstance(autopilot, Px4Sih):
+            raise AutopilotError("--perception-link udpout: PX4 only (ArduPilot's perception link is TCP)")
+        autopilot.perception_url = autopilot.perception_udpout
+    done = _finished_drives(out / "drives.json", drives) if args.resume else {}
+    for d in drives:
+        if d.index in done:
+            vars(d).update(done[d.index])
+    todo = [d for d in drives if d.index not in done]
     machine = machine_description(load=True)
-    autopilot.start()
     control = None
+    if todo:
+        autopilot.start()
     try:
-        control = Control(autopilot.control_url, frame)
-        for d in drives:
+        if todo:
+            control = Control(autopilot.control_url, frame)
+        for d in todo:
             try:
                 run_drive(policy, autopilot, control, d, origin, args.max_steps)
             except QnavError as exc:

@@ -116,6 +116,8 @@ class PerceptionSim(SimService):
         #: Vehicle time (ms) of the first report while armed: the scenario clock's zero.
         self.engaged_ms: int | None = None
         self.world_steps = 0
+        #: The vehicle's travel while driving (px), in all and not yet spent on a world step.
+        self.travelled_px = 0.0
         self._travel_px = 0.0
         self.echoes_dropped = 0
         self.reports = 0
@@ -151,6 +153,7 @@ class PerceptionSim(SimService):
                 "vehicle_seen": self.vehicle_seen,
                 "vehicle_armed": self.vehicle_armed,
                 "world_steps": self.world_steps,
+                "travelled_px": self.travelled_px,
                 "stream_ack": self.stream_ack,
                 "stream_requests": self.stream_requests,
                 "outcome": self.env.current.outcome,
@@ -333,7 +336,9 @@ class PerceptionSim(SimService):
         reach = np.clip(delta, -model.B_GAIN, model.B_GAIN)
         if not np.array_equal(reach, delta):  # faster than one action per report: sweep the last reach only
             env.place_robot(q - reach)
-        self._travel_px += float(np.hypot(delta[0], delta[1]))
+        moved = float(np.hypot(delta[0], delta[1]))
+        self.travelled_px += moved
+        self._travel_px += moved
         balls_step = self._travel_px >= TRAVEL_PER_STEP_PX - 1e-6  # float32 positions: 3 × 10 px is a step
         if balls_step:  # one ball step per B of travel (a longer report carries the rest over)
             self._travel_px -= TRAVEL_PER_STEP_PX

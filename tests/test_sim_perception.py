@@ -80,6 +80,7 @@ def test_perception_publishes_the_world_around_the_external_vehicle(rig, tmp_pat
         world_steps.append(perception.snapshot()["world_steps"])
     # The balls step once per B = 30 px of the vehicle's travel: at the 3rd, 6th, 9th and 12th report.
     assert world_steps == [0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3, 4]
+    assert perception.snapshot()["travelled_px"] == pytest.approx(120.0, abs=0.01)
     for s in steps:
         assert len(s.ranges_cm) == 8 and len(s.obstacles) == 4 and s.goal is not None
         q = FRAME.to_px(s.ne)
