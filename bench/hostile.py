@@ -203,8 +203,8 @@ def fuzz_sim(n: int, per_step: int = 100, flood_every: int = 1000, seed: int = 1
             return {
                 "traj": np.array(traj), "balls": np.array(balls), "complete": complete, "sent": sent,
                 "finite": finite, "handler_errors": snap["handler_errors"], "link": snap["link"],
-                "state_same": (snap["params"] == before["params"] and snap["mode"] == before["mode"]
-                               and snap["armed"] == before["armed"]),
+                "state": {"params": snap["params"], "mode": snap["mode"], "armed": snap["armed"]},
+                "state_before": {"params": before["params"], "mode": before["mode"], "armed": before["armed"]},
                 "signing_rejected": snap["link"]["rejected_signing"],
             }
         finally:
@@ -220,9 +220,25 @@ def fuzz_sim(n: int, per_step: int = 100, flood_every: int = 1000, seed: int = 1
         "crashes": fuzzed["handler_errors"], "non_finite_out": not fuzzed["finite"],
         "trajectory_equal": bool(np.array_equal(fuzzed["traj"], clean["traj"])),
         "balls_equal": bool(np.array_equal(fuzzed["balls"], clean["balls"])),
-        "state_unchanged": fuzzed["state_same"], "complete_steps": fuzzed["complete"],
+        # The state a peer can set (parameters, mode, armed) at the end, against the clean run's at its end.
+        "state_unchanged": fuzzed["state"] == clean["state"],
+        "state_differences": _differences(clean["state"], fuzzed["state"]),
+        "state_changed_in_clean_run": _differences(clean["state_before"], clean["state"]),
+        "complete_steps": fuzzed["complete"],
         "link": fuzzed["link"],
     }
+
+
+def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The keys (dotted) whose values differ between two nested dicts, with both values."""
+    out = []
+    for k in sorted(set(a) | set(b), key=str):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _differences(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: {va!r} -> {vb!r}")
+    return out
 
 
 # ------------------------------------------------------------------------------------------ fuzz: runtime
