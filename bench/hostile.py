@@ -34,12 +34,15 @@ from pathlib import Path
 
 import numpy as np
 from qnav.core.cliargs import add_out_dir
+from qnav.core.errors import QnavError
 from qnav.core.fileio import atomic_write_json, machine_description
 from qnav.link.protocol import mavlink
 
 #: One flood datagram: the frame scanner's worst case before it scanned linearly (a magic byte and a zero
 #: length, 32 768 times over).
-FLOOD_DATAGRAM = b"\xfe\x00" * 32_768
+#: The largest UDP datagram over IPv4 carries 65 507 bytes; a larger one is refused by the sender's kernel.
+MAX_UDP_PAYLOAD = 65_507
+FLOOD_DATAGRAM = b"\xfe\x00" * (MAX_UDP_PAYLOAD // 2)
 #: A wrong signing key for the signed variants (the genuine peers use another).
 FORGED_KEY = bytes(range(32))
 
@@ -107,11 +110,11 @@ def _unknown_id(rng: np.random.Generator) -> bytes:
 
 
 def hostile_datagrams(rng: np.random.Generator, n: int, frames: list[bytes], flood_every: int = 0) -> list[bytes]:
-    """``n`` fuzzed datagrams from ``frames`` (see :func:`templates`); every ``flood_every``-th one (0: none)
-    a 64 KB ``FE 00`` flood datagram."""
+    """``n`` fuzzed datagrams from ``frames`` (see :func:`templates`); one in ``flood_every`` (0: none), drawn
+    at random, a 64 KB ``FE 00`` flood datagram."""
     out = []
-    for i in range(n):
-        if flood_every and i % flood_every == flood_every - 1:
+    for _ in range(n):
+        if flood_every and int(rng.integers(0, flood_every)) == 0:
             out.append(FLOOD_DATAGRAM)
             continue
         kind = int(rng.integers(0, 10))
@@ -176,7 +179,7 @@ def fuzz_sim(n: int, per_step: int = 100, flood_every: int = 1000, seed: int = 1
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
         rng = np.random.default_rng(seed)
         frames = templates(forged=True)
-        sent = 0
+        sent = floods = 0
         finite = True
         try:
             client.heartbeat()
@@ -190,6 +193,7 @@ def fuzz_sim(n: int, per_step: int = 100, flood_every: int = 1000, seed: int = 1
                 if hostile:
                     for d in hostile_datagrams(rng, per_step, frames, flood_every):
                         sock.sendto(d, ("127.0.0.1", port))
+                        floods += d is FLOOD_DATAGRAM
                     sent += per_step
                 s = client.step_to(first.ne[0] + targets[k, 0], first.ne[1] + targets[k, 1], timeout=60.0)
                 complete += len(s.ranges_cm) == 8 and len(s.obstacles) == 6 and s.goal is not None
@@ -201,7 +205,7 @@ def fuzz_sim(n: int, per_step: int = 100, flood_every: int = 1000, seed: int = 1
             finite &= _finite_telemetry(client.history)
             snap = sim.snapshot()
             return {
-                "traj": np.array(traj), "balls": np.array(balls), "complete": complete, "sent": sent,
+                "traj": np.array(traj), "balls": np.array(balls), "complete": complete, "sent": sent, "floods": floods,
                 "finite": finite, "handler_errors": snap["handler_errors"], "link": snap["link"],
                 "state": {"params": snap["params"], "mode": snap["mode"], "armed": snap["armed"]},
                 "state_before": {"params": before["params"], "mode": before["mode"], "armed": before["armed"]},
@@ -216,7 +220,8 @@ def fuzz_sim(n: int, per_step: int = 100, flood_every: int = 1000, seed: int = 1
     clean = drive(False)
     fuzzed = drive(True)
     return {
-        "what": "fuzz-sim", "datagrams": fuzzed["sent"], "steps": steps, "wall_s": round(time.monotonic() - t0, 1),
+        "what": "fuzz-sim", "datagrams": fuzzed["sent"], "flood_datagrams": fuzzed["floods"],
+        "steps": steps, "wall_s": round(time.monotonic() - t0, 1),
         "crashes": fuzzed["handler_errors"], "non_finite_out": not fuzzed["finite"],
         "trajectory_equal": bool(np.array_equal(fuzzed["traj"], clean["traj"])),
         "balls_equal": bool(np.array_equal(fuzzed["balls"], clean["balls"])),
@@ -264,7 +269,7 @@ def fuzz_runtime(n: int, per_step: int = 50, flood_every: int = 1000, seed: int 
     rng = np.random.default_rng(seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
-    counts = {"sent": 0, "crashes": 0, "non_finite_setpoints": 0}
+    counts = {"sent": 0, "floods": 0, "crashes": 0, "non_finite_setpoints": 0}
 
     def episode(index: int, fuzz: bool) -> tuple[str, list]:
         signed = index % 2 == 1
@@ -278,6 +283,7 @@ def fuzz_runtime(n: int, per_step: int = 50, flood_every: int = 1000, seed: int 
             if fuzz and peers and counts["sent"] < n:
                 for d in hostile_datagrams(rng, per_step, frames, flood_every):
                     sock.sendto(d, peers[0])
+                    counts["floods"] += d is FLOOD_DATAGRAM
                 counts["sent"] += per_step
 
         try:
@@ -300,7 +306,8 @@ def fuzz_runtime(n: int, per_step: int = 50, flood_every: int = 1000, seed: int 
         outcomes[outcome] = outcomes.get(outcome, 0) + 1
         episodes += 1
     sock.close()
-    return {"what": "fuzz-runtime", "datagrams": counts["sent"], "episodes": episodes, "outcomes": outcomes,
+    return {"what": "fuzz-runtime", "datagrams": counts["sent"], "flood_datagrams": counts["floods"],
+            "episodes": episodes, "outcomes": outcomes,
             "crashes": counts["crashes"], "non_finite_setpoints": counts["non_finite_setpoints"],
             "trajectories_as_clean": same, "wall_s": round(time.monotonic() - t0, 1)}
 
@@ -347,6 +354,8 @@ def flood(seconds: float = 10.0, per_second: int = 4) -> dict:
             count = 0
             while time.monotonic() < t_end:
                 count += sum(m.get_type() == "LOCAL_POSITION_NED" for m in client._read(t_end - time.monotonic()))
+            if flooder and not flooder.sent:
+                raise QnavError(f"the flood was never sent ({flooder.errors} send errors)")
             return count
         finally:
             stop.set()
@@ -365,7 +374,7 @@ class _Flooder(threading.Thread):
     def __init__(self, target, per_second: int, stop: threading.Event):
         super().__init__(daemon=True)
         self.target, self.period, self.stop = target, 1.0 / per_second, stop
-        self.sent = 0
+        self.sent = self.errors = 0
 
     def run(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -376,7 +385,7 @@ class _Flooder(threading.Thread):
                 sock.sendto(FLOOD_DATAGRAM, self.target)
                 self.sent += 1
             except OSError:
-                pass
+                self.errors += 1
             t += self.period
             self.stop.wait(max(0.0, t - time.monotonic()))
         sock.close()
@@ -416,6 +425,8 @@ def _run_holds(with_flood, per_second: int, episodes: int = 5) -> dict:
         total["stale"] += s["failsafes"]["stale_holds"]
         total["goals"] += s["outcome"] == "goal"
         total["flood_datagrams"] += sum(f.sent for f in flooders)
+    if with_flood and not total["flood_datagrams"]:
+        raise QnavError("the flood was never sent at the runtime")
     return total
 
 
