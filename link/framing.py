@@ -35,6 +35,7 @@ from qnav.link import signing
 from qnav.link.mavwire import (
     CHECKSUM_LEN,
     IFLAG_SIGNED,
+    MAGIC_V1,
     MAGIC_V2,
     SIGNATURE_LEN,
     frame_length,
@@ -46,7 +47,12 @@ from qnav.link.tlog import TlogWriter
 #: A stream buffer never needs more than this to hold one frame (a frame is at most 280 bytes); a peer that
 #: leaves more undecodable bytes pending has them dropped (counted as ``oversize`` and junk).
 MAX_PENDING = 4096
+#: Candidate frames (magic bytes) that may fail in one datagram or read before the rest of it is dropped as
+#: junk (counted ``abandoned``): a sender's datagram holds whole frames, so only garbage fails at all, and
+#: this caps what garbage can cost — a 64 KB datagram of ``FE 00`` is 32 753 candidates, ≈ 0.1 s of checks.
+MAX_FAILED_CANDIDATES = 64
 
+_MAGICS = frozenset({MAGIC_V1, MAGIC_V2})
 _CRC_EXTRA = {msgid: info.crc_extra for msgid, info in mavlink.mavlink_map.items()}
 
 
@@ -66,6 +72,8 @@ class LinkStats:
     rejected_signing: int = 0
     frames_out: int = 0
     send_errors: int = 0
+    #: Datagrams (or stream reads) whose rest was dropped after MAX_FAILED_CANDIDATES failed candidates.
+    abandoned: int = 0
     #: Frames not sent because the link had nobody to send to yet (a ``udpin:`` endpoint before its first
     #: peer); they are not in the tlog either.
     unsent_no_peer: int = 0
@@ -119,9 +127,15 @@ class FrameScanner:
         """
         stats = self.stats
         i, n = 0, len(buf)
+        failed = 0
         while i < n:
+            if failed > MAX_FAILED_CANDIDATES:  # garbage: what is left of it costs nothing more
+                stats.abandoned += 1
+                stats.junk_bytes += n - i
+                return n
             total = frame_length(buf, i)
             if total < 0:
+                failed += i < n and buf[i] in _MAGICS
                 nxt = next_magic(buf, i + 1)
                 stats.junk_bytes += nxt - i
                 i = nxt
@@ -136,6 +150,7 @@ class FrameScanner:
                     stats.unknown_ids += 1
                 else:
                     stats.bad_frames += 1
+                failed += 1
                 nxt = next_magic(buf, i + 1)
                 stats.junk_bytes += nxt - i
                 i = nxt
@@ -150,6 +165,7 @@ class FrameScanner:
                 msg = self._decoder.decode(bytearray(frame))
             except Exception:  # MAVError and anything else a hostile frame provokes
                 stats.bad_frames += 1
+                failed += 1
                 nxt = next_magic(buf, i + 1)
                 stats.junk_bytes += nxt - i
                 i = nxt

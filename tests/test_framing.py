@@ -9,7 +9,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.link import signing
-from qnav.link.framing import FrameScanner, LinkStats
+from qnav.link.framing import MAX_FAILED_CANDIDATES, FrameScanner, LinkStats
 
 
 def _frames(n: int = 3, key: bytes | None = None) -> list[bytes]:
@@ -42,7 +42,7 @@ def _scanner(**kw) -> tuple[FrameScanner, _CountingDecoder]:
 def test_good_frames_come_out_of_garbage_in_order():
     scanner, dec = _scanner()
     frames = _frames(3)
-    junk = b"\x00\x01" + b"\xfe\x00" * 50 + b"\xfd\x09\x00"  # magic bytes that start no frame
+    junk = b"\x00\x01" + b"\xfe\x00" * 30 + b"\xfd\x09\x00"  # magic bytes that start no frame: 31 candidates
     got = []
     used = scanner.scan(junk + frames[0] + junk + frames[1] + frames[2] + b"\xfd", lambda m, f: got.append(f), True)
     assert got == frames and dec.calls == 3
@@ -50,15 +50,25 @@ def test_good_frames_come_out_of_garbage_in_order():
     assert s.frames_in == 3 and s.truncated == 1 and s.junk_bytes == 2 * len(junk) + 1 and used > 0
 
 
-def test_a_flood_of_fe_00_is_never_decoded():
-    """64 KB of ``FE 00``: 32 768 candidate MAVLink 1 frames, each refused by its CRC without a decode, and the
-    scan moves from one magic byte to the next (cost linear in the datagram)."""
+def test_a_flood_of_fe_00_costs_a_bounded_number_of_checks_and_is_never_decoded():
+    """64 KB of ``FE 00``: 32 768 candidate MAVLink 1 frames. Each is refused by its CRC without a decode, the
+    scan moves from one magic byte to the next, and after MAX_FAILED_CANDIDATES failures the rest of the
+    datagram is junk: a frame hidden behind the flood goes too (a sender's datagram holds whole frames)."""
     scanner, dec = _scanner()
     flood = b"\xfe\x00" * 32_768
     got = []
     scanner.scan(flood + _frames(1)[0], lambda m, f: got.append(f), True)
-    assert dec.calls == 1 and len(got) == 1
-    assert scanner.stats.bad_frames == 32_767 and scanner.stats.junk_bytes == len(flood)
+    assert dec.calls == 0 and got == []
+    s = scanner.stats
+    assert s.bad_frames == MAX_FAILED_CANDIDATES + 1 and s.abandoned == 1
+    assert s.junk_bytes == len(flood) + len(_frames(1)[0])
+    # Below the cap, whatever the garbage, the good frames come out; the cap counts per datagram.
+    scanner, dec = _scanner()
+    frame = _frames(1)[0]
+    scanner.scan(b"\xfe\x00" * MAX_FAILED_CANDIDATES + frame, lambda m, f: got.append(f), True)
+    assert got == [frame] and scanner.stats.abandoned == 0
+    scanner.scan(b"\xfe\x00" * MAX_FAILED_CANDIDATES + frame, lambda m, f: got.append(f), True)
+    assert got == [frame, frame]
 
 
 def test_unwanted_frames_are_skipped_undecoded_and_unknown_ids_counted():
