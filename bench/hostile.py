@@ -448,30 +448,37 @@ def hostile_obstacles(count: int = 65_536) -> dict:
               for i in range(count)]
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sent = 0
-    sc = Scenario(seed=ev.EVAL_SEED, obstacles=6, kappa=5.0, max_steps=300)
-    sim = VehicleSim(SimConfig(scenario=sc, mavlink="udpin:127.0.0.1:0")).start()
-    per_step = 64 * 20  # 20 datagrams of 64 frames a step: all of them over the first ~50 steps
-
-    def at_step(p) -> None:
-        nonlocal sent
-        peers = sim.link.transport.peers
-        if peers and sent < count:
-            batch = frames[sent : sent + per_step]
-            for j in range(0, len(batch), 64):
-                sock.sendto(b"".join(batch[j : j + 64]), peers[0])
-            sent += len(batch)
-
+    per_step = 64 * 48  # 48 datagrams of 64 frames a step: all of them within ~22 steps
+    runs = []
     try:
-        s = drive(policy, f"udpout:127.0.0.1:{sim.endpoint.rsplit(':', 1)[1]}",
-                  RunOptions(progress=at_step, connect_timeout_s=20.0))
+        while sent < count:  # episodes of the held-out seeds until every message is sent
+            sc = Scenario(seed=ev.EVAL_SEED + len(runs), obstacles=6, kappa=5.0, max_steps=300)
+            sim = VehicleSim(SimConfig(scenario=sc, mavlink="udpin:127.0.0.1:0")).start()
+
+            def at_step(p, sim=sim) -> None:
+                nonlocal sent
+                peers = sim.link.transport.peers
+                if peers and sent < count:
+                    batch = frames[sent : sent + per_step]
+                    for j in range(0, len(batch), 64):
+                        sock.sendto(b"".join(batch[j : j + 64]), peers[0])
+                    sent += len(batch)
+
+            try:
+                runs.append(drive(policy, f"udpout:127.0.0.1:{sim.endpoint.rsplit(':', 1)[1]}",
+                                  RunOptions(progress=at_step, connect_timeout_s=20.0)))
+            finally:
+                sim.stop()
     finally:
         sock.close()
-        sim.stop()
-    lat = s["latency_us"]["telemetry_in_to_setpoint_out"]
-    return {"what": "obstacles", "sent": sent, "budget_ms": s["budget_ms"], "steps": s["steps"],
-            "outcome": s["outcome"], "step_p50_us": lat["p50"], "step_p99_us": lat["p99"], "step_max_us": lat["max"],
-            "over_budget": s["misses"]["hold_over_budget"], "max_tracked": s["obstacles"]["max_tracked"],
-            "evicted": s["sanitised"].get("obstacle_track_evicted", 0)}
+    lat = [s["latency_us"]["telemetry_in_to_setpoint_out"] for s in runs]
+    return {"what": "obstacles", "sent": sent, "episodes": len(runs), "budget_ms": runs[0]["budget_ms"],
+            "steps": sum(s["steps"] for s in runs), "outcomes": [s["outcome"] for s in runs],
+            "step_p50_us": max(x["p50"] for x in lat), "step_p99_us": max(x["p99"] for x in lat),
+            "step_max_us": max(x["max"] for x in lat),
+            "over_budget": sum(s["misses"]["hold_over_budget"] for s in runs),
+            "max_tracked": max(s["obstacles"]["max_tracked"] for s in runs),
+            "evicted": sum(s["sanitised"].get("obstacle_track_evicted", 0) for s in runs)}
 
 
 # ------------------------------------------------------------------------------------------ soak
