@@ -28,7 +28,6 @@ import socket
 import struct
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -342,23 +341,26 @@ def flood(seconds: float = 10.0, per_second: int = 4) -> dict:
         sim = VehicleSim(SimConfig(scenario=Scenario(obstacles=6, kappa=5.0), mavlink="udpin:127.0.0.1:0")).start()
         port = int(sim.endpoint.rsplit(":", 1)[1])
         client = SimClient(port)
-        stop = threading.Event()
-        flooder = _Flooder(("127.0.0.1", port), per_second, stop) if with_flood else None
+        flooder = None
         try:
             client.heartbeat()
             client.collect_step(after_ms=-1)
-            if flooder:
-                flooder.start()
+            if with_flood:
+                flooder = _Flooder(per_second)
+                flooder.aim(("127.0.0.1", port))
             client.drain(0.2)
             t_end = time.monotonic() + seconds
             count = 0
             while time.monotonic() < t_end:
                 count += sum(m.get_type() == "LOCAL_POSITION_NED" for m in client._read(t_end - time.monotonic()))
-            if flooder and not flooder.sent:
-                raise QnavError(f"the flood was never sent ({flooder.errors} send errors)")
+            if flooder:
+                flooder.stop()
+                if not flooder.sent:
+                    raise QnavError(f"the flood was never sent ({flooder.errors} send errors)")
             return count
         finally:
-            stop.set()
+            if flooder and flooder.proc.poll() is None:
+                flooder.proc.kill()
             client.close()
             sim.stop()
 
@@ -367,33 +369,73 @@ def flood(seconds: float = 10.0, per_second: int = 4) -> dict:
     return {"what": "flood", "seconds": seconds, "flood": f"{per_second} x 64 KB/s FE 00",
             "positions_clean": clean, "positions_flooded": flooded, "ratio": round(flooded / max(1, clean), 3),
             "run_clean": run_clean, "run_flooded": run_flooded,
-            "holds_from_flood": run_flooded["over_budget"] - run_clean["over_budget"]}
+            "holds_from_flood": run_flooded["holds_in_flood_steps"],
+            "holds_from_the_machine": run_flooded["over_budget"] - run_flooded["holds_in_flood_steps"]}
 
 
-class _Flooder(threading.Thread):
-    def __init__(self, target, per_second: int, stop: threading.Event):
-        super().__init__(daemon=True)
-        self.target, self.period, self.stop = target, 1.0 / per_second, stop
+#: A flood datagram sent this long before a step's telemetry arrived can still be in the runtime's way (ms).
+FLOOD_WINDOW_MS = 20.0
+
+
+class _Flooder:
+    """A flood from its own process (so that it takes nothing of the measured process's CPU or GIL):
+    ``per_second`` × :data:`FLOOD_DATAGRAM` to ``target``; the send times come back when it stops."""
+
+    def __init__(self, per_second: int):
+        self.proc = subprocess.Popen([sys.executable, "-m", "qnav.bench.hostile", "--flooder", str(per_second)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        if self.proc.stdout.readline().strip() != "ready":
+            raise QnavError("the flood process did not start")
+        self.aimed = False
         self.sent = self.errors = 0
+        self.sent_ns: list[int] = []  # perf_counter_ns (CLOCK_MONOTONIC, shared by processes) of each datagram
 
-    def run(self) -> None:
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-        t = time.monotonic()
-        while not self.stop.is_set():
-            try:
-                sock.sendto(FLOOD_DATAGRAM, self.target)
-                self.sent += 1
-            except OSError:
-                self.errors += 1
-            t += self.period
-            self.stop.wait(max(0.0, t - time.monotonic()))
-        sock.close()
+    def aim(self, target) -> None:
+        """Start flooding ``target`` (host, port)."""
+        self.proc.stdin.write(f"{target[0]} {target[1]}\n")
+        self.proc.stdin.flush()
+        self.aimed = True
+
+    def stop(self) -> None:
+        out, _ = self.proc.communicate(timeout=30)  # closing its stdin stops it; it prints what it sent
+        report = json.loads(out.strip().splitlines()[-1])
+        self.aimed = False
+        self.sent, self.errors, self.sent_ns = len(report["sent_ns"]), report["errors"], report["sent_ns"]
+
+
+def _flooder_main(per_second: int) -> None:
+    """The flood process: reads "HOST PORT", sends until its stdin closes, then prints its send times and
+    errors as JSON."""
+    import select
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+    sent_ns, errors, period = [], 0, 1.0 / per_second
+    print("ready", flush=True)
+    line = sys.stdin.readline().split()
+    if len(line) != 2:  # closed before it was aimed
+        print(json.dumps({"sent_ns": [], "errors": 0}), flush=True)
+        return
+    host, port = line[0], int(line[1])
+    t = time.monotonic()
+    while True:
+        try:
+            sock.sendto(FLOOD_DATAGRAM, (host, port))
+            sent_ns.append(time.perf_counter_ns())
+        except OSError:
+            errors += 1
+        t += period
+        ready, _, _ = select.select([sys.stdin], [], [], max(0.0, t - time.monotonic()))
+        if ready and not sys.stdin.readline():
+            break
+    print(json.dumps({"sent_ns": sent_ns, "errors": errors}), flush=True)
 
 
 def _run_holds(with_flood, per_second: int, episodes: int = 5) -> dict:
     """Over-budget holds and stale holds of real-time runs (sim speed-up 1), with or without the flood at the
-    runtime's socket."""
+    runtime's socket. A hold is the flood's when a flood datagram was sent during its step (from the
+    telemetry's receipt to the hold setpoint, plus :data:`FLOOD_WINDOW_MS` before it); the others are the
+    machine's (another process had the CPU) and counted apart."""
     from qnav.core.shipped import shipped_model_path
     from qnav.runtime.options import RunOptions
     from qnav.runtime.run_cli import drive, load_onnx_policy
@@ -402,29 +444,36 @@ def _run_holds(with_flood, per_second: int, episodes: int = 5) -> dict:
     from qnav.train import evaluate as ev
 
     policy = load_onnx_policy(str(shipped_model_path()))
-    total = {"steps": 0, "over_budget": 0, "stale": 0, "goals": 0, "flood_datagrams": 0}
+    total = {"steps": 0, "over_budget": 0, "stale": 0, "goals": 0, "flood_datagrams": 0, "holds_in_flood_steps": 0,
+             "holds": []}
     for i in range(episodes):
         sc = Scenario(seed=ev.EVAL_SEED + i, obstacles=6, kappa=5.0, max_steps=300)
         sim = VehicleSim(SimConfig(scenario=sc, mavlink="udpin:127.0.0.1:0")).start()
-        stop = threading.Event()
-        flooders: list[_Flooder] = []
+        flooders = [_Flooder(per_second)] if with_flood else []
+        holds_ns: list[tuple[int, float]] = []
 
-        def at_step(p, sim=sim, flooders=flooders, stop=stop) -> None:
-            if with_flood and not flooders and sim.link.transport.peers:
-                flooders.append(_Flooder(sim.link.transport.peers[0], per_second, stop))
-                flooders[0].start()
+        def at_step(p, sim=sim, flooders=flooders, holds_ns=holds_ns, i=i) -> None:
+            if p.action < 0:
+                holds_ns.append((time.perf_counter_ns(), p.latency_us))
+                total["holds"].append([i, p.step, round(p.latency_us)])
+            if flooders and not flooders[0].aimed and sim.link.transport.peers:
+                flooders[0].aim(sim.link.transport.peers[0])
 
         try:
             s = drive(policy, f"udpout:127.0.0.1:{sim.endpoint.rsplit(':', 1)[1]}",
                       RunOptions(progress=at_step, connect_timeout_s=20.0))
         finally:
-            stop.set()
+            for f in flooders:
+                f.stop()
             sim.stop()
         total["steps"] += s["steps"]
         total["over_budget"] += s["misses"]["hold_over_budget"]
         total["stale"] += s["failsafes"]["stale_holds"]
         total["goals"] += s["outcome"] == "goal"
         total["flood_datagrams"] += sum(f.sent for f in flooders)
+        sent_ns = [t for f in flooders for t in f.sent_ns]
+        total["holds_in_flood_steps"] += sum(
+            any(t - (lat_us * 1e3 + FLOOD_WINDOW_MS * 1e6) <= u <= t for u in sent_ns) for t, lat_us in holds_ns)
     if with_flood and not total["flood_datagrams"]:
         raise QnavError("the flood was never sent at the runtime")
     return total
@@ -591,3 +640,5 @@ def run(args: argparse.Namespace) -> int:
 if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--fuzzer":
     os.environ.setdefault("MAVLINK20", "1")
     _fuzzer_main(int(sys.argv[2]))
+elif __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--flooder":
+    _flooder_main(int(sys.argv[2]))
