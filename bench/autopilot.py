@@ -188,6 +188,7 @@ class Control:
         self.ne: tuple[float, float] | None = None
         self.ekf_flags = 0
         self.acks: dict[int, int] = {}
+        self.params: dict[str, float] = {}  # PX4 sends PARAM_VALUE unasked on its GCS link
         hb = self.link.encoder.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         while self.autopilot is None:
             if time.monotonic() > deadline:
@@ -197,7 +198,6 @@ class Control:
         for msg_id, us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000),
                            (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1_000_000)):
             self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, us, wait=False)
-        self.params: dict[str, float] = {}
         if not self.px4:
             # A Rover's guided target counts as reached within WP_RADIUS (3 m with rover.parm): the carrots are
             # 3 m ahead, so with it at 3 m the rover would stop at each new carrot. Half a metre, as the recipe
