@@ -531,10 +531,17 @@ def hostile_obstacles(count: int = 65_536) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ soak
+#: The soak's signing key (its signed episodes' sim and runtime share it; the fuzzer forges with another).
+SOAK_KEY = bytes(range(100, 132))
+
+
 def soak(episodes: int = 1000, speedup: float = 4.0, fuzz_per_second: int = 200) -> dict:
     """``episodes`` real-time episodes (fresh sim per held-out eval seed, speed-up ``speedup``) with a fuzzer
     process sending ``fuzz_per_second`` hostile datagrams a second at the sim and the runtime; success beside
-    ``qnav eval``'s on the same episodes, lost setpoints, and this process's RSS."""
+    ``qnav eval``'s on the same episodes, lost setpoints, and this process's RSS. As in
+    :func:`fuzz_runtime`, odd episodes run signed (everything of the fuzzer, forged signatures and valid frames
+    under the vehicle's name included, must be refused) and even ones unsigned (where a valid frame with the
+    vehicle's identity *is* the vehicle, so the fuzzer sends only invalid input under its name)."""
     from qnav.core.shipped import shipped_model_path
     from qnav.runtime.options import RunOptions
     from qnav.runtime.run_cli import drive, load_onnx_policy
@@ -548,27 +555,34 @@ def soak(episodes: int = 1000, speedup: float = 4.0, fuzz_per_second: int = 200)
     eval_summary, records = ev.evaluate(ev.guarded(policy, episodes).act, config, episodes, seed=ev.EVAL_SEED)
     fuzzer = subprocess.Popen([sys.executable, "-m", "qnav.bench.hostile", "--fuzzer", str(fuzz_per_second)],
                               stdin=subprocess.PIPE, text=True)
-    outcomes, agree, lost, rss = [], 0, 0, []
+    outcomes, agree, lost, rss, differing = [], 0, 0, [], []
     t0 = time.monotonic()
     try:
         for i in range(episodes):
+            signed = i % 2 == 1
             sc = Scenario(seed=ev.EVAL_SEED + i, obstacles=6, kappa=5.0, max_steps=config.max_steps)
-            sim = VehicleSim(SimConfig(scenario=sc, mavlink="udpin:127.0.0.1:0", speedup=speedup)).start()
+            sim = VehicleSim(SimConfig(scenario=sc, mavlink="udpin:127.0.0.1:0", speedup=speedup,
+                                       signing_key=SOAK_KEY if signed else None)).start()
             told = []
 
-            def at_step(p, sim=sim, told=told) -> None:
+            def at_step(p, sim=sim, told=told, signed=signed) -> None:
                 if not told and sim.link.transport.peers:
                     _host, port = sim.link.transport.peers[0][:2]
-                    fuzzer.stdin.write(f"{sim.endpoint.rsplit(':', 1)[1]} {port}\n")
+                    mode = "signed" if signed else "unsigned"
+                    fuzzer.stdin.write(f"{sim.endpoint.rsplit(':', 1)[1]} {port} {mode}\n")
                     fuzzer.stdin.flush()
                     told.append(port)
 
             try:
                 s = drive(policy, f"udpout:127.0.0.1:{sim.endpoint.rsplit(':', 1)[1]}",
-                          RunOptions(progress=at_step, connect_timeout_s=20.0))
+                          RunOptions(progress=at_step, connect_timeout_s=20.0),
+                          signing_key=SOAK_KEY if signed else None)
             finally:
                 sim.stop()
             outcome = sim.env.current.outcome
+            if outcome != records[i].outcome:
+                differing.append([i, "signed" if signed else "unsigned", outcome, records[i].outcome,
+                                  s["outcome"], s.get("outcome_detail", "")])
             outcomes.append(outcome)
             agree += (outcome == "goal") == (records[i].outcome == "goal")
             lost += s["misses"]["hold_over_budget"] + s["misses"]["hold_inference_failed"]
@@ -581,7 +595,8 @@ def soak(episodes: int = 1000, speedup: float = 4.0, fuzz_per_second: int = 200)
     base = rss[1][1] if len(rss) > 1 else rss[0][1]  # after warm-up (episode 50)
     return {"what": "soak", "episodes": len(outcomes), "speedup": speedup, "fuzz_per_second": fuzz_per_second,
             "success": round(success, 4), "eval_success": round(float(eval_summary["success"]), 4),
-            "per_episode_agreement": agree, "lost_setpoints": lost, "rss_kib": rss,
+            "per_episode_agreement": agree, "differing_episodes": differing[:50], "lost_setpoints": lost,
+            "rss_kib": rss,
             "rss_growth": round(rss[-1][1] / base - 1.0, 4), "wall_s": round(time.monotonic() - t0, 1)}
 
 
@@ -593,11 +608,15 @@ def _rss_kib() -> int:
 
 
 def _fuzzer_main(per_second: int) -> None:
-    """The soak's fuzzer process: reads "SIM_PORT RUN_PORT" lines and sends hostile datagrams to both."""
+    """The soak's fuzzer process: reads "SIM_PORT RUN_PORT signed|unsigned" lines and sends hostile datagrams
+    to both (the frame sets of :func:`fuzz_runtime`'s signed and unsigned episodes)."""
     import select
 
     rng = np.random.default_rng(2024)
-    frames = templates() + _vehicle_lookalikes(mavlink.MAVLink(None, srcSystem=1, srcComponent=1))
+    lookalikes = _vehicle_lookalikes(mavlink.MAVLink(None, srcSystem=1, srcComponent=1))
+    sets = {"signed": templates(forged=True) + lookalikes,
+            "unsigned": templates(senders=((255, 190), (42, 7))) + lookalikes}
+    frames = sets["unsigned"]
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     targets: list[tuple[str, int]] = []
     period = 1.0 / per_second
@@ -607,8 +626,9 @@ def _fuzzer_main(per_second: int) -> None:
             line = sys.stdin.readline()
             if not line:
                 return
-            a, b = line.split()
+            a, b, mode = line.split()
             targets = [("127.0.0.1", int(a)), ("127.0.0.1", int(b))]
+            frames = sets[mode]
         for t in targets:
             for d in hostile_datagrams(rng, 1, frames):
                 with contextlib.suppress(OSError):
