@@ -47,9 +47,15 @@ ROVER_WP_RADIUS_M = 0.5
 GOTO_TOLERANCE_M = 1.5
 #: WP_SPEED the harness sets (m/s): rover.parm's 5 m/s turns a car too wide for 3 m carrots near polygons.
 ROVER_WP_SPEED_MS = 2.0
+#: RO_SPEED_LIM the harness sets on a PX4 rover (m/s): its SIH Ackermann rover's default is 3.
+PX4_SPEED_LIM_MS = 2.0
 #: The harness approaches each start from this far behind it (m), along the start → goal line, so that a
 #: car-like vehicle begins the drive facing its goal as the point robot of training may.
 APPROACH_M = 4.0
+#: Scenarios whose start is closer than this (m) to an obstacle are skipped by default: the trained point robot
+#: moves 3 m in any direction at once, a car turns on a radius, and repositioning may miss the start by up to
+#: GOTO_TOLERANCE_M — a start nearer than that could begin inside the obstacle.
+START_CLEARANCE_M = 2.0
 #: Map px of the autopilot's home (its EKF origin, LOCAL_NED 0, 0): the centre of the default map.
 HOME_PX = (300.0, 300.0)
 PX4_OFFBOARD = 6 << 16
@@ -198,7 +204,10 @@ class Control:
         for msg_id, us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000),
                            (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1_000_000)):
             self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, us, wait=False)
-        if not self.px4:
+        if self.px4:
+            # The Ackermann rover cruises at RO_SPEED_LIM (3 m/s) toward each carrot; as slow as the Rover.
+            self.set_param("RO_SPEED_LIM", PX4_SPEED_LIM_MS)
+        else:
             # A Rover's guided target counts as reached within WP_RADIUS (3 m with rover.parm): the carrots are
             # 3 m ahead, so with it at 3 m the rover would stop at each new carrot. Half a metre, as the recipe
             # in docs/runtime.md says.
@@ -327,17 +336,29 @@ class Control:
 
 
 # ------------------------------------------------------------------------------------------ scenarios
-def drive_scenarios(n_static: int, n_moving: int, obstacles: int, seed: int, kappa: float) -> list[Drive]:
-    """Starts, goals and balls as training draws them (the held-out eval seeds), across the map."""
+def drive_scenarios(n_static: int, n_moving: int, obstacles: int, seed: int, kappa: float,
+                    start_clearance_px: float = 0.0) -> list[Drive]:
+    """Starts, goals and balls as training draws them, across the map, from seed ``seed`` on; a draw whose
+    start lies closer than ``start_clearance_px`` to a polygon, a wall or a ball's edge is skipped (its seed
+    with it), so that a car-like vehicle has room to turn and to miss its start by the repositioning
+    tolerance."""
+    from qnav.sim.clearance import static_clearance
     from qnav.sim.environment import SimEnvironment
     from qnav.sim.scenario import Scenario
 
-    drives = []
-    for i in range(n_static + n_moving):
-        moving = i >= n_static
-        env = SimEnvironment(Scenario(map="default", seed=seed + i, obstacles=obstacles, kappa=0.0), record=False)
-        drives.append(Drive(i, "moving" if moving else "static", seed + i, env.pos.tolist(), env.goal.tolist(),
-                            env.balls.tolist(), kappa if moving else 0.0))
+    drives: list[Drive] = []
+    s = seed
+    while len(drives) < n_static + n_moving:
+        moving = len(drives) >= n_static
+        env = SimEnvironment(Scenario(map="default", seed=s, obstacles=obstacles, kappa=0.0), record=False)
+        w = env.world
+        clear = float(static_clearance(env.pos[None], w.polys, w.map.width, w.map.height)[0])
+        if len(env.balls):
+            clear = min(clear, float(np.linalg.norm(env.balls - env.pos, axis=1).min()) - w.config.ball_radius)
+        if clear >= start_clearance_px:
+            drives.append(Drive(len(drives), "moving" if moving else "static", s, env.pos.tolist(),
+                                env.goal.tolist(), env.balls.tolist(), kappa if moving else 0.0))
+        s += 1
     return drives
 
 
@@ -450,6 +471,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--obstacles", type=int, default=6, metavar="K", help="balls per drive (default 6)")
     p.add_argument("--seed", type=int, default=1000, help="first scenario seed (default 1000)")
     p.add_argument("--max-steps", type=int, default=900, metavar="N", help="runtime step limit (default 900)")
+    p.add_argument("--start-clearance", type=float, default=START_CLEARANCE_M, metavar="M",
+                   help=f"skip drawn scenarios whose start is closer than M metres to a polygon, wall or ball "
+                        f"(default {START_CLEARANCE_M:g}: a car needs room to turn; 0 keeps every draw)")
     p.add_argument("--perception-link", choices=("udpin", "udpout"), default="udpin",
                    help="PX4 only: the perception listens for PX4's onboard link (udpin:127.0.0.1:14540, "
                         "default) or sends to it (udpout:127.0.0.1:14580)")
@@ -467,19 +491,21 @@ def session_frame() -> tuple[MapFrame, tuple[float, float]]:
 
 
 def _finished_drives(path: Path, drives: list[Drive]) -> dict[int, dict]:
-    """The drives a previous run of the same scenarios finished (index → fields), from its drives.json."""
+    """The drives a previous run finished on the same scenarios (index here → its fields), from its
+    drives.json; a drive is matched by its scenario, whatever its index there."""
     try:
         old = json.loads(path.read_text())["drives"]
     except (OSError, ValueError, KeyError, TypeError):
         return {}
     scenario = ("kind", "seed", "start_px", "goal_px", "balls_px", "kappa")
-    by_index = {d.index: d for d in drives}
     done = {}
     for rec in old:
-        d = by_index.get(rec.get("index")) if isinstance(rec, dict) else None
-        if d is not None and rec.get("outcome") and rec.get("outcome") != "error" \
-                and all(rec.get(k) == getattr(d, k) for k in scenario):
-            done[d.index] = {k: v for k, v in rec.items() if k in vars(d)}
+        if not isinstance(rec, dict) or rec.get("outcome") in (None, "", "error", "interrupted"):
+            continue
+        for d in drives:
+            if d.index not in done and all(rec.get(k) == getattr(d, k) for k in scenario):
+                done[d.index] = {k: v for k, v in rec.items() if k in vars(d) and k != "index"}
+                break
     return done
 
 
@@ -493,7 +519,8 @@ def run(args: argparse.Namespace) -> int:
         raise AutopilotError("no model: pass --model FILE (no shipped models/qnav-default.onnx here)")
     policy = load_onnx_policy(str(model))
     frame, origin = session_frame()
-    drives = drive_scenarios(args.static, args.moving, args.obstacles, args.seed, args.kappa)
+    drives = drive_scenarios(args.static, args.moving, args.obstacles, args.seed, args.kappa,
+                             args.start_clearance / frame.scale)
     autopilot = AUTOPILOTS[args.autopilot](Path(args.binary), out / "sitl")
     if args.perception_link == "udpout":
         if not isinstance(autopilot, Px4Sih):

@@ -37,7 +37,7 @@ def _drives_reach_their_goals(kind: str, binary: str, tmp_path: Path) -> None:
     policy = load_onnx_policy(str(model_path()))
     autopilot, control, origin = _session(kind, binary, tmp_path)
     try:
-        for d in ap.drive_scenarios(2, 1, 6, 1000, 5.0):
+        for d in ap.drive_scenarios(2, 1, 6, 1000, 5.0, ap.START_CLEARANCE_M / 0.1):
             ap.run_drive(policy, autopilot, control, d, origin, 900)
             assert d.outcome == "goal" and d.world_outcome == "goal", (d.index, d.outcome, d.notes)
             assert d.moved_last_second_m < ap.STILL_M and d.mode_after_end in ("HOLD", "AUTO.LOITER")
@@ -66,7 +66,7 @@ def test_px4_takeover_and_link_loss_stop_the_runtime(tmp_path):
     policy = load_onnx_policy(str(model_path()))
     autopilot, control, origin = _session("px4", PX4, tmp_path)
     try:
-        first, second = ap.drive_scenarios(2, 0, 6, 1100, 5.0)
+        first, second = ap.drive_scenarios(2, 0, 6, 1100, 5.0, ap.START_CLEARANCE_M / 0.1)
 
         def take_over(p) -> None:
             if p.step == 30:
