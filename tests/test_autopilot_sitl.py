@@ -85,3 +85,34 @@ def test_px4_takeover_and_link_loss_stop_the_runtime(tmp_path):
     finally:
         control.close()
         autopilot.stop()
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.skipif(not PX4, reason="set QNAV_PX4_SITL=path/to/px4 to drive PX4 SIH rover")
+def test_a_model_for_another_scale_is_refused_beside_px4(tmp_path, capsys):
+    """The perception component owns the SIM_* parameters, so the runtime's scale check runs beside PX4 too:
+    one line, exit 2, and PX4 is never armed."""
+    from qnav.cli.main import main
+    from qnav.sim.perception import PerceptionConfig, PerceptionSim
+    from test_runtime_errors import modified_model
+
+    path = modified_model(tmp_path, px_to_m=0.2)
+    autopilot, control, origin = _session("px4", PX4, tmp_path)
+    try:
+        d = ap.drive_scenarios(1, 0, 6, 1200, 5.0, ap.START_CLEARANCE_M / 0.1)[0]
+        perception = PerceptionSim(PerceptionConfig(
+            scenario=ap.scenario_of(d), vehicle=autopilot.perception_url, mavlink="udpin:127.0.0.1:0",
+            map_origin_ned=origin)).start()
+        try:
+            url = f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}"
+            code = main(["run", "--model", path, "--connect", url, "--map-origin-ned", str(origin[0]), str(origin[1]),
+                         "--connect-timeout", "60", "--quiet"])
+            err = capsys.readouterr().err.strip()
+        finally:
+            perception.stop()
+        assert code == 2 and err.startswith("qnav run: error: ") and "m/px" in err and "\n" not in err
+        control.poll(1.0)
+        assert control.autopilot is not None and not control.armed
+    finally:
+        control.close()
+        autopilot.stop()
