@@ -135,7 +135,7 @@ class FrameScanner:
                 return n
             total = frame_length(buf, i)
             if total < 0:
-                failed += i < n and buf[i] in _MAGICS
+                failed += buf[i] in _MAGICS  # a magic byte whose header no MAVLink version defines
                 nxt = next_magic(buf, i + 1)
                 stats.junk_bytes += nxt - i
                 i = nxt
