@@ -43,6 +43,9 @@ SETTLE_S = 6.0
 STILL_M = 0.25
 #: WP_RADIUS the harness sets on an ArduPilot Rover (m): below the runtime's 3 m carrot distance.
 ROVER_WP_RADIUS_M = 0.5
+#: PX4: after reaching a start, the target is kept until the vehicle moved less than STILL_M per second over this
+#: long (s).
+SETTLE_STILL_S = 1.0
 #: How close (m) repositioning must bring the vehicle to a drive's start; the drive starts where it is.
 GOTO_TOLERANCE_M = 1.5
 #: WP_SPEED the harness sets (m/s): rover.parm's 5 m/s turns a car too wide for 3 m carrots near polygons.
@@ -307,11 +310,31 @@ class Control:
             raise AutopilotError(f"the vehicle did not reach map px {target_px} within {timeout_s:g} s")
         if not disarm:
             return
+        if self.px4:  # stopped in OFFBOARD at the target, then disarmed there (not via AUTO.LOITER)
+            self._settle_at(north, east)
+            self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+            return
         self.set_mode(False)
         settle = time.monotonic() + 2.0
         while time.monotonic() < settle:
             self.poll(0.1)
         self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+
+    def _settle_at(self, north: float, east: float, timeout_s: float = 8.0) -> None:
+        """Keep the target until the vehicle stands (PX4's Ackermann rover rolls on past the tolerance, and its
+        AUTO.LOITER manoeuvres back toward the loiter point: it stops only in OFFBOARD at the target)."""
+        end = time.monotonic() + timeout_s
+        history: list[tuple[float, tuple[float, float]]] = []
+        while time.monotonic() < end:
+            self.setpoint(north, east)
+            self.poll(0.1)
+            now = time.monotonic()
+            if self.ne is not None:
+                history.append((now, self.ne))
+            recent = [ne for t, ne in history if t >= now - SETTLE_STILL_S]
+            if history and history[0][0] <= now - SETTLE_STILL_S and \
+                    math.dist(recent[0], recent[-1]) < STILL_M * SETTLE_STILL_S:
+                return
 
     def watch(self, seconds: float) -> tuple[float, float, str]:
         """Over the next ``seconds``: (metres moved, metres moved in its last second, mode name) — a vehicle
