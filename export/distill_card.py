@@ -151,6 +151,12 @@ def render_markdown(card: dict) -> str:
     ag = checks["agreement"]
     rows.append(f"| argmax agreement, {a['states']:,} states the student visits | {100 * a['student_visited']:.2f} % "
                 f"| | ≥ {100 * MIN_AGREEMENT:.0f} % | {ok(ag)} |")
+    if "detail" in a:  # split by how clearly the teacher prefers its action (train/distill.py, agreement_detail)
+        dd = a["detail"]["student_visited"]
+        rows.append(f"| … on the {100 * dd['clear_share']:.1f} % of them where the teacher's best two Q differ by "
+                    f"≥ {dd['clear_gap_q']:g} | {100 * dd['clear']:.2f} % | | (reported) | |")
+        rows.append(f"| teacher's Q given up by the student's action, mean / p99 | {dd['regret_mean']:.4f} / "
+                    f"{dd['regret_p99']:.4f} | | (reported) | |")
     lines = [
         f"# Model card: {card['name']}",
         "",

@@ -180,6 +180,9 @@ def test_the_card_of_a_distilled_run(run, teacher, tmp_path):
     assert card["acceptance"]["meets_bar"] == all(c["ok"] for c in checks.values())
     md = (tmp_path / "tiny.md").read_text()
     assert "24-16-16-8" in md and card["teacher"]["sha256"][:16] in md and "argmax agreement" in md
+    detail = card["agreement"]["detail"]["student_visited"]
+    assert detail["all"] == card["agreement"]["student_visited"] and 0 <= detail["clear_share"] <= 1
+    assert "teacher's best two Q differ by" in md and "given up by the student's action" in md
     assert OnnxPolicy(tmp_path / "tiny.onnx").metadata.distillation["teacher"]["sha256"] == card["teacher"]["sha256"]
 
 
@@ -223,3 +226,12 @@ def test_bad_input_is_a_one_line_error(teacher, tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert "Traceback" not in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
         assert words in r.stderr, (words, r.stderr)
+
+
+def test_agreement_is_split_by_how_clearly_the_teacher_prefers_its_action():
+    teacher = np.array([[1.0, 1.01, 0.0], [2.0, 0.0, 0.0], [0.0, 0.0, 3.0], [5.0, 4.0, 0.0]])
+    student = np.array([[1.0, 0.5, 0.0], [2.0, 0.0, 0.0], [0.0, 1.0, 0.5], [5.0, 4.0, 0.0]])
+    d = D.agreement_detail(student, teacher, clear_gap=0.05)
+    assert d["all"] == 0.5  # the near-tie (0.01 apart) and a clear preference are missed
+    assert d["clear_share"] == 0.75 and abs(d["clear"] - 2 / 3) < 1e-12
+    assert abs(d["regret_mean"] - (0.01 + 3.0) / 4) < 1e-12

@@ -67,6 +67,9 @@ AGREEMENT_ENVS = 256
 #: Round-0 states whose teacher activations rank the hidden units of a pruned start.
 PRUNE_STATES = 200_000
 CHECKPOINT_KIND = "distilled"
+#: A teacher gap (best minus second-best Q) from which the teacher clearly prefers its action (Q units; the
+#: shipped teacher's mean |Q| is ≈ 14): :func:`agreement_detail` reports the agreement on those states apart.
+CLEAR_GAP_Q = 0.05
 
 
 @dataclass
@@ -355,6 +358,23 @@ def agreement_on(states: np.ndarray, student_q, teacher_q) -> float:
     return argmax_agreement(student_q(states), teacher_q(states))
 
 
+def agreement_detail(q_student: np.ndarray, q_teacher: np.ndarray, clear_gap: float = CLEAR_GAP_Q) -> dict:
+    """Argmax agreement split by how clearly the teacher prefers its action, and what a disagreement costs.
+
+    ``clear``: the agreement on the states where the teacher's best two Q-values differ by at least
+    ``clear_gap`` (``clear_share`` of them); on the others the teacher is close to indifferent and either
+    action serves. ``regret_mean`` / ``regret_p99``: the teacher's Q given up by taking the student's action.
+    """
+    a_s, a_t = np.argmax(q_student, axis=1), np.argmax(q_teacher, axis=1)
+    top2 = np.sort(q_teacher, axis=1)[:, -2:]
+    clear = (top2[:, 1] - top2[:, 0]) >= clear_gap
+    regret = q_teacher.max(axis=1) - q_teacher[np.arange(len(q_teacher)), a_s]
+    return {"all": float(np.mean(a_s == a_t)),
+            "clear": float(np.mean((a_s == a_t)[clear])) if clear.any() else 1.0,
+            "clear_share": float(np.mean(clear)), "clear_gap_q": clear_gap,
+            "regret_mean": float(regret.mean()), "regret_p99": float(np.quantile(regret, 0.99))}
+
+
 # ----------------------------------------------------------------------------- the kept states
 class StateBuffer:
     """The kept (state, teacher Q) rows, first in first out once full."""
@@ -548,11 +568,14 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, out: str | Path, resum
             bar.close()
     # ---- the final figures: 100 000 held-out visited states each
     student.eval()
+    detail = {}
+    for who, q in (("student_visited", student_q), ("teacher_visited", teacher_q)):
+        states = visited_states(q, cfg.map, cfg.agreement_states)
+        detail[who] = agreement_detail(student_q(states), teacher_q(states))
     agreement = {
-        "student_visited": agreement_on(visited_states(student_q, cfg.map, cfg.agreement_states), student_q,
-                                        teacher_q),
-        "teacher_visited": agreement_on(visited_states(teacher_q, cfg.map, cfg.agreement_states), student_q,
-                                        teacher_q),
+        "student_visited": detail["student_visited"]["all"],
+        "teacher_visited": detail["teacher_visited"]["all"],
+        "detail": detail,
         "states": cfg.agreement_states, "seed": AGREEMENT_SEED, "n_balls": AGREEMENT_BALLS,
         "scenarios": list(SCENARIOS), "guard": True,
     }
@@ -584,5 +607,7 @@ def summary_line(summary: dict) -> str:
     a = d["agreement"]
     return (f"done: {d['updates']} updates on {d['states_collected']} collected states, {d['wall_time_s']:.0f} s; "
             f"argmax agreement with the teacher {100 * a['student_visited']:.2f} % on {a['states']} states the "
-            f"student visited, {100 * a['teacher_visited']:.2f} % on the teacher's")
+            f"student visited, {100 * a['teacher_visited']:.2f} % on the teacher's"
+            + (f" ({100 * a['detail']['student_visited']['clear']:.2f} % where the teacher's best two Q differ by "
+               f"≥ {a['detail']['student_visited']['clear_gap_q']:g})" if "detail" in a else ""))
 
