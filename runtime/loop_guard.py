@@ -148,17 +148,15 @@ class LoopGuard:
         best = max(_ACTIONS8, key=q.__getitem__)
         history = one.history
         if (uncertain and self._unsafe(best, x, y, state, balls)) or self._tabu(best, x, y, history):
-            order = sorted(_ACTIONS8, key=q.__getitem__, reverse=True)  # best first; stable: ties by index
-            for a in order:  # the first action that is neither unsafe nor tabu
-                if not ((uncertain and self._unsafe(a, x, y, state, balls)) or self._tabu(a, x, y, history)):
-                    best = a
-                    break
-            else:  # none: the least (tabu, unsafe), best Q first among equals
-                best_rank = 4
-                for a in order:
-                    rank = 2 * self._tabu(a, x, y, history) + (uncertain and self._unsafe(a, x, y, state, balls))
-                    if rank < best_rank:
-                        best, best_rank = a, rank
+            # The first action, best Q first (stable: ties by index), that is neither tabu nor unsafe; if none
+            # is, the least (tabu, unsafe).
+            best_rank = 4
+            for a in sorted(_ACTIONS8, key=q.__getitem__, reverse=True):
+                rank = 2 * self._tabu(a, x, y, history) + (uncertain and self._unsafe(a, x, y, state, balls))
+                if rank < best_rank:
+                    best, best_rank = a, rank
+                    if rank == 0:
+                        break
         one.history[self.head % self.horizon] = (x, y)
         self.head += 1
         one.last = (x, y, best)

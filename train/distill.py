@@ -369,7 +369,7 @@ def agreement_detail(q_student: np.ndarray, q_teacher: np.ndarray, clear_gap: fl
     top2 = np.sort(q_teacher, axis=1)[:, -2:]
     clear = (top2[:, 1] - top2[:, 0]) >= clear_gap
     regret = q_teacher.max(axis=1) - q_teacher[np.arange(len(q_teacher)), a_s]
-    return {"all": float(np.mean(a_s == a_t)),
+    return {"all": argmax_agreement(q_student, q_teacher),
             "clear": float(np.mean((a_s == a_t)[clear])) if clear.any() else 1.0,
             "clear_share": float(np.mean(clear)), "clear_gap_q": clear_gap,
             "regret_mean": float(regret.mean()), "regret_p99": float(np.quantile(regret, 0.99))}
