@@ -101,6 +101,8 @@ class Drive:
     #: The perception's link to the vehicle (a connection string).
     perception_url: str = ""
     notes: list[str] = field(default_factory=list)
+    #: The vehicle's reported positions while the world ran (px, 0.1 px), as the perception saw them.
+    path_px: list[list[float]] = field(default_factory=list)
 
 
 # ------------------------------------------------------------------------------------------ autopilots
@@ -409,9 +411,11 @@ def lockstep_outcome(policy, d: Drive) -> str:
 
 # ------------------------------------------------------------------------------------------ one drive
 def run_drive(
-    policy, autopilot: Autopilot, control: Control, d: Drive, origin_ned, max_steps: int, progress=None
+    policy, autopilot: Autopilot, control: Control, d: Drive, origin_ned, max_steps: int, progress=None,
+    guard: dict | None = None,
 ) -> dict:
-    """Reposition, drive ``d`` and watch the vehicle after; fills ``d`` and returns the run summary."""
+    """Reposition, drive ``d`` and watch the vehicle after; fills ``d`` and returns the run summary.
+    ``guard``: RunOptions margins (``guard_margin_px``, ``ball_margin_px``) other than qnav run's defaults."""
     from qnav.runtime.options import RunOptions
     from qnav.runtime.run_cli import drive
     from qnav.sim.perception import PerceptionConfig, PerceptionSim
@@ -436,7 +440,7 @@ def run_drive(
     try:
         url = f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}"
         summary = drive(policy, url, RunOptions(map_origin_ned=origin_ned, arm_timeout_s=120.0, connect_timeout_s=60.0,
-                                                max_steps=max_steps, progress=progress))
+                                                max_steps=max_steps, progress=progress, **(guard or {})))
         d.time_s = round(time.monotonic() - t0, 2)
         moved, still, d.mode_after_end = control.watch(SETTLE_S)
         d.moved_after_end_m, d.moved_last_second_m = round(moved, 3), round(still, 3)
@@ -446,6 +450,7 @@ def run_drive(
     d.outcome, d.steps = str(summary["outcome"]), int(summary["steps"])
     d.world_outcome, d.world_steps, d.reports = str(snap["outcome"]), int(snap["world_steps"]), int(snap["reports"])
     d.travelled_m = round(float(snap["travelled_px"]) * control.frame.scale, 2)
+    d.path_px = [[round(x, 1), round(y, 1)] for x, y in snap["path_px"]]
     d.perception_url = autopilot.perception_url
     lat = summary["latency_us"]["telemetry_in_to_setpoint_out"]
     d.latency_p50_us, d.latency_p99_us = lat["p50"], lat["p99"]
@@ -456,6 +461,37 @@ def run_drive(
 
 
 # ------------------------------------------------------------------------------------------ report
+def plot_drives(drives: list[Drive], path: Path, title: str) -> Path:
+    """``drives.png``: one panel per drive — the map, the balls where they began, the goal and the path the
+    vehicle drove as the perception saw it; a red cross where a drive collided."""
+    from qnav.core.maps import load_map
+    from qnav.sim import render
+
+    plt = render.pyplot()
+    world_map = load_map("default")
+    cols = min(6, max(1, len(drives)))
+    rows = (len(drives) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.8 * rows + 0.4), squeeze=False)
+    for ax in axes.flat[len(drives):]:
+        ax.axis("off")
+    for ax, d in zip(axes.flat, drives, strict=False):
+        render.draw_map(ax, world_map, d.balls_px, ticks=False)
+        render.draw_goal(ax, d.goal_px)
+        pts = np.asarray(d.path_px, dtype=np.float64).reshape(-1, 2)
+        start = d.actual_start_px or d.start_px
+        ax.plot(*start, "o", color="black", ms=4, zorder=6)
+        if len(pts):
+            ax.plot(pts[:, 0], pts[:, 1], "-", color=render.PATH_COLOR, lw=1.2, zorder=5)
+            if d.outcome == "collision":
+                ax.plot(*pts[-1], "x", color="red", ms=9, mew=2.5, zorder=7)
+        note = f" ({d.notes[0]})" if d.notes and d.outcome != "goal" else ""
+        ax.set_title(f"#{d.index} {d.kind} {d.outcome}{note}", fontsize=8,
+                     color="black" if d.outcome == "goal" else "red")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return render.save_png(fig, path)
+
+
 def report(drives: list[Drive], autopilot: str, machine: str) -> str:
     reached = sum(d.outcome == "goal" for d in drives)
     moving_on = sum(d.moved_last_second_m is not None and not d.moved_last_second_m < STILL_M
@@ -500,10 +536,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perception-link", choices=("udpin", "udpout"), default="udpin",
                    help="PX4 only: the perception listens for PX4's onboard link (udpin:127.0.0.1:14540, "
                         "default) or sends to it (udpout:127.0.0.1:14580)")
+    p.add_argument("--guard-margin", type=float, metavar="PX",
+                   help="the runtime's --guard-margin (default: qnav run's, or PX4_GUARD_MARGIN_PX on PX4)")
+    p.add_argument("--ball-margin", type=float, metavar="PX",
+                   help="the runtime's --ball-margin (default: qnav run's, or PX4_BALL_MARGIN_PX on PX4)")
+    p.add_argument("--waypoint-radius", type=float, metavar="PX",
+                   help="the runtime's --waypoint-radius (default: qnav run's, 0)")
+    p.add_argument("--drives", metavar="I,J,...", type=parse_indices,
+                   help="drive only these drive indices of the scenario list (default: all)")
     p.add_argument("--resume", action="store_true",
                    help="keep the drives OUT/drives.json already holds (same scenarios), drive the rest")
     add_out_dir(p, "runs/autopilot", "drives.json, drives.md and the autopilot's log")
     add_quiet(p, "progress lines")
+
+
+def parse_indices(text: str) -> list[int]:
+    """``--drives``: comma-separated non-negative integers."""
+    try:
+        out = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        out = []
+    if not out or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"expected drive indices like 0,11,18, got {text!r}")
+    return out
 
 
 def session_frame() -> tuple[MapFrame, tuple[float, float]]:
@@ -553,7 +608,9 @@ def run(args: argparse.Namespace) -> int:
     for d in drives:
         if d.index in done:
             vars(d).update(done[d.index])
-    todo = [d for d in drives if d.index not in done]
+    guard = {k: v for k, v in (("guard_margin_px", args.guard_margin), ("ball_margin_px", args.ball_margin),
+                               ("waypoint_radius_px", args.waypoint_radius)) if v is not None}
+    todo = [d for d in drives if d.index not in done and (args.drives is None or d.index in args.drives)]
     machine = machine_description(load=True)
     control = None
     if todo:
@@ -563,7 +620,7 @@ def run(args: argparse.Namespace) -> int:
             control = Control(autopilot.control_url, frame)
         for d in todo:
             try:
-                run_drive(policy, autopilot, control, d, origin, args.max_steps)
+                run_drive(policy, autopilot, control, d, origin, args.max_steps, guard=guard)
             except QnavError as exc:
                 d.outcome, d.notes = "error", [str(exc)]
             d.lockstep_outcome = lockstep_outcome(policy, d)
@@ -578,6 +635,10 @@ def run(args: argparse.Namespace) -> int:
         autopilot.stop()
     text = report([d for d in drives if d.outcome], autopilot.name, machine)
     atomic_write_text(out / "drives.md", text)
+    shown = [d for d in drives if d.outcome]
+    if shown:
+        plot_drives(shown, out / "drives.png", f"{autopilot.name}: {sum(d.outcome == 'goal' for d in shown)} / "
+                    f"{len(shown)} reached the goal (blue: the vehicle's path; x: collision)")
     if not args.quiet:
         print(text)
     return 0

@@ -70,6 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="H,H,...",
         help="also time inference and the step with the hidden width replaced by each H (random weights)",
     )
+    p.add_argument("--live", type=int, default=0, metavar="N",
+                   help="also drive N real-time six-ball episodes against qnav sim in its own process: "
+                        "telemetry in → setpoint out end to end, misses and late setpoints (bench/live.py)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
 
 
@@ -372,7 +375,7 @@ def _decode_case() -> Case:
     for m in msgs:
         datagram += m.pack(mav)
         mav.seq = (mav.seq + 1) % 256
-    link = MavlinkLink("udpin:127.0.0.1:0", 1, protocol.RUNTIME_COMPONENT_ID, wanted=WANTED)
+    link = MavlinkLink("udpin:127.0.0.1:0", 1, protocol.RUNTIME_COMPONENT_ID, wanted=WANTED, fast_decode=True)
     return Case(f"decode: one step's telemetry ({len(msgs)} frames)", lambda: link.decode(datagram))
 
 
@@ -559,6 +562,26 @@ def measure(
     }
 
 
+def _live_progress(done: int, total: int) -> None:
+    import sys
+
+    print(f"\rlive: episode {done}/{total}", end="\n" if done == total else "", file=sys.stderr, flush=True)
+
+
+def format_live(live: dict) -> str:
+    """The ``--live`` rows as text."""
+    a, b = live["telemetry_in_to_setpoint_out_us"], live["position_decoded_to_setpoint_out_us"]
+    return "\n".join([
+        f"live: {live['episodes']} real-time episodes ({live['world']}), {live['steps']} steps — {live['machine']}",
+        f"  telemetry in → setpoint out    p50 {a['p50']} µs  p99 {a['p99']} µs  max {a['max']} µs",
+        f"  position decoded → setpoint out p50 {b['p50']} µs  p99 {b['p99']} µs  max {b['max']} µs",
+        f"  over-budget holds {live['hold_over_budget']}, failed inferences {live['hold_inference_failed']}, "
+        f"setpoints after the budget {live['setpoint_after_budget']}, stale holds {live['stale_holds']}",
+        f"  success {100 * live['success']:.1f} %, outcomes equal to qnav eval's {live['outcomes_equal_to_eval']}"
+        f"/{live['episodes']}, errors {len(live['errors'])}; {live['wall_s']} s",
+    ])
+
+
 def run(args: argparse.Namespace) -> int:
     from qnav.core.errors import QnavError
 
@@ -582,10 +605,20 @@ def run(args: argparse.Namespace) -> int:
             raise QnavError(
                 "the torch rows need the train extra (pip install 'qnav[train]'); or pass --no-torch"
             ) from None
+    if args.live < 0:
+        raise QnavError("--live must be ≥ 0 episodes")
     paper = paper_baseline(model_path, args.paper_model, args.paper)
     result = measure(model_path, args.steps, args.warmup, torch, args.rrt, args.cadence, widths, paper)
     print(format_table(result["rows"], result["machine"]))
     print(f"model: {_described(model_path)}" + (f"; paper-sized: {_described(paper)}" if paper else ""))
+    if args.live:
+        from qnav.bench.live import live_episodes
+        from qnav.core.fileio import machine_description
+
+        live = live_episodes(str(model_path), args.live, progress=_live_progress)
+        live["machine"] = machine_description(load=True)
+        result["live"] = live
+        print(format_live(live))
     if args.json:
         from qnav.link.tlog import atomic_write_json
 

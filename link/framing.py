@@ -7,7 +7,8 @@ scan resumes at the next magic byte after its first byte — never by decoding a
 datagram costs time linear in its length whatever it holds. A candidate of a message id outside the dialect has
 no CRC_EXTRA to check it with: it is counted (``unknown_ids``) and scanned past like a bad one, so that no
 unverifiable header can swallow the good frame behind it. With a ``wanted`` set, a frame whose id is not in
-it but whose CRC is good is counted as ``skipped`` and never decoded. With a
+it but whose CRC is good is counted as ``skipped`` and never decoded. With ``fast_decode`` the runtime's
+per-step messages are decoded from the bytes (:mod:`qnav.link.fastdecode`), the rest by pymavlink. With a
 :class:`~qnav.link.signing.SignatureVerifier` a frame is delivered only if its signature is accepted; it is
 logged (``.tlog``) before that check, as received.
 
@@ -32,6 +33,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.link import signing
+from qnav.link.fastdecode import FAST_TYPES, decode_fast
 from qnav.link.mavwire import (
     CHECKSUM_LEN,
     IFLAG_SIGNED,
@@ -112,11 +114,13 @@ class FrameScanner:
         verifier: signing.SignatureVerifier | None = None,
         tlog: TlogWriter | None = None,
         wanted: frozenset[int] | None = None,
+        fast_decode: bool = False,
     ):
         self.stats = stats
         self.verifier = verifier
         self.tlog = tlog
         self.wanted = wanted
+        self.fast = FAST_TYPES if fast_decode else {}
         self._decoder = mavlink.MAVLink(None)  # never given a key: signatures are the verifier's
 
     def scan(self, buf: bytes | bytearray, deliver: Deliver, final: bool) -> int:
@@ -162,7 +166,7 @@ class FrameScanner:
                     self.tlog.write(frame)
                 continue
             try:
-                msg = self._decoder.decode(bytearray(frame))
+                msg = decode_fast(frame, msgid) if msgid in self.fast else self._decoder.decode(bytearray(frame))
             except Exception:  # MAVError and anything else a hostile frame provokes
                 stats.bad_frames += 1
                 failed += 1

@@ -46,7 +46,8 @@ class MavlinkLink:
 
     ``tlog``: a :class:`TlogWriter` to share (the caller closes it) or a path (the link writes and closes
     it). ``wanted``: message ids worth decoding (others with a good CRC are skipped undecoded).
-    ``serial``: whether a serial device is an acceptable endpoint.
+    ``serial``: whether a serial device is an acceptable endpoint. ``fast_decode``: decode the runtime's
+    per-step messages from the bytes (:mod:`qnav.link.fastdecode`) instead of through pymavlink.
     """
 
     def __init__(
@@ -59,6 +60,7 @@ class MavlinkLink:
         tlog: TlogWriter | str | Path | None = None,
         wanted: frozenset[int] | None = None,
         serial: bool = True,
+        fast_decode: bool = False,
     ):
         spec = endpoint if isinstance(endpoint, EndpointSpec) else parse_endpoint(endpoint, serial=serial)
         self.system_id, self.component_id = system_id, component_id
@@ -70,7 +72,7 @@ class MavlinkLink:
             signing.configure_outgoing(self.encoder, signing_key, link_id)
         self.verifier = signing.SignatureVerifier(signing_key) if signing_key is not None else None
         self.stats = LinkStats()
-        self.scanner = FrameScanner(self.stats, self.verifier, self.tlog, wanted)
+        self.scanner = FrameScanner(self.stats, self.verifier, self.tlog, wanted, fast_decode)
         self._pending: dict[object, bytearray] = {}
         self._closed = False
 

@@ -78,6 +78,12 @@ _WORLD_IDS = frozenset(
 )
 
 
+#: Telemetry periods (s) between which the step is warmed up before the next arrival (the live loop's
+#: 10 Hz is in; a lockstep or burst rate, or a gap, is not).
+WARM_MIN_PERIOD_S = 0.005
+WARM_MAX_PERIOD_S = 1.0
+
+
 class Companion(VehicleHandshake):
     """One run of the planner against one vehicle (see the module docstring)."""
 
@@ -101,7 +107,8 @@ class Companion(VehicleHandshake):
         self.telemetry = Telemetry(self.frame, self.meta.d_max, arena, options.obstacle_max_age_ms)
         self.runner = policy.single_state_runner()
         self.guard = (
-            LoopGuard(1, np.asarray(self.meta.actions, dtype=np.float64), self.meta.b_px)
+            LoopGuard(1, np.asarray(self.meta.actions, dtype=np.float64), self.meta.b_px,
+                      margin=options.guard_margin_px, ball_margin=options.ball_margin_px)
             if options.loop_guard
             else None
         )
@@ -132,6 +139,15 @@ class Companion(VehicleHandshake):
         self._last_send = -math.inf
         self._last_heartbeat_out = -math.inf
         self._stepped_ms = -1
+        #: Telemetry period (s, smoothed over the stepped positions' arrivals) and when the warm-up is due.
+        self._period_s: float | None = None
+        self._last_step_wall = -math.inf
+        self._warm_due = math.inf
+        self.warmups = 0
+        #: Waypoint mode: the last step's target (None after a hold) and when it was sent.
+        self._waypoint: tuple[float, float] | None = None
+        self._waypoint_wall = -math.inf
+        self.waypoint_timeouts = 0
         self._holding_stale = False
         self._goal_event = False
         self._end_events: list[tuple[str, str]] = []
@@ -204,7 +220,7 @@ class Companion(VehicleHandshake):
             if k == last_lpn and fresh and self.engaged and self.outcome is None:
                 decoded_ns = time.perf_counter_ns()
                 self._check_end()
-                if self.outcome is None:
+                if self.outcome is None and self._step_due():
                     self._step(self.telemetry.position_rx_ns, decoded_ns)
                 fresh = False
         if self.engaged and self.outcome is None:
@@ -319,6 +335,7 @@ class Companion(VehicleHandshake):
         age = now - tel.position_wall
         if age > opts.telemetry_timeout_s and not self._holding_stale:
             self._holding_stale = True
+            self._waypoint = None  # the vehicle holds where it is: the next position gets a step
             self.holds["stale"] += 1
             self.stale_events.append(
                 {"step": self.steps, "age_s": round(age, 4), "hold_px": [round(tel.x, 4), round(tel.y, 4)]}
@@ -354,6 +371,7 @@ class Companion(VehicleHandshake):
                 due.append(self.telemetry.position_wall + opts.telemetry_timeout_s)
             due.append(self.vehicle.heartbeat_wall + opts.heartbeat_timeout_s)
             due.append(self.telemetry.ranges_wall + opts.world_timeout_s)
+            due.append(self._warm_due)
         return min(max(0.0, min(due) - now), 0.1)
 
     def _wait_ready(self) -> None:
@@ -391,6 +409,47 @@ class Companion(VehicleHandshake):
         while self.outcome is None:
             self._poll(self._next_timeout())
             self._timers()
+            if time.monotonic() >= self._warm_due:
+                self._warm()
+
+    def _step_due(self) -> bool:
+        """Whether a new position gets a step: always, or in waypoint mode once the vehicle is within the
+        radius of the last target (or that target is older than the waypoint timeout)."""
+        radius = self.options.waypoint_radius_px
+        target = self._waypoint
+        if radius <= 0.0 or self.lockstep or target is None:
+            return True
+        tel = self.telemetry
+        if math.hypot(tel.x - target[0], tel.y - target[1]) <= radius:
+            return True
+        if time.monotonic() - self._waypoint_wall >= self.options.waypoint_timeout_s:
+            self.waypoint_timeouts += 1
+            return True
+        return False
+
+    def _schedule_warm(self, arrived: float) -> None:
+        """After a step on telemetry that arrived at ``arrived`` (monotonic s): when to warm up for the next."""
+        lead = self.options.warm_lead_ms / 1000.0
+        self._warm_due = math.inf
+        if lead <= 0.0 or self.lockstep:
+            self._last_step_wall = arrived
+            return
+        dt = arrived - self._last_step_wall
+        self._last_step_wall = arrived
+        if not WARM_MIN_PERIOD_S <= dt <= WARM_MAX_PERIOD_S:
+            return
+        self._period_s = dt if self._period_s is None else 0.8 * self._period_s + 0.2 * dt
+        if self._period_s > 4.0 * lead:  # at a faster rate the caches are still warm from the last step
+            self._warm_due = arrived + self._period_s - lead
+
+    def _warm(self) -> None:
+        """The step once on the last telemetry, without effect, just before the next is due."""
+        self._warm_due = math.inf
+        tel = self.telemetry
+        if self.planner is None or self.goal is None or self.outcome is not None:
+            return
+        self.planner.warm(tel.x, tel.y, tel.ranges, tel.obstacles(), self.goal[0], self.goal[1])
+        self.warmups += 1
 
     def _end(self, outcome: str, detail: str = "") -> None:
         if self.outcome is None:
@@ -449,6 +508,9 @@ class Companion(VehicleHandshake):
         t_out = time.perf_counter_ns()
         self._holding_stale = False
         self.steps += 1
+        self._waypoint = (tx, ty) if action >= 0 else None
+        self._waypoint_wall = time.monotonic()
+        self._schedule_warm(tel.position_wall)
         step_ns = t_out - rx_ns
         if step_ns > self.budget_ns:
             self.late += 1
@@ -459,7 +521,8 @@ class Companion(VehicleHandshake):
         if self.options.progress is not None:
             g = self.goal
             dist = math.hypot(x - g[0], y - g[1])
-            self.options.progress(Progress(self.steps, t_ms, (x, y), g, dist, action, step_ns / 1000.0))
+            self.options.progress(Progress(self.steps, t_ms, (x, y), g, dist, action, step_ns / 1000.0,
+                                           (t_out - decoded_ns) / 1000.0))
 
     def _more_tracked(self, n: int) -> None:
         """A step saw ``n`` tracks, more than any before: the notice, once, when it exceeds training's."""
@@ -515,6 +578,8 @@ class Companion(VehicleHandshake):
             },
             "budget_ms": self.options.budget_ms,
             "latency_us": self.latency.summary(),
+            "warmups": self.warmups,
+            "waypoint": {"radius_px": self.options.waypoint_radius_px, "timeouts": self.waypoint_timeouts},
             "misses": {
                 "hold_over_budget": self.holds["budget"],
                 "hold_inference_failed": self.holds["inference"],

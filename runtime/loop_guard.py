@@ -120,13 +120,14 @@ class LoopGuard:
         return choice
 
     # ------------------------------------------------------------------------------ one episode
-    def choose_one(self, q: list[float], state: list[float]) -> int:
+    def choose_one(self, q: list[float], state: list[float], commit: bool = True) -> int:
         """:meth:`choose` of one episode (n = 1) in Python floats: the runtime's step.
 
         ``q`` holds the 8 finite Q-values, ``state`` the 24 state values (as float32 gives them). The same
         choice and memory as ``choose(q[None], state[None])`` on a guard that only ever runs this method
         (a test proves it). Actions are tried best Q first; the first that is neither tabu nor unsafe wins
-        without the others being looked at.
+        without the others being looked at. ``commit=False`` chooses without remembering anything (the
+        runtime's cache warm-up before a step).
         """
         if self.n != 1:
             raise ValueError("choose_one needs a guard of one episode (n = 1)")
@@ -135,15 +136,15 @@ class LoopGuard:
             one = self._one = _OneEpisode(self.horizon)
         x, y = state[0], state[1]
         balls = [(state[k], state[k + 1]) for k in _SLOT_X if state[k] > _REAL_SLOT_X]
-        if one.last is not None and not one.uncertain:
+        uncertain = one.uncertain
+        if one.last is not None and not uncertain:
             lx, ly, la = one.last
             mx, my = self._move_list[la]
             if abs(x - (lx + mx)) > DEVIATION_PX or abs(y - (ly + my)) > DEVIATION_PX:
-                one.uncertain = True
+                uncertain = True
             elif balls:
                 before = one.last_balls
-                one.uncertain = any(b not in before for b in balls)
-        uncertain = one.uncertain
+                uncertain = any(b not in before for b in balls)
         # The greedy action first (max: ties by index, like argmax); the rest are ranked only when it fails.
         best = max(_ACTIONS8, key=q.__getitem__)
         history = one.history
@@ -157,6 +158,9 @@ class LoopGuard:
                     best, best_rank = a, rank
                     if rank == 0:
                         break
+        if not commit:
+            return best
+        one.uncertain = uncertain
         one.history[self.head % self.horizon] = (x, y)
         self.head += 1
         one.last = (x, y, best)

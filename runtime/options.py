@@ -11,6 +11,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.core.errors import QnavError
+from qnav.runtime.loop_guard import DEFAULT_BALL_MARGIN, DEFAULT_MARGIN
 
 RUN_SUMMARY_FORMAT = "qnav-run-summary/1"
 #: Message ids the loop decodes; everything else is skipped undecoded (after its CRC check).
@@ -73,6 +74,11 @@ class RunOptions:
     #: None: ask the vehicle (qnav sim's SIM_LOCKSTEP); True: one setpoint per step, no re-sends.
     lockstep: bool | None = None
     loop_guard: bool = True
+    #: The guard's margins once the world has shown it is uncertain (runtime/loop_guard.py): px beyond a move's
+    #: length the range sensor along it must read, and px of clearance a move's end keeps from a ball's edge.
+    #: A vehicle that lags its setpoints (a car turning on a radius) needs more than the point robot's.
+    guard_margin_px: float = DEFAULT_MARGIN
+    ball_margin_px: float = DEFAULT_BALL_MARGIN
     #: LOCAL_NED (north, east) in metres of the map's bottom-left corner.
     map_origin_ned: tuple[float, float] = (0.0, 0.0)
     #: Arena (width, height) in px; None: the model's (metadata architecture), else 600 × 600.
@@ -87,6 +93,15 @@ class RunOptions:
     #: What an abnormal end (collision, world or link lost, timeout, runtime error) leaves the vehicle in:
     #: "hold" commands HOLD (PX4: AUTO.LOITER) before stopping; "leave" only stops sending setpoints.
     abnormal_end: str = "hold"
+    #: Waypoint mode (px; 0: off, a step on every new position). With R > 0 the next step is planned only
+    #: when the vehicle is within R px of the last target, or ``waypoint_timeout_s`` after it was sent: the
+    #: planner then decides where its training decided — one move B apart — and a vehicle that turns on a
+    #: radius follows the moves instead of chasing a carrot that changes ten times a second. Not in lockstep.
+    waypoint_radius_px: float = 0.0
+    waypoint_timeout_s: float = 5.0
+    #: Run the step once without effect this many ms before the next telemetry is due (its period measured
+    #: from the arrivals), so that the step meets warm caches; 0: never. Not in lockstep.
+    warm_lead_ms: float = 1.0
     #: Called after every step with a :class:`Progress`.
     progress: Callable[[Progress], None] | None = None
     #: Called once with a one-line notice when the vehicle tracks more obstacles than the model was
@@ -108,6 +123,11 @@ class RunOptions:
         positive("--arm-timeout", self.arm_timeout_s)
         positive("--resend-hz", self.resend_hz, allow_zero=True)
         positive("--world-timeout", self.world_timeout_s)
+        positive("--guard-margin", self.guard_margin_px, allow_zero=True)
+        positive("--warm-lead", self.warm_lead_ms, allow_zero=True)
+        positive("--waypoint-radius", self.waypoint_radius_px, allow_zero=True)
+        positive("--waypoint-timeout", self.waypoint_timeout_s)
+        positive("--ball-margin", self.ball_margin_px, allow_zero=True)
         if self.abnormal_end not in ABNORMAL_END_CHOICES:
             choices = ", ".join(ABNORMAL_END_CHOICES)
             raise QnavError(f"--abnormal-end must be one of {choices}, got {self.abnormal_end!r}")
@@ -128,4 +148,5 @@ class Progress:
     goal_px: tuple[float, float]
     distance_px: float
     action: int  # −1: a hold setpoint
-    latency_us: float
+    latency_us: float  # telemetry in → setpoint out
+    decoded_latency_us: float = 0.0  # position decoded → setpoint out

@@ -34,6 +34,8 @@ def parse_goal(text: str) -> tuple[float, float]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``qnav run`` flags."""
+    from qnav.runtime.loop_guard import DEFAULT_BALL_MARGIN, DEFAULT_MARGIN
+
     p.add_argument(
         "--model", metavar="FILE",
         help=f"exported model (.onnx, from `qnav export`; default: the shipped {SHIPPED_MODEL}, the "
@@ -132,6 +134,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     add_switch(p, "loop-guard", True, "the deployed planner's guard (runtime/loop_guard.py; default on); "
                "--no-loop-guard drives with the bare network")
+    p.add_argument("--guard-margin", type=float, default=DEFAULT_MARGIN, metavar="PX",
+                   help=f"once the world is uncertain, a move needs PX beyond its length free along its range "
+                        f"sensor (default {DEFAULT_MARGIN:g}; docs/runtime.md: a car needs more)")
+    p.add_argument("--ball-margin", type=float, default=DEFAULT_BALL_MARGIN, metavar="PX",
+                   help=f"once the world is uncertain, a move's end keeps PX from a ball's edge "
+                        f"(default {DEFAULT_BALL_MARGIN:g})")
+    p.add_argument("--waypoint-radius", type=float, default=0.0, metavar="PX",
+                   help="waypoint mode: plan the next move only when the vehicle is within PX of the last target "
+                        "(default 0: on every position; a car: docs/runtime.md, 'A real autopilot')")
+    p.add_argument("--waypoint-timeout", type=float, default=5.0, metavar="S",
+                   help="waypoint mode: plan anyway when the last target is S seconds old (default 5)")
+    p.add_argument("--warm-lead", type=float, default=1.0, metavar="MS",
+                   help="run the step once without effect MS before the next telemetry is due, so that it meets "
+                        "warm caches (default 1; 0 off; never in lockstep)")
     p.add_argument(
         "--sysid", type=int, default=1, metavar="N", help="own MAVLink system id (default 1, the vehicle's)"
     )
@@ -168,6 +184,11 @@ def options_from_args(args: argparse.Namespace, progress=None):
         resend_hz=args.resend_hz,
         lockstep=args.lockstep,
         loop_guard=args.loop_guard,
+        guard_margin_px=args.guard_margin,
+        ball_margin_px=args.ball_margin,
+        warm_lead_ms=args.warm_lead,
+        waypoint_radius_px=args.waypoint_radius,
+        waypoint_timeout_s=args.waypoint_timeout,
         map_origin_ned=tuple(args.map_origin_ned),
         progress=progress,
         notice=print_notice,
@@ -235,7 +256,8 @@ def drive(
     check_link_id(signing_link_id)
     if not 1 <= sysid <= 255:
         raise QnavError(f"--sysid must be 1..255, got {sysid}")
-    link = MavlinkLink(url, sysid, RUNTIME_COMPONENT_ID, signing_key, signing_link_id, tlog_path, wanted=WANTED)
+    link = MavlinkLink(url, sysid, RUNTIME_COMPONENT_ID, signing_key, signing_link_id, tlog_path, wanted=WANTED,
+                       fast_decode=True)
     try:
         companion = Companion(policy, link, options)
         with sigterm_as_interrupt():

@@ -72,6 +72,30 @@ class StepPlanner:
         mx, my = self.moves[action]
         return x + mx, y + my, action
 
+    def warm(
+        self,
+        x: float,
+        y: float,
+        ranges: list[float],
+        obstacles: list[tuple[float, float]],
+        goal_x: float,
+        goal_y: float,
+    ) -> None:
+        """:meth:`plan` on the last telemetry with no effect (the guard remembers nothing, nothing is sent):
+        run just before the next telemetry is due, it brings the step's weights and code back into the
+        caches, which 100 ms of waiting at 10 Hz has emptied (docs/runtime.md, "Benchmarks")."""
+        runner = self.runner
+        S.fill_state(runner.state, x, y, ranges, obstacles, goal_x, goal_y)
+        try:
+            runner.run()
+            q = runner.q.tolist()
+            total = sum(q)
+            if self.guard is not None and total - total == 0.0:
+                self.guard.choose_one(q, runner.state.tolist(), commit=False)
+        except Exception:  # the real step will find and count whatever is wrong
+            return
+        self.frame.to_ned(x, y)
+
     def setpoint(self, time_ms: int, x: float, y: float, down: float) -> bytes | None:
         """The SET_POSITION_TARGET_LOCAL_NED frame of target (x, y) px; None if it would not be finite."""
         north, east = self.frame.to_ned(x, y)

@@ -52,6 +52,8 @@ from qnav.sim.service import Param, ParamTable, SimService, world_params
 REQUEST_RETRY_S = 1.0
 #: Vehicle travel (px) per world step: the trained robot's reach per step and axis, B.
 TRAVEL_PER_STEP_PX = float(model.B_GAIN)
+#: Vehicle positions kept for :meth:`PerceptionSim.snapshot` (one per report while driving): 30 min at 50 Hz.
+MAX_PATH_POINTS = 90_000
 
 
 @dataclass
@@ -119,6 +121,8 @@ class PerceptionSim(SimService):
         #: The vehicle's travel while driving (px), in all and not yet spent on a world step.
         self.travelled_px = 0.0
         self._travel_px = 0.0
+        #: The vehicle's reported positions (px) while the world ran, the first MAX_PATH_POINTS of them.
+        self.path_px: list[tuple[float, float]] = []
         self.echoes_dropped = 0
         self.reports = 0
         self.forwarded = {"to_runtime": 0, "to_vehicle": 0}
@@ -154,6 +158,7 @@ class PerceptionSim(SimService):
                 "vehicle_armed": self.vehicle_armed,
                 "world_steps": self.world_steps,
                 "travelled_px": self.travelled_px,
+                "path_px": list(self.path_px),
                 "stream_ack": self.stream_ack,
                 "stream_requests": self.stream_requests,
                 "outcome": self.env.current.outcome,
@@ -337,6 +342,8 @@ class PerceptionSim(SimService):
         if not np.array_equal(reach, delta):  # faster than one action per report: sweep the last reach only
             env.place_robot(q - reach)
         moved = float(np.hypot(delta[0], delta[1]))
+        if len(self.path_px) < MAX_PATH_POINTS:
+            self.path_px.append((float(q[0]), float(q[1])))
         self.travelled_px += moved
         self._travel_px += moved
         balls_step = self._travel_px >= TRAVEL_PER_STEP_PX - 1e-6  # float32 positions: 3 × 10 px is a step

@@ -87,11 +87,13 @@ def test_choose_one_equals_choose(steps):
     long ranges; positions on a coarse lattice revisit each other, so the tabu rule is exercised."""
     vec = LoopGuard(1, model.ACTIONS, model.B_GAIN)
     one = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    peeked = LoopGuard(1, model.ACTIONS, model.B_GAIN)  # asked without commit before every step (the warm-up)
     pos, balls, action = (300.0, 300.0), [(340.0, 300.0), (300.0, 250.0)], None
     for q, how, (i, j), ranges, ball_how in steps:
         if how == "reset":
             vec.reset()
             one.reset()
+            peeked.reset()
             action = None
         elif how == "nominal" and action is not None:
             pos = (pos[0] + 30.0 * model.ACTIONS[action][0], pos[1] + 30.0 * model.ACTIONS[action][1])
@@ -108,9 +110,12 @@ def test_choose_one_equals_choose(steps):
         a_vec = int(vec.choose(qa, s[None])[0])
         a_one = one.choose_one(qa[0].tolist(), s.tolist())
         assert a_one == a_vec
+        assert peeked.choose_one(qa[0].tolist(), s.tolist(), commit=False) == a_one
+        assert peeked.choose_one(qa[0].tolist(), s.tolist()) == a_one
         assert bool(vec.uncertain[0]) == one._one.uncertain
         action = a_vec
-    assert vec.head == one.head
+    assert vec.head == one.head == peeked.head
+    assert peeked._one.history == one._one.history and peeked._one.uncertain == one._one.uncertain
 
 
 def test_margin_guard_only_once_the_world_is_uncertain():

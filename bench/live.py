@@ -1,0 +1,137 @@
+"""End to end in real time: ``qnav run``'s loop against ``qnav sim`` in a process of its own.
+
+The rows of ``qnav bench latency --live N``: N held-out six-ball episodes (κ = 5 moving balls, the eval's
+seeds), each a fresh real-time sim (10 Hz world steps, speed-up 1) served by one child process — so the sim
+never shares the runtime's interpreter, as on a vehicle — and driven by the runtime's real loop
+(:func:`qnav.runtime.run_cli.drive`: socket read, decode, step, setpoint out). Collected per step:
+telemetry in → setpoint out (the datagram's read to the setpoint's send) and position decoded → setpoint
+out; per run: over-budget holds, failed inferences, setpoints sent after the budget, stale holds, and the
+outcomes beside ``qnav eval``'s of the same episodes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+
+#: The held-out episodes' world: the headline six balls, moving at the trained κ.
+LIVE_BALLS = 6
+LIVE_KAPPA = 5.0
+
+
+def split_cpus() -> tuple[set[int] | None, set[int] | None]:
+    """The runtime's and the sim's CPUs: the first usable CPU for the runtime and the rest for the sim, as a
+    vehicle is another computer (on one core: no pinning). Without it, a setpoint's send to loopback wakes
+    the sim on the runtime's core and the send is charged the sim's world step."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None, None
+    if len(cpus) < 2:
+        return None, None
+    return {cpus[0]}, set(cpus[1:])
+
+
+def _sim_server(conn, speedup: float, cpus: set[int] | None) -> None:
+    """Child process: for every seed received, a real-time sim on a fresh loopback port until told to stop."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    from qnav.sim.scenario import Scenario
+    from qnav.sim.sitl import SimConfig, VehicleSim
+    from qnav.sim.world import WorldConfig
+
+    max_steps = WorldConfig(n_balls=LIVE_BALLS, kappa=LIVE_KAPPA).max_steps
+    while True:
+        seed = conn.recv()
+        if seed is None:
+            return
+        sc = Scenario(seed=int(seed), obstacles=LIVE_BALLS, kappa=LIVE_KAPPA, max_steps=max_steps)
+        sim = VehicleSim(SimConfig(scenario=sc, mavlink="udpin:127.0.0.1:0", speedup=speedup)).start()
+        conn.send(int(sim.endpoint.rsplit(":", 1)[1]))
+        conn.recv()  # the runtime's run has ended
+        sim.stop()
+        conn.send(sim.env.current.outcome)
+
+
+def live_episodes(model_path: str, episodes: int, progress=None, speedup: float = 1.0, **run_options) -> dict:
+    """Drive ``episodes`` real-time episodes with the model at ``model_path`` (``run_options``: RunOptions
+    fields other than the defaults); the figures as a dict."""
+    from qnav.runtime.options import RunOptions
+    from qnav.runtime.run_cli import drive, load_onnx_policy
+    from qnav.sim.world import WorldConfig
+    from qnav.train import evaluate as ev
+
+    policy = load_onnx_policy(model_path)
+    config = WorldConfig(n_balls=LIVE_BALLS, kappa=LIVE_KAPPA)
+    _summary, records = ev.evaluate(ev.guarded(policy, episodes).act, config, episodes, seed=ev.EVAL_SEED)
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    runtime_cpus, sim_cpus = split_cpus()
+    server = ctx.Process(target=_sim_server, args=(child, speedup, sim_cpus), daemon=True)
+    server.start()
+    saved = os.sched_getaffinity(0) if runtime_cpus else None
+    if runtime_cpus:
+        os.sched_setaffinity(0, runtime_cpus)
+    in_out: list[float] = []
+    decoded_out: list[float] = []
+    totals = {"hold_over_budget": 0, "hold_inference_failed": 0, "setpoint_after_budget": 0, "stale_holds": 0,
+              "warmups": 0}
+    outcomes, agree, errors = [], 0, []
+    t0 = time.monotonic()
+    try:
+        for i in range(episodes):
+            parent.send(ev.EVAL_SEED + i)
+            port = parent.recv()
+
+            def at_step(p) -> None:
+                in_out.append(p.latency_us)
+                decoded_out.append(p.decoded_latency_us)
+
+            try:
+                options = RunOptions(connect_timeout_s=20.0, progress=at_step, **run_options)
+                s = drive(policy, f"udpout:127.0.0.1:{port}", options)
+            finally:
+                parent.send("stop")
+                outcome = parent.recv()
+            for k in ("hold_over_budget", "hold_inference_failed", "setpoint_after_budget"):
+                totals[k] += int(s["misses"][k])
+            totals["stale_holds"] += int(s["failsafes"]["stale_holds"])
+            totals["warmups"] += int(s.get("warmups", 0))
+            if s["outcome"] in ("error", "link_lost", "world_lost"):
+                errors.append([i, s["outcome"], s.get("outcome_detail", "")])
+            outcomes.append(outcome)
+            agree += outcome == records[i].outcome
+            if progress is not None:
+                progress(i + 1, episodes)
+    finally:
+        if saved is not None:
+            os.sched_setaffinity(0, saved)
+        parent.send(None)
+        server.join(10)
+        if server.is_alive():
+            server.kill()
+
+    def pct(values: list[float]) -> dict:
+        a = np.asarray(values, dtype=np.float64)
+        if not len(a):
+            return {"p50": None, "p99": None, "max": None}
+        p50, p99 = np.percentile(a, [50, 99])
+        return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "max": round(float(a.max()), 1)}
+
+    return {
+        "episodes": len(outcomes), "steps": len(in_out), "speedup": speedup,
+        "world": f"{LIVE_BALLS} balls, kappa {LIVE_KAPPA:g}, held-out eval seeds from {ev.EVAL_SEED}",
+        "telemetry_in_to_setpoint_out_us": pct(in_out),
+        "position_decoded_to_setpoint_out_us": pct(decoded_out),
+        **totals,
+        "cpus": {"runtime": sorted(runtime_cpus or []), "sim": sorted(sim_cpus or [])},
+        "success": round(sum(o == "goal" for o in outcomes) / max(1, len(outcomes)), 4),
+        "outcomes_equal_to_eval": agree, "errors": errors,
+        "wall_s": round(time.monotonic() - t0, 1),
+    }

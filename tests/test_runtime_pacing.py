@@ -1,0 +1,95 @@
+"""When the runtime steps: waypoint mode, and the warm-up before a step that must leave no trace."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from _runtime_helpers import model_path
+from qnav.link.link import MavlinkLink
+from qnav.link.packers import SetpointPacker
+from qnav.link.protocol import RUNTIME_COMPONENT_ID
+from qnav.runtime.companion import Companion
+from qnav.runtime.options import RunOptions
+from qnav.runtime.run_cli import load_onnx_policy
+from qnav.runtime.step import StepPlanner
+
+
+@pytest.fixture
+def companion_of():
+    made = []
+
+    def make(**options) -> Companion:
+        link = MavlinkLink("udpin:127.0.0.1:0", 1, RUNTIME_COMPONENT_ID)
+        made.append(link)
+        return Companion(load_onnx_policy(str(model_path())), link, RunOptions(**options).validate())
+
+    yield make
+    for link in made:
+        link.close()
+
+
+def test_waypoint_mode_steps_only_near_the_last_target_or_after_its_timeout(companion_of):
+    c = companion_of(waypoint_radius_px=10.0, waypoint_timeout_s=1e6)
+    tel = c.telemetry
+    assert c._step_due()  # no target yet: the first position gets a step
+    c._waypoint, c._waypoint_wall = (100.0, 100.0), time.monotonic()
+    tel.x, tel.y = 115.0, 100.0
+    assert not c._step_due()
+    tel.x, tel.y = 106.0, 107.0  # 9.2 px away
+    assert c._step_due()
+    tel.x, tel.y = 130.0, 100.0
+    c._waypoint_wall = -math.inf  # sent long ago: the timeout steps anyway, and counts
+    assert c._step_due() and c.waypoint_timeouts == 1
+    c._waypoint = None  # after a hold: the next position gets a step
+    assert c._step_due()
+
+
+def test_without_waypoint_mode_or_in_lockstep_every_position_gets_a_step(companion_of):
+    off = companion_of()
+    off._waypoint, off._waypoint_wall = (100.0, 100.0), time.monotonic()
+    off.telemetry.x, off.telemetry.y = 300.0, 300.0
+    assert off._step_due()
+    lockstep = companion_of(waypoint_radius_px=10.0, lockstep=True)
+    lockstep._waypoint, lockstep._waypoint_wall = (100.0, 100.0), time.monotonic()
+    lockstep.telemetry.x, lockstep.telemetry.y = 300.0, 300.0
+    assert lockstep._step_due()
+
+
+@pytest.mark.parametrize("flag", ["guard_margin_px", "ball_margin_px", "warm_lead_ms", "waypoint_radius_px"])
+def test_pacing_and_margin_options_refuse_negative_or_non_finite_values(flag):
+    from qnav.core.errors import QnavError
+
+    for bad in (-1.0, math.nan, math.inf):
+        with pytest.raises(QnavError, match="must be a non-negative number"):
+            RunOptions(**{flag: bad}).validate()
+
+
+def test_the_warm_up_leaves_the_plan_of_every_step_unchanged(companion_of):
+    """Two planners on the same episode, one warmed up (on the last telemetry) before every step: the same
+    targets and actions, the same guard memory, and the warm-up sends nothing."""
+    plain, warmed = companion_of(), companion_of()
+    rng = np.random.default_rng(3)
+    p_plain, p_warm = (
+        StepPlanner(c.runner, c.guard, c.moves, c.telemetry.fast, SetpointPacker(c.link.encoder, 1, 1), 10**12)
+        for c in (plain, warmed)
+    )
+    x, y = 60.0, 80.0
+    ranges = [150.0] * 8
+    obstacles = [(300.0, 300.0), (200.0, 120.0)]
+    goal = (540.0, 520.0)
+    frames_before = warmed.link.stats.frames_out
+    for _ in range(60):
+        p_warm.warm(x, y, ranges, obstacles, *goal)
+        a = p_plain.plan(x, y, ranges, obstacles, *goal, time.perf_counter_ns())
+        b = p_warm.plan(x, y, ranges, obstacles, *goal, time.perf_counter_ns())
+        assert a == b
+        # a vehicle that lands near, not on, the target (the margin guard's uncertain world)
+        x = min(max(a[0] + rng.normal(0.0, 2.0), 0.0), 600.0)
+        y = min(max(a[1] + rng.normal(0.0, 2.0), 0.0), 600.0)
+        obstacles = [(ox + 5.0, oy) for ox, oy in obstacles]
+    assert plain.guard._one.history == warmed.guard._one.history
+    assert plain.guard.head == warmed.guard.head == 60
+    assert warmed.link.stats.frames_out == frames_before
