@@ -43,6 +43,8 @@ BASELINE = "step: torch eager"
 #: The live loop's step rate for the cadence rows, and their timed calls (5 s a row).
 CADENCE_HZ = 10.0
 CADENCE_CALLS = 50
+#: The runtime's default warm-up lead (``qnav run --warm-lead``), for the warmed cadence rows.
+WARM_LEAD_MS = 1.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -300,7 +302,8 @@ def build_cases(
         cases.append(Case("inference: numpy matmul", numpy_runner.run))
 
     def step_of(runner) -> Callable[[], bytes]:
-        """The runtime's whole step (StepPlanner: state, inference, guard, setpoint) with ``runner``."""
+        """The runtime's whole step (StepPlanner: state, inference, guard, setpoint) with ``runner``; its
+        ``warm`` attribute is the runtime's warm-up of the same planner."""
         guard = LoopGuard(1, np.asarray(meta.actions, dtype=np.float64), meta.b_px)
         packer = SetpointPacker(mavlink.MAVLink(None, srcSystem=1, srcComponent=191), 1, 1)
         planner = StepPlanner(runner, guard, moves, frame, packer, budget_ns=10**12)
@@ -309,18 +312,25 @@ def build_cases(
             tx, ty, _ = planner.plan(x, y, ranges, obstacles, gx, gy, time.perf_counter_ns())
             return planner.setpoint(1000, tx, ty, 0.0)
 
+        step.warm = lambda: planner.warm(x, y, ranges, obstacles, gx, gy)  # type: ignore[attr-defined]
         return step
+
+    def cadence_rows(label: str, step) -> list[Case]:
+        """The step at the live loop's rate: the thread sleeps between calls as the runtime does between
+        telemetry steps (caches, TLBs and branch predictors go cold), without and with the runtime's warm-up
+        ``WARM_LEAD_MS`` before the call."""
+        period = 1.0 / CADENCE_HZ
+        return [
+            Case(f"{label}, {CADENCE_HZ:g} Hz", step, _sleeper(period), calls=CADENCE_CALLS),
+            Case(f"{label}, {CADENCE_HZ:g} Hz, warm-up {WARM_LEAD_MS:g} ms before", step,
+                 _warm_sleeper(period, step.warm, WARM_LEAD_MS / 1000.0), calls=CADENCE_CALLS),
+        ]
 
     for label, runner in runners.items():
         step = step_of(runner)
         cases.append(Case(f"step: {label}", step))
         if cadence:
-            # The same step at the live loop's rate: between calls the thread sleeps as the runtime does
-            # between telemetry steps, so caches, TLBs and branch predictors have gone cold.
-            cases.append(
-                Case(f"cadence: step, {label}, {CADENCE_HZ:g} Hz", step, _sleeper(1.0 / CADENCE_HZ),
-                     calls=CADENCE_CALLS)
-            )
+            cases += cadence_rows(f"cadence: step, {label}", step)
 
     if paper_model is not None:
         paper = OnnxPolicy(paper_model).single_state_runner()
@@ -329,8 +339,7 @@ def build_cases(
         step = step_of(paper)
         cases.append(Case("paper-sized: step, onnxruntime (runtime)", step))
         if cadence:
-            cases.append(Case(f"paper-sized: cadence, step, onnxruntime, {CADENCE_HZ:g} Hz", step,
-                              _sleeper(1.0 / CADENCE_HZ), calls=CADENCE_CALLS))
+            cases += cadence_rows("paper-sized: cadence, step, onnxruntime", step)
 
     if widths:
         import tempfile
@@ -350,6 +359,17 @@ def build_cases(
 
 def _sleeper(seconds: float) -> Callable[[], None]:
     return lambda: time.sleep(seconds)
+
+
+def _warm_sleeper(seconds: float, warm: Callable[[], None], lead: float) -> Callable[[], None]:
+    """Sleep ``seconds`` with the warm-up ``lead`` s before the end, as the runtime's loop does."""
+
+    def wait() -> None:
+        time.sleep(seconds - lead)
+        warm()
+        time.sleep(lead)
+
+    return wait
 
 
 def _decode_case() -> Case:
@@ -460,12 +480,11 @@ def add_ratios(rows: list[dict]) -> None:
     by_name = {r["name"]: r for r in rows}
     for r in rows:
         group = r["name"].split(":")[0]
+        cadence_base = f"cadence: step, torch eager, {CADENCE_HZ:g} Hz"
+        if "warm-up" in r["name"]:
+            cadence_base += f", warm-up {WARM_LEAD_MS:g} ms before"
         base = by_name.get(
-            {
-                "step": BASELINE,
-                "inference": "inference: torch eager",
-                "cadence": f"cadence: step, torch eager, {CADENCE_HZ:g} Hz",
-            }.get(group, "")
+            {"step": BASELINE, "inference": "inference: torch eager", "cadence": cadence_base}.get(group, "")
         )
         if base is None:
             continue
@@ -486,7 +505,7 @@ def format_table(rows: list[dict], label: str) -> str:
         f"qnav bench latency — {label}",
         "times in µs; wall = perf_counter around each call, cpu = the thread's CPU time of the call; "
         "× = times faster than torch eager",
-        f"{'':48s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s} {'cpu p99':>8s}  {'× p50':>6s} {'× p99':>6s}"
+        f"{'':66s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s} {'cpu p99':>8s}  {'× p50':>6s} {'× p99':>6s}"
         f" {'× cpu p99':>9s}",
     ]
 
@@ -496,7 +515,7 @@ def format_table(rows: list[dict], label: str) -> str:
     for r in rows:
         cpu99 = f"{r['cpu_p99_us']:8.1f}" if "cpu_p99_us" in r else " " * 8
         lines.append(
-            f"{r['name']:48s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['p99.9_us']:8.1f} {r['max_us']:8.1f} {cpu99}"
+            f"{r['name']:66s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['p99.9_us']:8.1f} {r['max_us']:8.1f} {cpu99}"
             f"  {ratio(r, 'x_vs_torch_p50', 6)} {ratio(r, 'x_vs_torch_p99', 6)} {ratio(r, 'x_vs_torch_cpu_p99', 9)}"
         )
     return "\n".join(lines)

@@ -73,6 +73,9 @@ class MavlinkLink:
         self.verifier = signing.SignatureVerifier(signing_key) if signing_key is not None else None
         self.stats = LinkStats()
         self.scanner = FrameScanner(self.stats, self.verifier, self.tlog, wanted, fast_decode)
+        #: The last datagram read, and a scanner of its own that :meth:`warm` runs it through.
+        self.last_datagram = b""
+        self._warm_scanner = FrameScanner(LinkStats(), None, None, wanted, fast_decode)
         self._pending: dict[object, bytearray] = {}
         self._closed = False
 
@@ -125,6 +128,7 @@ class MavlinkLink:
             out.append(Incoming(msg, frame, peer, t_ns, self))
 
         if not (transport.stream if stream is None else stream):
+            self.last_datagram = data
             self.scanner.scan(data, deliver, final=True)
             return
         if peer not in self._pending and len(self._pending) >= MAX_STREAM_PEERS:
@@ -138,6 +142,12 @@ class MavlinkLink:
             stats.oversize += 1
             stats.junk_bytes += len(buf)
             buf.clear()
+
+    def warm(self) -> None:
+        """Scan the last datagram again with nothing delivered, counted or logged (its own scanner and
+        counters): the decode's code and data back in the caches before the next datagram is due."""
+        if self.last_datagram:
+            self._warm_scanner.scan(self.last_datagram, _discard, final=True)
 
     # ----------------------------------------------------------------------------------- send
     def pack(self, msg) -> bytes:
@@ -195,6 +205,10 @@ class MavlinkLink:
         self.transport.close()
         if self._own_tlog and self.tlog is not None:
             self.tlog.close()
+
+
+def _discard(msg: object, frame: bytes) -> None:
+    """A scanner's delivery that keeps nothing (:meth:`MavlinkLink.warm`)."""
 
 
 class Waker:

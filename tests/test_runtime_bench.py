@@ -20,6 +20,8 @@ def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
         "5",
         "--widths",
         "64",
+        "--live",
+        "2",
         "--json",
         str(out),
         timeout=300,
@@ -38,6 +40,7 @@ def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
         "rt-rrt*",
         "cadence: step, onnxruntime",
         "cadence: step, torch eager",
+        "cadence: step, onnxruntime (runtime), 10 Hz, warm-up",
         "width 64: inference (random weights)",
         "width 64: step (random weights)",
     ):
@@ -48,7 +51,12 @@ def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
     assert rows["step: torch eager"]["x_vs_torch_p50"] == 1.0
     assert rows["cadence: step, torch eager, 10 Hz"]["x_vs_torch_p50"] == 1.0  # its own baseline, same cadence
     assert rows["cadence: step, onnxruntime (runtime), 10 Hz"]["x_vs_torch_p50"] > 0
+    assert rows["cadence: step, torch eager, 10 Hz, warm-up 1 ms before"]["x_vs_torch_p50"] == 1.0
     assert "cores" in result["machine"] and "× p50" in r.stdout
+    live = result["live"]  # two real-time episodes against a sim in its own process
+    assert live["episodes"] == 2 and live["steps"] > 0 and live["errors"] == []
+    assert live["hold_inference_failed"] == 0 and live["telemetry_in_to_setpoint_out_us"]["p50"] > 0
+    assert "telemetry in → setpoint out" in r.stdout
 
 
 def test_bench_latency_without_a_model_is_a_one_line_error(tmp_path):

@@ -93,3 +93,26 @@ def test_the_warm_up_leaves_the_plan_of_every_step_unchanged(companion_of):
     assert plain.guard._one.history == warmed.guard._one.history
     assert plain.guard.head == warmed.guard.head == 60
     assert warmed.link.stats.frames_out == frames_before
+
+
+def test_the_links_warm_up_delivers_counts_and_logs_nothing(tmp_path):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    from qnav.runtime.options import WANTED
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    datagram = b"".join(m.pack(mav) for m in (
+        mav.local_position_ned_encode(5, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0),
+        mav.distance_sensor_encode(5, 10, 3000, 200, 0, 0, 0, 0),
+        mav.attitude_encode(5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    ))
+    tlog = tmp_path / "run.tlog"
+    link = MavlinkLink("udpin:127.0.0.1:0", 1, RUNTIME_COMPONENT_ID, tlog=tlog, wanted=WANTED, fast_decode=True)
+    try:
+        assert len(link.decode(datagram)) == 2  # ATTITUDE is not wanted by the runtime's link
+        before = link.stats.as_dict()
+        for _ in range(3):
+            link.warm()
+        assert link.stats.as_dict() == before
+    finally:
+        link.close()
+    assert len(tlog.read_bytes()) == len(datagram) + 8 * 3  # the three frames once, each with its timestamp
