@@ -146,6 +146,7 @@ class Companion(VehicleHandshake):
         self.warmups = 0
         #: Waypoint mode: the last step's target (None after a hold) and when it was sent.
         self._waypoint: tuple[float, float] | None = None
+        self._waypoint_from = (0.0, 0.0)
         self._waypoint_wall = -math.inf
         self.waypoint_timeouts = 0
         self._holding_stale = False
@@ -414,13 +415,20 @@ class Companion(VehicleHandshake):
 
     def _step_due(self) -> bool:
         """Whether a new position gets a step: always, or in waypoint mode once the vehicle is within the
-        radius of the last target (or that target is older than the waypoint timeout)."""
+        radius of the last target or as far along its move (or that target is older than the waypoint
+        timeout)."""
         radius = self.options.waypoint_radius_px
         target = self._waypoint
         if radius <= 0.0 or self.lockstep or target is None:
             return True
         tel = self.telemetry
         if math.hypot(tel.x - target[0], tel.y - target[1]) <= radius:
+            return True
+        # ... or it has come as far along the move as that, beside the target (a car that cannot turn onto
+        # it would otherwise circle it): past the line across the move R before the target
+        (fx, fy), (tx, ty) = self._waypoint_from, target
+        length = math.hypot(tx - fx, ty - fy)
+        if length > 0.0 and ((tel.x - fx) * (tx - fx) + (tel.y - fy) * (ty - fy)) / length >= length - radius:
             return True
         if time.monotonic() - self._waypoint_wall >= self.options.waypoint_timeout_s:
             self.waypoint_timeouts += 1
@@ -512,6 +520,7 @@ class Companion(VehicleHandshake):
         self._holding_stale = False
         self.steps += 1
         self._waypoint = (tx, ty) if action >= 0 else None
+        self._waypoint_from = (x, y)
         self._waypoint_wall = time.monotonic()
         self._schedule_warm(tel.position_wall)
         step_ns = t_out - rx_ns

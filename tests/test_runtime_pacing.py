@@ -35,12 +35,16 @@ def test_waypoint_mode_steps_only_near_the_last_target_or_after_its_timeout(comp
     c = companion_of(waypoint_radius_px=10.0, waypoint_timeout_s=1e6)
     tel = c.telemetry
     assert c._step_due()  # no target yet: the first position gets a step
-    c._waypoint, c._waypoint_wall = (100.0, 100.0), time.monotonic()
-    tel.x, tel.y = 115.0, 100.0
+    c._waypoint, c._waypoint_from, c._waypoint_wall = (100.0, 100.0), (70.0, 100.0), time.monotonic()
+    tel.x, tel.y = 85.0, 100.0  # half way
+    assert not c._step_due()
+    tel.x, tel.y = 80.0, 115.0  # beside the move, not as far along it
     assert not c._step_due()
     tel.x, tel.y = 106.0, 107.0  # 9.2 px away
     assert c._step_due()
-    tel.x, tel.y = 130.0, 100.0
+    tel.x, tel.y = 91.0, 125.0  # 25 px beside the target but past the line 10 px before it
+    assert c._step_due()
+    tel.x, tel.y = 60.0, 100.0
     c._waypoint_wall = -math.inf  # sent long ago: the timeout steps anyway, and counts
     assert c._step_due() and c.waypoint_timeouts == 1
     c._waypoint = None  # after a hold: the next position gets a step
