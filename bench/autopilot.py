@@ -26,7 +26,6 @@ import subprocess
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import ClassVar
 
 import numpy as np
 from qnav.core.cliargs import add_out_dir, add_quiet
@@ -53,10 +52,6 @@ GOTO_TOLERANCE_M = 1.5
 ROVER_WP_SPEED_MS = 2.0
 #: RO_SPEED_LIM the harness sets on a PX4 rover (m/s): its SIH Ackermann rover's default is 3.
 PX4_SPEED_LIM_MS = 2.0
-#: The runtime's waypoint mode on PX4 (``qnav run --waypoint-radius``, px): the next move is planned when the
-#: rover is within 1.5 m of the last target. Replanning on every position (≈ 9 Hz) swung the 3 m carrot with
-#: every decision and the Ackermann rover, lagging it, cut into obstacles the point robot passes close to.
-PX4_WAYPOINT_RADIUS_PX = 15.0
 #: The harness approaches each start from this far behind it (m), along the start → goal line, so that a
 #: car-like vehicle begins the drive facing its goal as the point robot of training may.
 APPROACH_M = 4.0
@@ -117,8 +112,6 @@ class Autopilot:
     name = ""
     perception_url = ""
     control_url = ""
-    #: RunOptions fields the runtime drives this autopilot with, other than qnav run's defaults.
-    run_options: ClassVar[dict] = {}
 
     def __init__(self, binary: Path, workdir: Path):
         if not binary.is_file() or not os.access(binary, os.X_OK):
@@ -164,7 +157,6 @@ class Px4Sih(Autopilot):
     14540) for the perception, the GCS link (to UDP 14550) for the control link."""
 
     name = "PX4 SIH rover"
-    run_options: ClassVar[dict] = {"waypoint_radius_px": PX4_WAYPOINT_RADIUS_PX}
     perception_url = "udpin:127.0.0.1:14540"
     control_url = "udpin:127.0.0.1:14550"
     #: The onboard link the other way round: PX4 listens on 14580 and answers the sender.
@@ -423,7 +415,7 @@ def run_drive(
     guard: dict | None = None,
 ) -> dict:
     """Reposition, drive ``d`` and watch the vehicle after; fills ``d`` and returns the run summary.
-    ``guard``: RunOptions fields (margins, waypoint radius) over the autopilot's own :attr:`Autopilot.run_options`."""
+    ``guard``: RunOptions fields other than qnav run's defaults (the guard's margins, the waypoint radius)."""
     from qnav.runtime.options import RunOptions
     from qnav.runtime.run_cli import drive
     from qnav.sim.perception import PerceptionConfig, PerceptionSim
@@ -449,7 +441,7 @@ def run_drive(
         url = f"udpout:127.0.0.1:{perception.endpoint.rsplit(':', 1)[1]}"
         summary = drive(policy, url, RunOptions(map_origin_ned=origin_ned, arm_timeout_s=120.0, connect_timeout_s=60.0,
                                                 max_steps=max_steps, progress=progress,
-                                                **{**autopilot.run_options, **(guard or {})}))
+                                                **(guard or {})))
         d.time_s = round(time.monotonic() - t0, 2)
         moved, still, d.mode_after_end = control.watch(SETTLE_S)
         d.moved_after_end_m, d.moved_last_second_m = round(moved, 3), round(still, 3)
@@ -550,8 +542,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ball-margin", type=float, metavar="PX",
                    help="the runtime's --ball-margin (default: qnav run's)")
     p.add_argument("--waypoint-radius", type=float, metavar="PX",
-                   help="the runtime's --waypoint-radius (default: 15 on PX4, PX4_WAYPOINT_RADIUS_PX; 0 on "
-                        "ArduPilot, qnav run's)")
+                   help="the runtime's --waypoint-radius (default: qnav run's, 0)")
     p.add_argument("--drives", metavar="I,J,...", type=parse_indices,
                    help="drive only these drive indices of the scenario list (default: all)")
     p.add_argument("--resume", action="store_true",

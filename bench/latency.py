@@ -14,8 +14,15 @@ Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one
   (the thread sleeps between calls as the runtime does between steps): what a step costs with cold caches;
 * **paper-sized** (``--paper-model``, by default the shipped paper-sized model when ``--model`` is another
   one, e.g. the distilled default) — its inference and runtime step, hot and at 10 Hz, in the same run;
-* **decode** — one step's telemetry datagram (8 DISTANCE_SENSOR, 4 OBSTACLE_DISTANCE_3D, DEBUG_VECT,
-  LOCAL_POSITION_NED) through the runtime link's decoder: what precedes a step in the live loop;
+* **decode** — one step's telemetry datagram (8 DISTANCE_SENSOR, 6 OBSTACLE_DISTANCE_3D, DEBUG_VECT,
+  LOCAL_POSITION_NED) through the runtime link's decoder (the step's messages from the bytes,
+  ``link/fastdecode.py``) and, as its baseline, through the same link decoding with pymavlink: what precedes
+  a step in the live loop;
+* **cadence** rows come twice: plain, and with the runtime's warm-up (``qnav run --warm-lead``) 1 ms before
+  each call;
+* **live** (``--live N``, ``bench/live.py``) — N real-time six-ball episodes against ``qnav sim`` in its own
+  process on the other core: telemetry in → setpoint out end to end, over-budget holds, failed inferences,
+  setpoints after the budget;
 * **width** (``--widths 128,256``) — inference and the whole step again with the shipped graph's hidden
   width H replaced (random He-scaled weights, the same metadata, session options and runner): what the step
   would cost with a narrower network; its decisions mean nothing;
@@ -351,7 +358,7 @@ def build_cases(
                 cases.append(Case(f"width {hidden}: inference (random weights)", runner.run))
                 cases.append(Case(f"width {hidden}: step (random weights)", step_of(runner)))
 
-    cases.append(_decode_case())
+    cases += _decode_cases()
     if rrt:
         cases.append(_rrt_case(scene, rrt_iterations))
     return cases
@@ -372,8 +379,9 @@ def _warm_sleeper(seconds: float, warm: Callable[[], None], lead: float) -> Call
     return wait
 
 
-def _decode_case() -> Case:
-    """One step's telemetry datagram, decoded by the runtime link (a real loopback socket, never read)."""
+def _decode_cases() -> list[Case]:
+    """One step's telemetry datagram, decoded by the runtime link (a real loopback socket, never read), and by
+    the same link decoding everything through pymavlink: the decode's baseline."""
     import numpy as np
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
     from qnav.core import model
@@ -395,8 +403,12 @@ def _decode_case() -> Case:
     for m in msgs:
         datagram += m.pack(mav)
         mav.seq = (mav.seq + 1) % 256
-    link = MavlinkLink("udpin:127.0.0.1:0", 1, protocol.RUNTIME_COMPONENT_ID, wanted=WANTED, fast_decode=True)
-    return Case(f"decode: one step's telemetry ({len(msgs)} frames)", lambda: link.decode(datagram))
+    fast = MavlinkLink("udpin:127.0.0.1:0", 1, protocol.RUNTIME_COMPONENT_ID, wanted=WANTED, fast_decode=True)
+    slow = MavlinkLink("udpin:127.0.0.1:0", 1, protocol.RUNTIME_COMPONENT_ID, wanted=WANTED)
+    return [
+        Case(f"decode: one step's telemetry ({len(msgs)} frames, runtime)", lambda: fast.decode(datagram)),
+        Case(f"decode: one step's telemetry ({len(msgs)} frames), pymavlink", lambda: slow.decode(datagram)),
+    ]
 
 
 def _rrt_case(scene: Scene, iterations: int) -> Case:
@@ -476,15 +488,18 @@ def summarize(name: str, ns, cpu_ns=None) -> dict:
 
 def add_ratios(rows: list[dict]) -> None:
     """``x_vs_torch_*``: how many times faster than torch eager (step rows vs the torch step, inference rows
-    vs torch inference), at the wall-clock p50 and p99 and at the CPU-time p99."""
+    vs torch inference), at the wall-clock p50 and p99 and at the CPU-time p99; the decode rows against the
+    decode through pymavlink."""
     by_name = {r["name"]: r for r in rows}
     for r in rows:
         group = r["name"].split(":")[0]
         cadence_base = f"cadence: step, torch eager, {CADENCE_HZ:g} Hz"
         if "warm-up" in r["name"]:
             cadence_base += f", warm-up {WARM_LEAD_MS:g} ms before"
+        decode_base = next((n for n in by_name if n.startswith("decode:") and n.endswith("pymavlink")), "")
         base = by_name.get(
-            {"step": BASELINE, "inference": "inference: torch eager", "cadence": cadence_base}.get(group, "")
+            {"step": BASELINE, "inference": "inference: torch eager", "cadence": cadence_base,
+             "decode": decode_base}.get(group, "")
         )
         if base is None:
             continue

@@ -69,7 +69,7 @@ def test_px4_takeover_and_link_loss_stop_the_runtime(tmp_path):
         first, second = ap.drive_scenarios(2, 0, 6, 1100, 5.0, ap.START_CLEARANCE_M / 0.1)
 
         def take_over(p) -> None:
-            if p.step == 8:  # a few moves in (waypoint mode: one step per 1.5-3 m)
+            if p.step == 30:
                 control.set_mode(False)
 
         summary = ap.run_drive(policy, autopilot, control, first, origin, 900, progress=take_over)
@@ -77,7 +77,7 @@ def test_px4_takeover_and_link_loss_stop_the_runtime(tmp_path):
         assert first.mode_after_end == "AUTO.LOITER" and first.moved_last_second_m < ap.STILL_M
 
         def kill(p) -> None:
-            if p.step == 8:  # a few moves in (waypoint mode: one step per 1.5-3 m)
+            if p.step == 30:
                 autopilot.proc.kill()
 
         summary = ap.run_drive(policy, autopilot, control, second, origin, 900, progress=kill)
