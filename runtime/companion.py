@@ -412,6 +412,7 @@ class Companion(VehicleHandshake):
             self._timers()
             if time.monotonic() >= self._warm_due:
                 self._warm()
+                self._spin()
 
     def _step_due(self) -> bool:
         """Whether a new position gets a step: always, or in waypoint mode once the vehicle is within the
@@ -449,6 +450,16 @@ class Companion(VehicleHandshake):
         self._period_s = dt if self._period_s is None else 0.8 * self._period_s + 0.2 * dt
         if self._period_s > 4.0 * lead:  # at a faster rate the caches are still warm from the last step
             self._warm_due = arrived + self._period_s - lead
+
+    def _spin(self) -> None:
+        """After the warm-up: poll without sleeping until the telemetry comes or ``spin_ms`` has passed, so that
+        the core stays awake and its caches warm (a sleeping virtual CPU's core serves others meanwhile)."""
+        spin = self.options.spin_ms / 1000.0
+        if spin <= 0.0:
+            return
+        steps, deadline = self.steps, time.monotonic() + spin
+        while self.outcome is None and self.steps == steps and time.monotonic() < deadline:
+            self._poll(0.0)
 
     def _warm(self) -> None:
         """The step once on the last telemetry, without effect, just before the next is due."""

@@ -102,6 +102,8 @@ class RunOptions:
     #: Run the step once without effect this many ms before the next telemetry is due (its period measured
     #: from the arrivals), so that the step meets warm caches; 0: never. Not in lockstep.
     warm_lead_ms: float = 1.0
+    #: After the warm-up, poll without sleeping for up to this many ms until the telemetry comes (0: sleep).
+    spin_ms: float = 0.0
     #: Called after every step with a :class:`Progress`.
     progress: Callable[[Progress], None] | None = None
     #: Called once with a one-line notice when the vehicle tracks more obstacles than the model was
@@ -125,6 +127,7 @@ class RunOptions:
         positive("--world-timeout", self.world_timeout_s)
         positive("--guard-margin", self.guard_margin_px, allow_zero=True)
         positive("--warm-lead", self.warm_lead_ms, allow_zero=True)
+        positive("--spin", self.spin_ms, allow_zero=True)
         positive("--waypoint-radius", self.waypoint_radius_px, allow_zero=True)
         positive("--waypoint-timeout", self.waypoint_timeout_s)
         positive("--ball-margin", self.ball_margin_px, allow_zero=True)

@@ -148,6 +148,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warm-lead", type=float, default=1.0, metavar="MS",
                    help="run the step once without effect MS before the next telemetry is due, so that it meets "
                         "warm caches (default 1; 0 off; never in lockstep)")
+    p.add_argument("--spin", type=float, default=0.0, metavar="MS",
+                   help="after the warm-up, poll without sleeping for up to MS until the telemetry comes: the core "
+                        "stays awake, at the cost of up to MS of CPU a step (default 0: sleep)")
     p.add_argument(
         "--sysid", type=int, default=1, metavar="N", help="own MAVLink system id (default 1, the vehicle's)"
     )
@@ -187,6 +190,7 @@ def options_from_args(args: argparse.Namespace, progress=None):
         guard_margin_px=args.guard_margin,
         ball_margin_px=args.ball_margin,
         warm_lead_ms=args.warm_lead,
+        spin_ms=args.spin,
         waypoint_radius_px=args.waypoint_radius,
         waypoint_timeout_s=args.waypoint_timeout,
         map_origin_ned=tuple(args.map_origin_ned),

@@ -62,7 +62,7 @@ def test_without_waypoint_mode_or_in_lockstep_every_position_gets_a_step(compani
     assert lockstep._step_due()
 
 
-@pytest.mark.parametrize("flag", ["guard_margin_px", "ball_margin_px", "warm_lead_ms", "waypoint_radius_px"])
+@pytest.mark.parametrize("flag", ["guard_margin_px", "ball_margin_px", "warm_lead_ms", "spin_ms", "waypoint_radius_px"])
 def test_pacing_and_margin_options_refuse_negative_or_non_finite_values(flag):
     from qnav.core.errors import QnavError
 
@@ -120,3 +120,20 @@ def test_the_links_warm_up_delivers_counts_and_logs_nothing(tmp_path):
     finally:
         link.close()
     assert len(tlog.read_bytes()) == len(datagram) + 8 * 3  # the three frames once, each with its timestamp
+
+
+def test_a_real_time_run_warms_up_and_spins_before_its_steps():
+    """Real time (speed-up 4): the period is measured, a warm-up runs before the steps and the spin hands
+    over to the step when the telemetry comes; the run ends as runs do and nothing is counted as failed."""
+    from _runtime_helpers import runtime_url, start_sim
+    from qnav.runtime.run_cli import drive
+    from qnav.sim.scenario import Scenario
+
+    sim = start_sim(Scenario(seed=11, obstacles=6, kappa=0.0, max_steps=60), lockstep=False, speedup=4.0)
+    try:
+        s = drive(load_onnx_policy(str(model_path())), runtime_url(sim),
+                  RunOptions(warm_lead_ms=1.0, spin_ms=2.0, connect_timeout_s=20.0))
+    finally:
+        sim.stop()
+    assert s["outcome"] in ("goal", "collision", "max_steps", "timeout") and s["steps"] >= 3
+    assert s["warmups"] >= 1 and s["misses"]["hold_inference_failed"] == 0
