@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from qnav.core.cliargs import add_switch
+from qnav.runtime.options import DEFAULT_WARM_LEAD_MS
 
 DEFAULT_STEPS = 20_000
 DEFAULT_WARMUP = 2_000
@@ -51,7 +52,7 @@ BASELINE = "step: torch eager"
 CADENCE_HZ = 10.0
 CADENCE_CALLS = 50
 #: The runtime's default warm-up lead (``qnav run --warm-lead``), for the warmed cadence rows.
-WARM_LEAD_MS = 1.0
+WARM_LEAD_MS = DEFAULT_WARM_LEAD_MS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

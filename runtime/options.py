@@ -51,6 +51,9 @@ NORMAL_ENDS = frozenset({"goal", "max_steps", "interrupted"})
 HANDED_BACK_ENDS = frozenset({"takeover", "disarmed"})
 #: ``--abnormal-end`` choices (:attr:`RunOptions.abnormal_end`).
 ABNORMAL_END_CHOICES = ("hold", "leave")
+#: The warm-up's lead before the next telemetry is due (ms): measured in docs/runtime.md, "Benchmarks" (the
+#: caches cool within a millisecond or two; a shorter lead leaves them warmer at the step).
+DEFAULT_WARM_LEAD_MS = 0.5
 
 
 class RunError(QnavError):
@@ -101,7 +104,7 @@ class RunOptions:
     waypoint_timeout_s: float = 5.0
     #: Run the step once without effect this many ms before the next telemetry is due (its period measured
     #: from the arrivals), so that the step meets warm caches; 0: never. Not in lockstep.
-    warm_lead_ms: float = 1.0
+    warm_lead_ms: float = DEFAULT_WARM_LEAD_MS
     #: After the warm-up, poll without sleeping for up to this many ms until the telemetry comes (0: sleep).
     spin_ms: float = 0.0
     #: Called after every step with a :class:`Progress`.

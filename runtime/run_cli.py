@@ -35,6 +35,7 @@ def parse_goal(text: str) -> tuple[float, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``qnav run`` flags."""
     from qnav.runtime.loop_guard import DEFAULT_BALL_MARGIN, DEFAULT_MARGIN
+    from qnav.runtime.options import DEFAULT_WARM_LEAD_MS
 
     p.add_argument(
         "--model", metavar="FILE",
@@ -145,9 +146,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 0: on every position; a car: docs/runtime.md, 'A real autopilot')")
     p.add_argument("--waypoint-timeout", type=float, default=5.0, metavar="S",
                    help="waypoint mode: plan anyway when the last target is S seconds old (default 5)")
-    p.add_argument("--warm-lead", type=float, default=1.0, metavar="MS",
+    p.add_argument("--warm-lead", type=float, default=DEFAULT_WARM_LEAD_MS, metavar="MS",
                    help="run the step once without effect MS before the next telemetry is due, so that it meets "
-                        "warm caches (default 1; 0 off; never in lockstep)")
+                        f"warm caches (default {DEFAULT_WARM_LEAD_MS:g}; 0 off; never in lockstep)")
     p.add_argument("--spin", type=float, default=0.0, metavar="MS",
                    help="after the warm-up, poll without sleeping for up to MS until the telemetry comes: the core "
                         "stays awake, at the cost of up to MS of CPU a step (default 0: sleep)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from _runtime_helpers import model_path, qnav
+from qnav.runtime.options import DEFAULT_WARM_LEAD_MS
 
 
 def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
@@ -51,7 +52,8 @@ def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
     assert rows["step: torch eager"]["x_vs_torch_p50"] == 1.0
     assert rows["cadence: step, torch eager, 10 Hz"]["x_vs_torch_p50"] == 1.0  # its own baseline, same cadence
     assert rows["cadence: step, onnxruntime (runtime), 10 Hz"]["x_vs_torch_p50"] > 0
-    assert rows["cadence: step, torch eager, 10 Hz, warm-up 1 ms before"]["x_vs_torch_p50"] == 1.0
+    warmed = f"cadence: step, torch eager, 10 Hz, warm-up {DEFAULT_WARM_LEAD_MS:g} ms before"
+    assert rows[warmed]["x_vs_torch_p50"] == 1.0
     assert "cores" in result["machine"] and "× p50" in r.stdout
     live = result["live"]  # two real-time episodes against a sim in its own process
     assert live["episodes"] == 2 and live["steps"] > 0 and live["errors"] == []
