@@ -50,8 +50,10 @@ SETTLE_STILL_S = 1.0
 GOTO_TOLERANCE_M = 1.5
 #: WP_SPEED the harness sets (m/s): rover.parm's 5 m/s turns a car too wide for 3 m carrots near polygons.
 ROVER_WP_SPEED_MS = 2.0
-#: RO_SPEED_LIM the harness sets on a PX4 rover (m/s): its SIH Ackermann rover's default is 3.
-PX4_SPEED_LIM_MS = 2.0
+#: RO_SPEED_LIM the harness sets on a PX4 rover (m/s): its SIH Ackermann rover's default is 3. At 2 m/s the
+#: rover's lag and turning loops near obstacles cost 3 of 30 drives; at 1 m/s it follows the decisions closely
+#: (docs/runtime.md, "PX4 SIH rover").
+PX4_SPEED_LIM_MS = 1.0
 #: The harness approaches each start from this far behind it (m), along the start → goal line, so that a
 #: car-like vehicle begins the drive facing its goal as the point robot of training may.
 APPROACH_M = 4.0
@@ -182,7 +184,9 @@ AUTOPILOTS = {"ardupilot": ArduPilotRover, "px4": Px4Sih}
 class Control:
     """The harness's own link to the autopilot: repositioning between drives and watching after them."""
 
-    def __init__(self, url: str, frame: MapFrame, timeout_s: float = 120.0):
+    def __init__(self, url: str, frame: MapFrame, timeout_s: float = 120.0, speed_ms: float | None = None):
+        """``speed_ms``: the vehicle's cruise speed toward its targets (PX4 RO_SPEED_LIM, ArduPilot WP_SPEED);
+        None: PX4_SPEED_LIM_MS or ROVER_WP_SPEED_MS."""
         self.frame = frame
         deadline = time.monotonic() + timeout_s
         while True:
@@ -210,14 +214,14 @@ class Control:
                            (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1_000_000)):
             self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, us, wait=False)
         if self.px4:
-            # The Ackermann rover cruises at RO_SPEED_LIM (3 m/s) toward each carrot; as slow as the Rover.
-            self.set_param("RO_SPEED_LIM", PX4_SPEED_LIM_MS)
+            # The Ackermann rover cruises at RO_SPEED_LIM (3 m/s by default) toward each carrot.
+            self.set_param("RO_SPEED_LIM", PX4_SPEED_LIM_MS if speed_ms is None else speed_ms)
         else:
             # A Rover's guided target counts as reached within WP_RADIUS (3 m with rover.parm): the carrots are
             # 3 m ahead, so with it at 3 m the rover would stop at each new carrot. Half a metre, as the recipe
             # in docs/runtime.md says.
             self.set_param("WP_RADIUS", ROVER_WP_RADIUS_M)
-            self.set_param("WP_SPEED", ROVER_WP_SPEED_MS)
+            self.set_param("WP_SPEED", ROVER_WP_SPEED_MS if speed_ms is None else speed_ms)
 
     def set_param(self, name: str, value: float, timeout_s: float = 10.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -543,6 +547,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the runtime's --ball-margin (default: qnav run's)")
     p.add_argument("--waypoint-radius", type=float, metavar="PX",
                    help="the runtime's --waypoint-radius (default: qnav run's, 0)")
+    p.add_argument("--speed", type=float, metavar="M/S",
+                   help=f"the vehicle's cruise speed (PX4 RO_SPEED_LIM, default {PX4_SPEED_LIM_MS:g}; ArduPilot "
+                        f"WP_SPEED, default {ROVER_WP_SPEED_MS:g})")
     p.add_argument("--drives", metavar="I,J,...", type=parse_indices,
                    help="drive only these drive indices of the scenario list (default: all)")
     p.add_argument("--resume", action="store_true",
@@ -601,6 +608,8 @@ def run(args: argparse.Namespace) -> int:
     drives = drive_scenarios(args.static, args.moving, args.obstacles, args.seed, args.kappa,
                              args.start_clearance / frame.scale)
     autopilot = AUTOPILOTS[args.autopilot](Path(args.binary), out / "sitl")
+    if args.speed is not None and not (math.isfinite(args.speed) and 0.1 <= args.speed <= 10.0):
+        raise AutopilotError(f"--speed must be between 0.1 and 10 m/s, got {args.speed!r}")
     if args.perception_link == "udpout":
         if not isinstance(autopilot, Px4Sih):
             raise AutopilotError("--perception-link udpout: PX4 only (ArduPilot's perception link is TCP)")
@@ -618,7 +627,7 @@ def run(args: argparse.Namespace) -> int:
         autopilot.start()
     try:
         if todo:
-            control = Control(autopilot.control_url, frame)
+            control = Control(autopilot.control_url, frame, speed_ms=args.speed)
         for d in todo:
             try:
                 run_drive(policy, autopilot, control, d, origin, args.max_steps, guard=guard)

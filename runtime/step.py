@@ -72,15 +72,8 @@ class StepPlanner:
         mx, my = self.moves[action]
         return x + mx, y + my, action
 
-    def warm(
-        self,
-        x: float,
-        y: float,
-        ranges: list[float],
-        obstacles: list[tuple[float, float]],
-        goal_x: float,
-        goal_y: float,
-    ) -> None:
+    def warm(self, x: float, y: float, ranges: list[float], obstacles: list[tuple[float, float]],
+             goal_x: float, goal_y: float) -> None:
         """:meth:`plan` on the last telemetry with no effect (the guard remembers nothing, nothing is sent):
         run just before the next telemetry is due, it brings the step's weights and code back into the
         caches, which 100 ms of waiting at 10 Hz has emptied (docs/runtime.md, "Benchmarks")."""
