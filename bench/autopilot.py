@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 import os
+import struct
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
@@ -216,6 +217,9 @@ class Control:
         if self.px4:
             # The Ackermann rover cruises at RO_SPEED_LIM (3 m/s by default) toward each carrot.
             self.set_param("RO_SPEED_LIM", PX4_SPEED_LIM_MS if speed_ms is None else speed_ms)
+            # A rover has no propellers: the failure detector's imbalanced-propeller metric (acceleration
+            # variance) fires on its bumps and then refuses arming ("Preflight Fail: Imbalanced propeller").
+            self.set_param("FD_IMB_PROP_THR", 0, integer=True)
         else:
             # A Rover's guided target counts as reached within WP_RADIUS (3 m with rover.parm): the carrots are
             # 3 m ahead, so with it at 3 m the rover would stop at each new carrot. Half a metre, as the recipe
@@ -223,15 +227,22 @@ class Control:
             self.set_param("WP_RADIUS", ROVER_WP_RADIUS_M)
             self.set_param("WP_SPEED", ROVER_WP_SPEED_MS if speed_ms is None else speed_ms)
 
-    def set_param(self, name: str, value: float, timeout_s: float = 10.0) -> None:
+    def set_param(self, name: str, value: float, timeout_s: float = 10.0, integer: bool = False) -> None:
+        """PARAM_SET until the autopilot reports the value; ``integer``: an INT32 parameter, sent and read back
+        as PX4 does, its bytes in the float field."""
+        kind, wire = mavlink.MAV_PARAM_TYPE_REAL32, float(value)
+        if integer:
+            kind, wire = mavlink.MAV_PARAM_TYPE_INT32, struct.unpack("<f", struct.pack("<i", int(value)))[0]
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            self.link.send_one(self.link.encoder.param_set_encode(1, 1, name.encode(), value,
-                                                                  mavlink.MAV_PARAM_TYPE_REAL32))
+            self.link.send_one(self.link.encoder.param_set_encode(1, 1, name.encode(), wire, kind))
             end = time.monotonic() + 1.0
             while time.monotonic() < end:
                 self.poll(0.1)
-                if abs(self.params.get(name, math.nan) - value) < 1e-4:
+                got = self.params.get(name, math.nan)
+                if integer and math.isfinite(got):
+                    got = struct.unpack("<i", struct.pack("<f", got))[0]
+                if abs(got - value) < 1e-4:
                     return
         raise AutopilotError(f"the autopilot did not take {name} = {value:g}")
 
