@@ -16,10 +16,13 @@ import os
 import time
 
 import numpy as np
+from qnav.core.errors import QnavError
 
 #: The held-out episodes' world: the headline six balls, moving at the trained κ.
 LIVE_BALLS = 6
 LIVE_KAPPA = 5.0
+#: How long the sim process may take to start (or stop) an episode's sim before the run is an error.
+SIM_START_TIMEOUT_S = 60.0
 
 
 def split_cpus() -> tuple[set[int] | None, set[int] | None]:
@@ -87,6 +90,8 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
     try:
         for i in range(episodes):
             parent.send(ev.EVAL_SEED + i)
+            if not parent.poll(SIM_START_TIMEOUT_S):
+                raise QnavError(f"live episode {i}: the sim process did not start within {SIM_START_TIMEOUT_S:g} s")
             port = parent.recv()
 
             def at_step(p) -> None:
@@ -98,6 +103,8 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
                 s = drive(policy, f"udpout:127.0.0.1:{port}", options)
             finally:
                 parent.send("stop")
+                if not parent.poll(SIM_START_TIMEOUT_S):
+                    raise QnavError(f"live episode {i}: the sim process did not stop")
                 outcome = parent.recv()
             for k in ("hold_over_budget", "hold_inference_failed", "setpoint_after_budget"):
                 totals[k] += int(s["misses"][k])
