@@ -461,12 +461,12 @@ def run_drive(
         moved, still, d.mode_after_end = control.watch(SETTLE_S)
         d.moved_after_end_m, d.moved_last_second_m = round(moved, 3), round(still, 3)
     finally:
-        snap = perception.snapshot()
+        snap, path = perception.snapshot(), perception.path()
         perception.stop()
     d.outcome, d.steps = str(summary["outcome"]), int(summary["steps"])
     d.world_outcome, d.world_steps, d.reports = str(snap["outcome"]), int(snap["world_steps"]), int(snap["reports"])
     d.travelled_m = round(float(snap["travelled_px"]) * control.frame.scale, 2)
-    d.path_px = [[round(x, 1), round(y, 1)] for x, y in snap["path_px"]]
+    d.path_px = [[round(x, 1), round(y, 1)] for x, y in path]
     d.perception_url = autopilot.perception_url
     lat = summary["latency_us"]["telemetry_in_to_setpoint_out"]
     d.latency_p50_us, d.latency_p99_us = lat["p50"], lat["p99"]

@@ -18,8 +18,8 @@ Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one
   LOCAL_POSITION_NED) through the runtime link's decoder (the step's messages from the bytes,
   ``link/fastdecode.py``) and, as its baseline, through the same link decoding with pymavlink: what precedes
   a step in the live loop;
-* **cadence** rows come twice: plain, and with the runtime's warm-up (``qnav run --warm-lead``) 1 ms before
-  each call;
+* **cadence** rows come twice: plain, and with the runtime's warm-up (``qnav run --warm-lead``, its default
+  lead) before each call;
 * **live** (``--live N``, ``bench/live.py``) — N real-time six-ball episodes against ``qnav sim`` in its own
   process on the other core: telemetry in → setpoint out end to end, over-budget holds, failed inferences,
   setpoints after the budget;
@@ -51,8 +51,6 @@ BASELINE = "step: torch eager"
 #: The live loop's step rate for the cadence rows, and their timed calls (5 s a row).
 CADENCE_HZ = 10.0
 CADENCE_CALLS = 50
-#: The runtime's default warm-up lead (``qnav run --warm-lead``), for the warmed cadence rows.
-WARM_LEAD_MS = DEFAULT_WARM_LEAD_MS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -326,12 +324,12 @@ def build_cases(
     def cadence_rows(label: str, step) -> list[Case]:
         """The step at the live loop's rate: the thread sleeps between calls as the runtime does between
         telemetry steps (caches, TLBs and branch predictors go cold), without and with the runtime's warm-up
-        ``WARM_LEAD_MS`` before the call."""
+        ``DEFAULT_WARM_LEAD_MS`` before the call."""
         period = 1.0 / CADENCE_HZ
         return [
             Case(f"{label}, {CADENCE_HZ:g} Hz", step, _sleeper(period), calls=CADENCE_CALLS),
-            Case(f"{label}, {CADENCE_HZ:g} Hz, warm-up {WARM_LEAD_MS:g} ms before", step,
-                 _warm_sleeper(period, step.warm, WARM_LEAD_MS / 1000.0), calls=CADENCE_CALLS),
+            Case(f"{label}, {CADENCE_HZ:g} Hz, warm-up {DEFAULT_WARM_LEAD_MS:g} ms before", step,
+                 _warm_sleeper(period, step.warm, DEFAULT_WARM_LEAD_MS / 1000.0), calls=CADENCE_CALLS),
         ]
 
     for label, runner in runners.items():
@@ -496,7 +494,7 @@ def add_ratios(rows: list[dict]) -> None:
         group = r["name"].split(":")[0]
         cadence_base = f"cadence: step, torch eager, {CADENCE_HZ:g} Hz"
         if "warm-up" in r["name"]:
-            cadence_base += f", warm-up {WARM_LEAD_MS:g} ms before"
+            cadence_base += f", warm-up {DEFAULT_WARM_LEAD_MS:g} ms before"
         decode_base = next((n for n in by_name if n.startswith("decode:") and n.endswith("pymavlink")), "")
         base = by_name.get(
             {"step": BASELINE, "inference": "inference: torch eager", "cadence": cadence_base,

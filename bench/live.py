@@ -40,8 +40,6 @@ def split_cpus() -> tuple[set[int] | None, set[int] | None]:
 
 def _sim_server(conn, speedup: float, cpus: set[int] | None) -> None:
     """Child process: for every seed received, a real-time sim on a fresh loopback port until told to stop."""
-    import os
-
     os.environ.setdefault("MAVLINK20", "1")
     if cpus:
         os.sched_setaffinity(0, cpus)
@@ -67,6 +65,7 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
     fields other than the defaults); the figures as a dict."""
     from qnav.runtime.options import RunOptions
     from qnav.runtime.run_cli import drive, load_onnx_policy
+    from qnav.runtime.telemetry import LatencyRecorder
     from qnav.sim.world import WorldConfig
     from qnav.train import evaluate as ev
 
@@ -124,12 +123,8 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
         if server.is_alive():
             server.kill()
 
-    def pct(values: list[float]) -> dict:
-        a = np.asarray(values, dtype=np.float64)
-        if not len(a):
-            return {"p50": None, "p99": None, "max": None}
-        p50, p99 = np.percentile(a, [50, 99])
-        return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "max": round(float(a.max()), 1)}
+    def pct(values_us: list[float]) -> dict:
+        return LatencyRecorder.percentiles(np.asarray(values_us, dtype=np.float64) * 1000.0)
 
     return {
         "episodes": len(outcomes), "steps": len(in_out), "speedup": speedup,

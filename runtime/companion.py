@@ -467,9 +467,7 @@ class Companion(VehicleHandshake):
         tel = self.telemetry
         if self.planner is None or self.goal is None or self.outcome is not None:
             return
-        warm_link = getattr(self.link, "warm", None)
-        if warm_link is not None:
-            warm_link()
+        self.link.warm()
         self.planner.warm(tel.x, tel.y, tel.ranges, tel.obstacles(), self.goal[0], self.goal[1])
         self.warmups += 1
 

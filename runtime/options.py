@@ -97,7 +97,8 @@ class RunOptions:
     #: "hold" commands HOLD (PX4: AUTO.LOITER) before stopping; "leave" only stops sending setpoints.
     abnormal_end: str = "hold"
     #: Waypoint mode (px; 0: off, a step on every new position). With R > 0 the next step is planned only
-    #: when the vehicle is within R px of the last target, or ``waypoint_timeout_s`` after it was sent: the
+    #: when the vehicle is within R px of the last target or as far along its move, or ``waypoint_timeout_s``
+    #: after it was sent: the
     #: planner then decides where its training decided — one move B apart — and a vehicle that turns on a
     #: radius follows the moves instead of chasing a carrot that changes ten times a second. Not in lockstep.
     waypoint_radius_px: float = 0.0

@@ -52,7 +52,7 @@ from qnav.sim.service import Param, ParamTable, SimService, world_params
 REQUEST_RETRY_S = 1.0
 #: Vehicle travel (px) per world step: the trained robot's reach per step and axis, B.
 TRAVEL_PER_STEP_PX = float(model.B_GAIN)
-#: Vehicle positions kept for :meth:`PerceptionSim.snapshot` (one per report while driving): 30 min at 50 Hz.
+#: Vehicle positions kept for :meth:`PerceptionSim.path` (one per report while driving): 30 min at 50 Hz.
 MAX_PATH_POINTS = 90_000
 
 
@@ -144,6 +144,12 @@ class PerceptionSim(SimService):
             f"{self.config.map_origin_ned[0]:g}, {self.config.map_origin_ned[1]:g}]"
         )
 
+    def path(self) -> list[tuple[float, float]]:
+        """The vehicle's reported positions (px) while the world ran (a copy; not in :meth:`snapshot`, which
+        is polled)."""
+        with self.lock:
+            return list(self.path_px)
+
     def snapshot(self) -> dict:
         with self.lock:
             return {
@@ -158,7 +164,6 @@ class PerceptionSim(SimService):
                 "vehicle_armed": self.vehicle_armed,
                 "world_steps": self.world_steps,
                 "travelled_px": self.travelled_px,
-                "path_px": list(self.path_px),
                 "stream_ack": self.stream_ack,
                 "stream_requests": self.stream_requests,
                 "outcome": self.env.current.outcome,
