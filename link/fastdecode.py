@@ -122,13 +122,14 @@ class DebugVect(FastMessage):
 FAST_TYPES: dict[int, type[FastMessage]] = {
     cls.msgid: cls for cls in (LocalPositionNed, DistanceSensor, ObstacleDistance3d, DebugVect)
 }
-_PADDING = {msgid: bytes(cls.unpacker.size) for msgid, cls in FAST_TYPES.items()}
+#: Per fast id: the class, its payload struct's ``unpack_from``, the payload's full size and as many zeros.
+_LAYOUTS = {msgid: (cls, cls.unpacker.unpack_from, cls.unpacker.size, bytes(cls.unpacker.size))
+            for msgid, cls in FAST_TYPES.items()}
 
 
 def decode_fast(frame: bytes, msgid: int) -> FastMessage:
     """The message of a complete, CRC-checked frame whose id is in :data:`FAST_TYPES`."""
-    cls = FAST_TYPES[msgid]
-    size = cls.unpacker.size
+    cls, unpack_from, size, zeros = _LAYOUTS[msgid]
     if frame[0] == MAGIC_V2:
         start = HEADER_V2_LEN
         seq, sysid, compid = frame[4], frame[5], frame[6]
@@ -136,8 +137,7 @@ def decode_fast(frame: bytes, msgid: int) -> FastMessage:
         start = HEADER_V1_LEN
         seq, sysid, compid = frame[2], frame[3], frame[4]
     n = frame[1]  # a MAVLink 2 payload may be cut after its last non-zero byte, or longer than this version's
-    payload = frame[start : start + size] if n >= size else frame[start : start + n] + _PADDING[msgid][n:]
     msg = cls.__new__(cls)
-    msg._fill(cls.unpacker.unpack(payload))
+    msg._fill(unpack_from(frame, start) if n >= size else unpack_from(frame[start : start + n] + zeros))
     msg._seq, msg._src_system, msg._src_component = seq, sysid, compid
     return msg

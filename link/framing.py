@@ -39,10 +39,11 @@ from qnav.link.mavwire import (
     IFLAG_SIGNED,
     MAGIC_V1,
     MAGIC_V2,
+    REVERSE_BITS,
     SIGNATURE_LEN,
     frame_length,
     next_magic,
-    x25_crc,
+    x25_crc_of_reflected,
 )
 from qnav.link.tlog import TlogWriter
 
@@ -55,7 +56,8 @@ MAX_PENDING = 4096
 MAX_FAILED_CANDIDATES = 64
 
 _MAGICS = frozenset({MAGIC_V1, MAGIC_V2})
-_CRC_EXTRA = {msgid: info.crc_extra for msgid, info in mavlink.mavlink_map.items()}
+#: Each message id's CRC_EXTRA byte, bit-reflected (what :func:`~qnav.link.mavwire.x25_crc_of_reflected` takes).
+_CRC_EXTRA_REFLECTED = {msgid: bytes((REVERSE_BITS[info.crc_extra],)) for msgid, info in mavlink.mavlink_map.items()}
 
 
 @dataclass
@@ -84,21 +86,26 @@ class LinkStats:
         return dict(self.__dict__)
 
 
-def message_id(frame: bytes) -> int:
-    """The message id of a complete frame (MAVLink 1 or 2)."""
-    if frame[0] == MAGIC_V2:
-        return frame[7] | (frame[8] << 8) | (frame[9] << 16)
-    return frame[5]
+def message_id(frame: bytes | bytearray, i: int = 0) -> int:
+    """The message id of the complete frame at ``frame[i]`` (MAVLink 1 or 2)."""
+    if frame[i] == MAGIC_V2:
+        return frame[i + 7] | (frame[i + 8] << 8) | (frame[i + 9] << 16)
+    return frame[i + 5]
 
 
 def crc_ok(frame: bytes, msgid: int) -> bool | None:
     """Whether the frame's checksum is right; None when the id is unknown (no CRC_EXTRA to check with)."""
-    extra = _CRC_EXTRA.get(msgid)
+    return crc_ok_at(frame, frame.translate(REVERSE_BITS), 0, len(frame), msgid)
+
+
+def crc_ok_at(buf: bytes | bytearray, reflected: bytes | bytearray, i: int, total: int, msgid: int) -> bool | None:
+    """:func:`crc_ok` of the ``total`` bytes at ``buf[i]``, with ``reflected = buf.translate(REVERSE_BITS)``."""
+    extra = _CRC_EXTRA_REFLECTED.get(msgid)
     if extra is None:
         return None
-    end = len(frame) - (SIGNATURE_LEN if frame[0] == MAGIC_V2 and frame[2] & IFLAG_SIGNED else 0)
+    end = i + total - (SIGNATURE_LEN if buf[i] == MAGIC_V2 and buf[i + 2] & IFLAG_SIGNED else 0)
     start = end - CHECKSUM_LEN
-    return x25_crc(frame[1:start] + bytes((extra,))) == int.from_bytes(frame[start:end], "little")
+    return x25_crc_of_reflected(reflected[i + 1 : start], extra) == buf[start] | (buf[start + 1] << 8)
 
 
 #: What the scanner hands on: (decoded message, its raw frame).
@@ -132,6 +139,8 @@ class FrameScanner:
         stats = self.stats
         i, n = 0, len(buf)
         failed = 0
+        reflected = buf.translate(REVERSE_BITS)  # once: every candidate's CRC is a slice of it
+        fast = self.fast
         while i < n:
             if failed > MAX_FAILED_CANDIDATES:  # garbage: what is left of it costs nothing more
                 stats.abandoned += 1
@@ -146,9 +155,8 @@ class FrameScanner:
                 continue
             if total == 0 or n - i < total:
                 break
-            frame = bytes(buf[i : i + total])
-            msgid = message_id(frame)
-            good = crc_ok(frame, msgid)
+            msgid = message_id(buf, i)
+            good = crc_ok_at(buf, reflected, i, total, msgid)
             if not good:  # a wrong CRC, or an id outside the dialect (no CRC_EXTRA: nothing can vouch for it)
                 if good is None:
                     stats.unknown_ids += 1
@@ -159,6 +167,7 @@ class FrameScanner:
                 stats.junk_bytes += nxt - i
                 i = nxt
                 continue
+            frame = bytes(buf[i : i + total])
             if self.wanted is not None and msgid not in self.wanted:
                 stats.skipped += 1
                 i += total
@@ -166,7 +175,7 @@ class FrameScanner:
                     self.tlog.write(frame)
                 continue
             try:
-                msg = decode_fast(frame, msgid) if msgid in self.fast else self._decoder.decode(bytearray(frame))
+                msg = decode_fast(frame, msgid) if msgid in fast else self._decoder.decode(bytearray(frame))
             except Exception:  # MAVError and anything else a hostile frame provokes
                 stats.bad_frames += 1
                 failed += 1

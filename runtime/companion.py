@@ -69,19 +69,20 @@ from qnav.runtime.telemetry import LatencyRecorder, Telemetry, finite
 #: The run summary keeps the first goal and at most this many in all (a GCS may change the goal without end).
 MAX_GOAL_RECORDS = 256
 #: The world's messages (taken only from :attr:`Companion.world_component`).
-_WORLD_IDS = frozenset(
-    {
-        mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR,
-        mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D,
-        mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
-    }
-)
+_POSITION = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_RANGE = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
+_BALL = mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D
+_PERCEPTION = protocol.PERCEPTION_COMPONENT_ID
+#: The messages every step reads (the world's sensors and the vehicle's position): :meth:`Companion._handle`
+#: takes them first. The world's (all but the position) count only from the component that owns the world.
+_STEP_IDS = frozenset({_POSITION, _RANGE, _BALL, mavlink.MAVLINK_MSG_ID_DEBUG_VECT})
 
 
 #: Telemetry periods (s) between which the step is warmed up before the next arrival (the live loop's
 #: 10 Hz is in; a lockstep or burst rate, or a gap, is not).
 WARM_MIN_PERIOD_S = 0.005
 WARM_MAX_PERIOD_S = 1.0
+
 
 
 class Companion(VehicleHandshake):
@@ -230,8 +231,28 @@ class Companion(VehicleHandshake):
     def _handle(self, msg, rx_ns: int) -> bool:
         """Handle one message; True for a new position of the vehicle."""
         mid = msg.get_msgId()
-        src_sys = msg.get_srcSystem()
         v = self.vehicle
+        if mid in _STEP_IDS:  # the step's own messages, the bulk of the traffic: the short way
+            if not v.known or msg.get_srcSystem() != v.system_id:
+                return False
+            src_comp = msg.get_srcComponent()
+            if src_comp == _PERCEPTION:
+                self.perception_seen = True
+            tel = self.telemetry
+            if mid == _POSITION:
+                return tel.on_position(msg, rx_ns) and msg.time_boot_ms > self._stepped_ms
+            if src_comp != self.world_component:
+                self.ignored_world_messages += 1  # an echo, or a sensor of the autopilot's own
+            elif mid == _RANGE:
+                tel.on_distance(msg)
+            elif mid == _BALL:
+                tel.on_obstacle(msg)
+            elif tel.on_goal_vect(msg) and self.options.goal_px is None:
+                self._set_goal(tel.vehicle_goal, "vehicle")
+            elif tel.goal_radius is not None:
+                self.goal_radius = tel.goal_radius
+            return False
+        src_sys = msg.get_srcSystem()
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             self._on_heartbeat(msg)
             return False
@@ -242,21 +263,7 @@ class Companion(VehicleHandshake):
         src_comp = msg.get_srcComponent()
         if src_comp == protocol.PERCEPTION_COMPONENT_ID:
             self.perception_seen = True
-        if mid in _WORLD_IDS and src_comp != self.world_component:
-            self.ignored_world_messages += 1  # an echo, or a sensor of the autopilot's own
-            return False
-        if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return self.telemetry.on_position(msg, rx_ns) and msg.time_boot_ms > self._stepped_ms
-        if mid == mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR:
-            self.telemetry.on_distance(msg)
-        elif mid == mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D:
-            self.telemetry.on_obstacle(msg)
-        elif mid == mavlink.MAVLINK_MSG_ID_DEBUG_VECT:
-            if self.telemetry.on_goal_vect(msg) and self.options.goal_px is None:
-                self._set_goal(self.telemetry.vehicle_goal, "vehicle")
-            elif self.telemetry.goal_radius is not None:
-                self.goal_radius = self.telemetry.goal_radius
-        elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+        if mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
             self._on_statustext(msg)
         elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
             key = (src_comp, int(msg.command))

@@ -54,6 +54,10 @@ ABNORMAL_END_CHOICES = ("hold", "leave")
 #: The warm-up's lead before the next telemetry is due (ms): measured in docs/runtime.md, "Benchmarks" (the
 #: caches cool within a millisecond or two; a shorter lead leaves them warmer at the step).
 DEFAULT_WARM_LEAD_MS = 0.5
+#: After the warm-up, poll without sleeping for up to this long (ms) until the telemetry comes: a sleeping
+#: virtual CPU's core serves others and comes back with cold caches (docs/runtime.md, "Benchmarks"). At 10 Hz
+#: it costs at most 1 % of a core (the warm-up's lead, 0.5 ms, is the usual wait).
+DEFAULT_SPIN_MS = 1.0
 
 
 class RunError(QnavError):
@@ -107,7 +111,7 @@ class RunOptions:
     #: from the arrivals), so that the step meets warm caches; 0: never. Not in lockstep.
     warm_lead_ms: float = DEFAULT_WARM_LEAD_MS
     #: After the warm-up, poll without sleeping for up to this many ms until the telemetry comes (0: sleep).
-    spin_ms: float = 0.0
+    spin_ms: float = DEFAULT_SPIN_MS
     #: Called after every step with a :class:`Progress`.
     progress: Callable[[Progress], None] | None = None
     #: Called once with a one-line notice when the vehicle tracks more obstacles than the model was

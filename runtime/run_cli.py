@@ -35,7 +35,7 @@ def parse_goal(text: str) -> tuple[float, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``qnav run`` flags."""
     from qnav.runtime.loop_guard import DEFAULT_BALL_MARGIN, DEFAULT_MARGIN
-    from qnav.runtime.options import DEFAULT_WARM_LEAD_MS
+    from qnav.runtime.options import DEFAULT_SPIN_MS, DEFAULT_WARM_LEAD_MS
 
     p.add_argument(
         "--model", metavar="FILE",
@@ -149,9 +149,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warm-lead", type=float, default=DEFAULT_WARM_LEAD_MS, metavar="MS",
                    help="run the step once without effect MS before the next telemetry is due, so that it meets "
                         f"warm caches (default {DEFAULT_WARM_LEAD_MS:g}; 0 off; never in lockstep)")
-    p.add_argument("--spin", type=float, default=0.0, metavar="MS",
+    p.add_argument("--spin", type=float, default=DEFAULT_SPIN_MS, metavar="MS",
                    help="after the warm-up, poll without sleeping for up to MS until the telemetry comes: the core "
-                        "stays awake, at the cost of up to MS of CPU a step (default 0: sleep)")
+                        f"stays awake, at the cost of up to MS of CPU a step (default {DEFAULT_SPIN_MS:g}; 0: sleep)")
     p.add_argument(
         "--sysid", type=int, default=1, metavar="N", help="own MAVLink system id (default 1, the vehicle's)"
     )

@@ -93,6 +93,9 @@ class Telemetry:
         self.goal: tuple[float, float] | None = None
         self.goal_radius: float | None = None
         self._last_vect_goal: tuple[float, float] | None = None
+        #: The raw (name, x, y, z) of the last DEBUG_VECT accepted as the goal: the same values again decode to
+        #: the same goal and are skipped (a NaN never equals itself, so a key holding one never matches).
+        self._last_vect_key: tuple | None = None
         self.sanitised: dict[str, int] = {}
 
     def _count(self, what: str) -> None:
@@ -172,6 +175,9 @@ class Telemetry:
 
     def on_goal_vect(self, msg) -> bool:
         """DEBUG_VECT "GOAL" (qnav sim); True when it moved the goal (a repeated value does not)."""
+        key = (msg.name, msg.x, msg.y, msg.z)
+        if key == self._last_vect_key:  # the last accepted goal again, as in nearly every step: nothing new
+            return False
         decoded = protocol.decode_goal(msg, self.frame)
         if decoded is None:
             return False
@@ -185,6 +191,7 @@ class Telemetry:
         goal = (float(gx), float(gy))
         if finite(radius) and radius > 0:
             self.goal_radius = radius
+        self._last_vect_key = key
         if goal == self._last_vect_goal:
             return False
         self._last_vect_goal = goal

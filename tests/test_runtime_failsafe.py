@@ -349,6 +349,32 @@ def test_a_vehicle_goal_outside_the_map_is_refused_and_counted():
     assert tel.vehicle_goal == pytest.approx((300.0, 200.0))
 
 
+def test_a_repeated_vehicle_goal_is_no_news_and_a_repeated_bad_one_is_counted_again():
+    """Every world set carries the goal: the same values again change nothing (and are not decoded again);
+    a refused value is refused and counted every time it comes; a new value moves the goal."""
+    frame = MapFrame.for_map(600)
+    tel = Telemetry(frame, 150.0, (600.0, 600.0), 500)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    north, east = frame.to_ned(np.array([300.0, 200.0]))
+    goal = mav.debug_vect_encode(b"GOAL", 0, float(north), float(east), 3.0)
+    assert tel.on_goal_vect(goal)
+    radius = tel.goal_radius
+    assert radius == pytest.approx(30.0)
+    for t in range(1, 4):
+        assert not tel.on_goal_vect(mav.debug_vect_encode(b"GOAL", t * 1000, float(north), float(east), 3.0))
+    assert tel.vehicle_goal == pytest.approx((300.0, 200.0)) and tel.goal_radius == radius
+    for _ in range(3):
+        assert not tel.on_goal_vect(mav.debug_vect_encode(b"GOAL", 0, 1e30, 10.0, 3.0))
+        assert not tel.on_goal_vect(mav.debug_vect_encode(b"GOAL", 0, math.nan, 10.0, 3.0))
+    assert tel.sanitised == {"goal_out_of_range": 3, "goal_non_finite": 3}
+    assert tel.vehicle_goal == pytest.approx((300.0, 200.0))
+    assert not tel.on_goal_vect(mav.debug_vect_encode(b"OTHER", 0, float(north), float(east), 3.0))
+    assert not tel.on_goal_vect(goal)  # the accepted goal again, after others: still no news
+    north2, east2 = frame.to_ned(np.array([310.0, 200.0]))
+    assert tel.on_goal_vect(mav.debug_vect_encode(b"GOAL", 0, float(north2), float(east2), 4.0))
+    assert tel.vehicle_goal == pytest.approx((310.0, 200.0)) and tel.goal_radius == pytest.approx(40.0)
+
+
 # ------------------------------------------------------------------------------- abnormal ends
 @pytest.mark.parametrize("abnormal_end", ["hold", "leave"])
 def test_a_lost_world_ends_the_run_and_holds_the_vehicle(policy, abnormal_end):
