@@ -26,6 +26,7 @@ logged (``.tlog``) before that check, as received.
 from __future__ import annotations
 
 import os
+from binascii import crc_hqx
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -43,7 +44,6 @@ from qnav.link.mavwire import (
     SIGNATURE_LEN,
     frame_length,
     next_magic,
-    x25_crc_of_reflected,
 )
 from qnav.link.tlog import TlogWriter
 
@@ -56,7 +56,7 @@ MAX_PENDING = 4096
 MAX_FAILED_CANDIDATES = 64
 
 _MAGICS = frozenset({MAGIC_V1, MAGIC_V2})
-#: Each message id's CRC_EXTRA byte, bit-reflected (what :func:`~qnav.link.mavwire.x25_crc_of_reflected` takes).
+#: Each message id's CRC_EXTRA byte, bit-reflected (it follows the reflected frame into the CRC).
 _CRC_EXTRA_REFLECTED = {msgid: bytes((REVERSE_BITS[info.crc_extra],)) for msgid, info in mavlink.mavlink_map.items()}
 
 
@@ -103,9 +103,10 @@ def crc_ok_at(buf: bytes | bytearray, reflected: bytes | bytearray, i: int, tota
     extra = _CRC_EXTRA_REFLECTED.get(msgid)
     if extra is None:
         return None
-    end = i + total - (SIGNATURE_LEN if buf[i] == MAGIC_V2 and buf[i + 2] & IFLAG_SIGNED else 0)
-    start = end - CHECKSUM_LEN
-    return x25_crc_of_reflected(reflected[i + 1 : start], extra) == buf[start] | (buf[start + 1] << 8)
+    start = i + total - CHECKSUM_LEN - (SIGNATURE_LEN if buf[i] == MAGIC_V2 and buf[i + 2] & IFLAG_SIGNED else 0)
+    # crc_hqx of reflected bytes is the X.25 CRC bit-reflected: compare it with the reflected stored bytes
+    # (high byte first) rather than reflect it back (mavwire.x25_crc does that; a test holds them equal).
+    return crc_hqx(extra, crc_hqx(reflected[i + 1 : start], 0xFFFF)) == (reflected[start] << 8) | reflected[start + 1]
 
 
 #: What the scanner hands on: (decoded message, its raw frame).
@@ -140,7 +141,8 @@ class FrameScanner:
         i, n = 0, len(buf)
         failed = 0
         reflected = buf.translate(REVERSE_BITS)  # once: every candidate's CRC is a slice of it
-        fast = self.fast
+        fast, wanted, tlog, verifier = self.fast, self.wanted, self.tlog, self.verifier
+        stream = type(buf) is not bytes
         while i < n:
             if failed > MAX_FAILED_CANDIDATES:  # garbage: what is left of it costs nothing more
                 stats.abandoned += 1
@@ -167,12 +169,12 @@ class FrameScanner:
                 stats.junk_bytes += nxt - i
                 i = nxt
                 continue
-            frame = bytes(buf[i : i + total])
-            if self.wanted is not None and msgid not in self.wanted:
+            frame = bytes(buf[i : i + total]) if stream else buf[i : i + total]
+            if wanted is not None and msgid not in wanted:
                 stats.skipped += 1
                 i += total
-                if self.tlog is not None:
-                    self.tlog.write(frame)
+                if tlog is not None:
+                    tlog.write(frame)
                 continue
             try:
                 msg = decode_fast(frame, msgid) if msgid in fast else self._decoder.decode(bytearray(frame))
@@ -184,9 +186,9 @@ class FrameScanner:
                 i = nxt
                 continue
             i += total
-            if self.tlog is not None:
-                self.tlog.write(frame)
-            if self.verifier is not None and self.verifier.check(frame) is not signing.Verdict.ACCEPTED:
+            if tlog is not None:
+                tlog.write(frame)
+            if verifier is not None and verifier.check(frame) is not signing.Verdict.ACCEPTED:
                 stats.rejected_signing += 1
                 continue
             stats.frames_in += 1

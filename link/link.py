@@ -30,7 +30,7 @@ from qnav.link.tlog import TlogWriter
 MAX_STREAM_PEERS = 2 * MAX_TCP_CLIENTS
 
 
-@dataclass
+@dataclass(slots=True)
 class Incoming:
     """One accepted message: the decoded message, its raw frame, who sent it and when it was read."""
 
@@ -122,14 +122,16 @@ class MavlinkLink:
         stats.datagrams += 1
         stats.bytes_in += len(data)
         transport = self.transport
+        delivered = len(out)
 
         def deliver(msg: object, frame: bytes) -> None:
-            transport.confirm_peer(peer)
             out.append(Incoming(msg, frame, peer, t_ns, self))
 
         if not (transport.stream if stream is None else stream):
             self.last_datagram = data
             self.scanner.scan(data, deliver, final=True)
+            if len(out) > delivered:  # a valid frame came from this peer (once a read, not once a frame)
+                transport.confirm_peer(peer)
             return
         if peer not in self._pending and len(self._pending) >= MAX_STREAM_PEERS:
             live = set(map(repr, transport.peers))  # forget peers that are gone (closed TCP clients)
@@ -138,6 +140,8 @@ class MavlinkLink:
         buf = self._pending.setdefault(peer, bytearray())
         buf += data
         del buf[: self.scanner.scan(buf, deliver, final=False)]
+        if len(out) > delivered:
+            transport.confirm_peer(peer)
         if len(buf) > MAX_PENDING:
             stats.oversize += 1
             stats.junk_bytes += len(buf)

@@ -37,13 +37,7 @@ def x25_crc(data: bytes) -> int:
     ``binascii.crc_hqx`` is the same polynomial unreflected, in C: reflecting every input byte and
     the result gives the reflected CRC (equal to pymavlink's ``x25crc``; tests prove it).
     """
-    return x25_crc_of_reflected(data.translate(REVERSE_BITS))
-
-
-def x25_crc_of_reflected(reflected: bytes, extra: bytes = b"") -> int:
-    """:func:`x25_crc` of ``data + extra`` given ``reflected = data.translate(REVERSE_BITS)`` and ``extra``
-    reflected the same way: a scanner reflects a whole datagram once and checks every frame in it by slices."""
-    c = binascii.crc_hqx(extra, binascii.crc_hqx(reflected, 0xFFFF))
+    c = binascii.crc_hqx(data.translate(REVERSE_BITS), 0xFFFF)
     return (REVERSE_BITS[c & 0xFF] << 8) | REVERSE_BITS[c >> 8]
 
 

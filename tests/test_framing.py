@@ -7,9 +7,12 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from hypothesis import given
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.link import signing
-from qnav.link.framing import MAX_FAILED_CANDIDATES, FrameScanner, LinkStats
+from qnav.link.framing import MAX_FAILED_CANDIDATES, FrameScanner, LinkStats, crc_ok, crc_ok_at
+from qnav.link.mavwire import REVERSE_BITS, x25_crc
 
 
 def _frames(n: int = 3, key: bytes | None = None) -> list[bytes]:
@@ -30,6 +33,22 @@ class _CountingDecoder:
     def decode(self, buf):
         self.calls += 1
         return self.real.decode(buf)
+
+
+@given(st.sampled_from([0, 32, 132, 250, 11037]), st.binary(min_size=0, max_size=60), st.integers(0, 0xFFFF),
+       st.booleans(), st.binary(min_size=0, max_size=20))
+def test_the_crc_check_is_the_x25_crc_of_the_frame_and_its_crc_extra(msgid, payload, crc, signed, before):
+    """The check compares a bit-reflected CRC with the reflected stored bytes: the same verdict as computing
+    the X.25 CRC and comparing it with the stored value, for right and wrong CRCs, anywhere in a buffer."""
+    header = bytes((0xFD, len(payload), int(signed), 0, 7, 1, 1)) + msgid.to_bytes(3, "little")
+    extra = mavlink.mavlink_map[msgid].crc_extra
+    right = x25_crc(header[1:] + payload + bytes((extra,)))
+    for stored in (right, crc):
+        frame = header + payload + stored.to_bytes(2, "little") + (bytes(13) if signed else b"")
+        assert crc_ok(frame, msgid) is (stored == right)
+        buf = before + frame + b"\xfd\x00"
+        assert crc_ok_at(buf, buf.translate(REVERSE_BITS), len(before), len(frame), msgid) is (stored == right)
+    assert crc_ok(header + payload + bytes(2), 0xFFFFFF) is None  # an id outside the dialect: nothing to check
 
 
 def _scanner(**kw) -> tuple[FrameScanner, _CountingDecoder]:

@@ -18,13 +18,6 @@ def test_x25_crc_equals_pymavlink(data):
     assert mavwire.x25_crc(data) == mavlink.x25crc(data).crc
 
 
-@given(st.binary(min_size=0, max_size=300), st.binary(min_size=0, max_size=2))
-def test_the_crc_of_reflected_bytes_is_the_crc_of_the_bytes(data, extra):
-    reflect = mavwire.REVERSE_BITS
-    assert mavwire.x25_crc_of_reflected(data.translate(reflect), extra.translate(reflect)) == mavwire.x25_crc(
-        data + extra)
-
-
 def _frames() -> list[bytes]:
     v2 = mavlink.MAVLink(None, srcSystem=3, srcComponent=7)
     signed = mavlink.MAVLink(None, srcSystem=3, srcComponent=7)
