@@ -210,9 +210,10 @@ class Companion(VehicleHandshake):
                 if inc.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
                     self._on_heartbeat(inc.msg)
         last_lpn = -1
-        for k, inc in enumerate(batch):
-            if inc.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        for k in range(len(batch) - 1, -1, -1):  # from the end: a world set ends with its position
+            if batch[k].msg.get_msgId() == _POSITION:
                 last_lpn = k
+                break
         fresh = False
         for k, inc in enumerate(batch):
             try:

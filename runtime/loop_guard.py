@@ -72,6 +72,7 @@ class LoopGuard:
         self._ball_reach2 = self.ball_reach * self.ball_reach
         self.sensor = _sensor_of(np.asarray(actions, dtype=np.float64))
         self._move_list = self.moves.tolist()
+        self._tabu_reach2 = (float(np.hypot(self.moves[:, 0], self.moves[:, 1]).max()) + radius) ** 2
         self._reach_list = self.reach.tolist()
         self.history = np.full((n, horizon, 2), np.nan)
         self.head = 0
@@ -150,7 +151,11 @@ class LoopGuard:
         history = one.history
         if (uncertain and self._unsafe(best, x, y, state, balls)) or self._tabu(best, x, y, history):
             # The first action, best Q first (stable: ties by index), that is neither tabu nor unsafe; if none
-            # is, the least (tabu, unsafe).
+            # is, the least (tabu, unsafe). Only the remembered positions within the longest move plus the
+            # radius can make a move tabu (the triangle inequality), each counted once: usually the last one
+            # or two, one when the robot is stuck on the spot.
+            reach2 = self._tabu_reach2
+            history = {(hx, hy) for hx, hy in history if (x - hx) * (x - hx) + (y - hy) * (y - hy) < reach2}
             best_rank = 4
             for a in sorted(_ACTIONS8, key=q.__getitem__, reverse=True):
                 rank = 2 * self._tabu(a, x, y, history) + (uncertain and self._unsafe(a, x, y, state, balls))
@@ -168,7 +173,7 @@ class LoopGuard:
             one.last_balls = set(balls)
         return best
 
-    def _tabu(self, action: int, x: float, y: float, history: list[tuple[float, float]]) -> bool:
+    def _tabu(self, action: int, x: float, y: float, history) -> bool:
         mx, my = self._move_list[action]
         cx, cy = x + mx, y + my
         r2 = self.radius2
