@@ -147,7 +147,7 @@ class LoopGuard:
                 before = one.last_balls
                 uncertain = any(b not in before for b in balls)
         # The greedy action first (max: ties by index, like argmax); the rest are ranked only when it fails.
-        best = max(_ACTIONS8, key=q.__getitem__)
+        best = q.index(max(q))
         history = one.history
         if (uncertain and self._unsafe(best, x, y, state, balls)) or self._tabu(best, x, y, history):
             # The first action, best Q first (stable: ties by index), that is neither tabu nor unsafe; if none

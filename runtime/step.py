@@ -65,10 +65,9 @@ class StepPlanner:
         if t1 - rx_ns > self.budget_ns:
             self.hold_reason = "budget"
             return x, y, -1
-        if self.guard is not None:
-            action = self.guard.choose_one(q, runner.state.tolist())  # the state as float32 holds it, as in eval
-        else:
-            action = max(range(len(q)), key=q.__getitem__)
+        # The guard gets the state as float32 holds it, as in eval; without one, the first best, like argmax.
+        guard = self.guard
+        action = guard.choose_one(q, runner.state.tolist()) if guard is not None else q.index(max(q))
         mx, my = self.moves[action]
         return x + mx, y + my, action
 
