@@ -68,7 +68,6 @@ from qnav.runtime.telemetry import LatencyRecorder, Telemetry, finite
 
 #: The run summary keeps the first goal and at most this many in all (a GCS may change the goal without end).
 MAX_GOAL_RECORDS = 256
-#: The world's messages (taken only from :attr:`Companion.world_component`).
 _POSITION = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _RANGE = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 _BALL = mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D
@@ -82,7 +81,6 @@ _STEP_IDS = frozenset({_POSITION, _RANGE, _BALL, mavlink.MAVLINK_MSG_ID_DEBUG_VE
 #: 10 Hz is in; a lockstep or burst rate, or a gap, is not).
 WARM_MIN_PERIOD_S = 0.005
 WARM_MAX_PERIOD_S = 1.0
-
 
 
 class Companion(VehicleHandshake):
