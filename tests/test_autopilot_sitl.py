@@ -38,6 +38,9 @@ def _session(kind: str, binary: str, tmp_path: Path):
 #: first two static and the first moving scenario (seeds from 1000), PX4's three of the bench's 30 (20 static,
 #: 10 moving) that reached the goal in every PX4 run — one passing close to an obstacle is chance for a car.
 PX4_TEST_DRIVES = (2, 4, 22)
+#: After a goal PX4's rover loiters (AUTO.LOITER) and may still be moving seconds later (1.4 m in the last second of
+#: drive 2 in one 30-drive run): it must stay near where the drive ended — within 3.6 m in every drive of that run.
+PX4_LOITER_M = 5.0
 
 
 def _test_scenarios(kind: str) -> list:
@@ -54,7 +57,10 @@ def _drives_reach_their_goals(kind: str, binary: str, tmp_path: Path) -> None:
         for d in _test_scenarios(kind):
             ap.run_drive(policy, autopilot, control, d, origin, 900)
             assert d.outcome == "goal" and d.world_outcome == "goal", (d.index, d.outcome, d.notes)
-            assert d.moved_last_second_m < ap.STILL_M and d.mode_after_end in ("HOLD", "AUTO.LOITER")
+            if kind == "px4":  # AUTO.LOITER, PX4's hold for a rover, may go on manoeuvring about its loiter point
+                assert d.mode_after_end == "AUTO.LOITER" and d.moved_after_end_m < PX4_LOITER_M, d.index
+            else:
+                assert d.moved_last_second_m < ap.STILL_M and d.mode_after_end == "HOLD", d.index
     finally:
         control.close()
         autopilot.stop()
