@@ -142,7 +142,7 @@ class FrameScanner:
         failed = 0
         reflected = buf.translate(REVERSE_BITS)  # once: every candidate's CRC is a slice of it
         fast, wanted, tlog, verifier = self.fast, self.wanted, self.tlog, self.verifier
-        stream = type(buf) is not bytes
+        mutable = type(buf) is not bytes  # a stream's buffer: its frames are copied out
         while i < n:
             if failed > MAX_FAILED_CANDIDATES:  # garbage: what is left of it costs nothing more
                 stats.abandoned += 1
@@ -169,7 +169,7 @@ class FrameScanner:
                 stats.junk_bytes += nxt - i
                 i = nxt
                 continue
-            frame = bytes(buf[i : i + total]) if stream else buf[i : i + total]
+            frame = bytes(buf[i : i + total]) if mutable else buf[i : i + total]
             if wanted is not None and msgid not in wanted:
                 stats.skipped += 1
                 i += total

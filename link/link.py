@@ -130,22 +130,20 @@ class MavlinkLink:
         if not (transport.stream if stream is None else stream):
             self.last_datagram = data
             self.scanner.scan(data, deliver, final=True)
-            if len(out) > delivered:  # a valid frame came from this peer (once a read, not once a frame)
-                transport.confirm_peer(peer)
-            return
-        if peer not in self._pending and len(self._pending) >= MAX_STREAM_PEERS:
-            live = set(map(repr, transport.peers))  # forget peers that are gone (closed TCP clients)
-            for gone in [k for k in self._pending if repr(k) not in live]:
-                del self._pending[gone]
-        buf = self._pending.setdefault(peer, bytearray())
-        buf += data
-        del buf[: self.scanner.scan(buf, deliver, final=False)]
-        if len(out) > delivered:
+        else:
+            if peer not in self._pending and len(self._pending) >= MAX_STREAM_PEERS:
+                live = set(map(repr, transport.peers))  # forget peers that are gone (closed TCP clients)
+                for gone in [k for k in self._pending if repr(k) not in live]:
+                    del self._pending[gone]
+            buf = self._pending.setdefault(peer, bytearray())
+            buf += data
+            del buf[: self.scanner.scan(buf, deliver, final=False)]
+            if len(buf) > MAX_PENDING:
+                stats.oversize += 1
+                stats.junk_bytes += len(buf)
+                buf.clear()
+        if len(out) > delivered:  # a valid frame came from this peer (once a read, not once a frame)
             transport.confirm_peer(peer)
-        if len(buf) > MAX_PENDING:
-            stats.oversize += 1
-            stats.junk_bytes += len(buf)
-            buf.clear()
 
     def warm(self) -> None:
         """Scan the last datagram again with nothing delivered, counted or logged (its own scanner and

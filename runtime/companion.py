@@ -230,13 +230,18 @@ class Companion(VehicleHandshake):
     def _handle(self, msg, rx_ns: int) -> bool:
         """Handle one message; True for a new position of the vehicle."""
         mid = msg.get_msgId()
+        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            self._on_heartbeat(msg)
+            return False
         v = self.vehicle
-        if mid in _STEP_IDS:  # the step's own messages, the bulk of the traffic: the short way
-            if not v.known or msg.get_srcSystem() != v.system_id:
-                return False
-            src_comp = msg.get_srcComponent()
-            if src_comp == _PERCEPTION:
-                self.perception_seen = True
+        if not v.known or msg.get_srcSystem() != v.system_id:
+            if mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+                self._on_goal_message(msg)
+            return False
+        src_comp = msg.get_srcComponent()
+        if src_comp == _PERCEPTION:
+            self.perception_seen = True
+        if mid in _STEP_IDS:  # the step's own messages, the bulk of the traffic: first, in one branch
             tel = self.telemetry
             if mid == _POSITION:
                 return tel.on_position(msg, rx_ns) and msg.time_boot_ms > self._stepped_ms
@@ -251,17 +256,6 @@ class Companion(VehicleHandshake):
             elif tel.goal_radius is not None:
                 self.goal_radius = tel.goal_radius
             return False
-        src_sys = msg.get_srcSystem()
-        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            self._on_heartbeat(msg)
-            return False
-        if not v.known or src_sys != v.system_id:
-            if mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
-                self._on_goal_message(msg)
-            return False
-        src_comp = msg.get_srcComponent()
-        if src_comp == protocol.PERCEPTION_COMPONENT_ID:
-            self.perception_seen = True
         if mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
             self._on_statustext(msg)
         elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
