@@ -1,4 +1,4 @@
-"""Atomic file writes and the machine label: the one place for both (logs, checkpoints, models, reports).
+"""Atomic file writes, file hashes and the machine label: the one place for each (logs, checkpoints, models, reports).
 
 Every file qnav writes goes to a temp file in the destination folder, is fsync'ed, then renamed over the
 target, so a reader never sees a half-written file and a killed run leaves the previous version intact.
@@ -20,6 +20,17 @@ _FILE_MODE = 0o644
 
 class FileWriteError(QnavError):
     """A file could not be written."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 of a file (hex): what ``sha256sum`` prints."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

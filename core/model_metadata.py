@@ -17,6 +17,8 @@ Fields (all required unless marked optional)::
     eval                   the model card's evaluation results (optional: {} if none)
     distillation           a distilled model's teacher (file sha256, config hash, layers) and its argmax
                            agreement with it (optional: {} for a model trained by `qnav train`)
+    fallback               a distilled model's teacher as its fallback (core/fallback.py): ``file`` (an ONNX
+                           model in the same folder), its ``sha256`` and ``min_gap_q`` (optional: {} for none)
     qnav_version           version of qnav that exported it
 
 :func:`check_fits` is what the runtime calls before it drives anything.
@@ -25,6 +27,7 @@ Fields (all required unless marked optional)::
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -62,6 +65,7 @@ class ModelMetadata:
     qnav_version: str
     eval: dict[str, Any] = field(default_factory=dict)
     distillation: dict[str, Any] = field(default_factory=dict)
+    fallback: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -79,13 +83,28 @@ class ModelMetadata:
                 f"{source}: unknown qnav metadata schema {data.get('schema')!r} (this runtime reads {METADATA_SCHEMA})"
             )
         names = set(cls.__dataclass_fields__)
-        required = names - {"eval", "distillation"}
+        required = names - {"eval", "distillation", "fallback"}
         missing = sorted(required - set(data))
         if missing:
             raise ModelMetadataError(f"{source}: qnav metadata lacks field(s): {', '.join(missing)}")
         meta = cls(**{k: data[k] for k in names if k in data})
         meta.check_layout(source)
+        meta.check_fallback(source)
         return meta
+
+    def check_fallback(self, source: str = "model") -> None:
+        """A fallback names a file beside the model, its sha256 and a gap ≥ 0."""
+        fb = self.fallback
+        if not fb:
+            return
+        gap = fb.get("min_gap_q")
+        ok = (isinstance(fb, dict) and isinstance(fb.get("file"), str) and fb["file"]
+              and "/" not in fb["file"] and "\\" not in fb["file"]
+              and isinstance(fb.get("sha256"), str) and len(fb["sha256"]) == 64
+              and isinstance(gap, int | float) and math.isfinite(gap) and gap >= 0)
+        if not ok:
+            raise ModelMetadataError(f"{source}: qnav metadata's fallback must name a file beside the model, "
+                                     "its sha256 and min_gap_q ≥ 0")
 
     @property
     def trained_ball_counts(self) -> list[int]:

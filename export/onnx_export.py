@@ -141,9 +141,13 @@ def export_checkpoint(
     int8: bool = False,
     n_verify: int = 100_000,
     card_eval: dict | None = None,
+    fallback: dict | None = None,
     log=print,
 ) -> ExportReport:
-    """Export ``checkpoint`` to ``out`` (atomically), after verifying ORT against torch."""
+    """Export ``checkpoint`` to ``out`` (atomically), after verifying ORT against torch.
+
+    ``fallback`` (a distilled model's: file, sha256, min_gap_q; core/fallback.py) goes into the metadata as
+    it is; the verification is of this network alone."""
     import onnx
     import torch
     from qnav.core import model as M
@@ -176,7 +180,9 @@ def export_checkpoint(
                       "ball_counts": trained_ball_counts(cfg)},
         train_config_hash=str(ckpt.get("config_hash", "")), seed=int(cfg.get("seed", 0)),
         qnav_version=qnav_version(), eval=card_eval or {}, distillation=ckpt.get("distillation") or {},
+        fallback=fallback or {},
     )
+    meta.check_fallback(str(out))
     model_proto = build_model(folded_weights(net.state_dict(), net.arch), meta, opset)
     data = model_proto.SerializeToString()
 

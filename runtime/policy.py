@@ -3,6 +3,10 @@
 ``load_policy(path)`` picks by suffix: ``.onnx`` → :class:`OnnxPolicy` (onnxruntime, CPU, one thread,
 full graph optimisation, metadata validated); ``.pt`` → the training side's torch policy (needs torch).
 Every policy has ``q_values(states (N, 24)) -> (N, 8)`` and ``act(states) -> (N,)``.
+
+A distilled model whose metadata names a fallback (its teacher, an ONNX file beside it) is loaded with it:
+where the student's best two Q-values are within ``min_gap_q`` of each other, the teacher's Q-values are
+used (core/fallback.py), in batches and in the runtime's single step alike.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ from pathlib import Path
 import numpy as np
 from qnav.core import state as S
 from qnav.core.errors import QnavError
+from qnav.core.fallback import gated_q, is_unsure
+from qnav.core.fileio import file_sha256
 from qnav.core.model_metadata import (
     ACTION_OUTPUT,
     INPUT_NAME,
@@ -43,9 +49,11 @@ def session_options(intra_threads: int = 1, optimized_path: str | None = None):
 
 
 class OnnxPolicy:
-    """An exported qnav model run by onnxruntime on the CPU."""
+    """An exported qnav model run by onnxruntime on the CPU (with its fallback, if its metadata names one and
+    ``fallback`` is true; :attr:`fallback` is then that model's policy, else None)."""
 
-    def __init__(self, path: str | Path, intra_threads: int = 1, optimized_path: str | None = None):
+    def __init__(self, path: str | Path, intra_threads: int = 1, optimized_path: str | None = None,
+                 fallback: bool = True):
         import onnxruntime as ort
 
         self.path = Path(path)
@@ -75,10 +83,33 @@ class OnnxPolicy:
             raise ModelMetadataError(f"{self.path}: expected output {Q_OUTPUT!r} float32 [N, 8]")
         self.has_action = ACTION_OUTPUT in outputs
         self._q_only = [Q_OUTPUT]
+        self.fallback: OnnxPolicy | None = None
+        self.min_gap_q = 0.0
+        if fallback and self.metadata.fallback:
+            self.fallback, self.min_gap_q = self._load_fallback(intra_threads)
+
+    def _load_fallback(self, intra_threads: int) -> tuple[OnnxPolicy, float]:
+        fb = self.metadata.fallback
+        path = self.path.parent / fb["file"]
+        if not path.is_file():
+            raise ModelLoadError(f"{self.path} needs its fallback model {fb['file']} beside it: {path} not found")
+        if file_sha256(path) != fb["sha256"]:
+            raise ModelLoadError(f"{path}: not the fallback {self.path.name} was made with (sha256 differs)")
+        teacher = OnnxPolicy(path, intra_threads, fallback=False)
+        mine, theirs = self.metadata, teacher.metadata
+        if (theirs.map_hash, theirs.actions, theirs.px_to_m, theirs.b_px) != (
+                mine.map_hash, mine.actions, mine.px_to_m, mine.b_px):
+            raise ModelMetadataError(f"{path}: the fallback's map, actions or scale differ from {self.path.name}'s")
+        return teacher, float(fb["min_gap_q"])
+
+    def _own_q(self, x: np.ndarray) -> np.ndarray:
+        return self.session.run(self._q_only, {INPUT_NAME: x})[0]
 
     def q_values(self, states: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(states, dtype=np.float32).reshape(-1, S.STATE_DIM)
-        return self.session.run(self._q_only, {INPUT_NAME: x})[0]
+        if self.fallback is None:
+            return self._own_q(x)
+        return gated_q(x, self._own_q, self.fallback._own_q, self.min_gap_q)[0]
 
     def act(self, states: np.ndarray) -> np.ndarray:
         return self.q_values(states).argmax(axis=1)
@@ -96,6 +127,8 @@ class SingleStateRunner:
     Write the state into :attr:`state` (24,) float32, call :meth:`run`, read :attr:`q` (8,) float32. No
     array is allocated per call; only the ``q`` output is computed (the graph's ``action`` output is
     not requested). Same Q-values as :meth:`OnnxPolicy.q_values` of the same state (a test proves it).
+    A policy with a fallback binds the fallback's session to the same two buffers: where the student is
+    unsure, the teacher runs on the same state and overwrites :attr:`q` (:attr:`fallback_runs` counts it).
     """
 
     def __init__(self, policy: OnnxPolicy):
@@ -104,18 +137,29 @@ class SingleStateRunner:
         self._output = np.zeros((1, 8), dtype=np.float32)
         self.state = self._input[0]
         self.q = self._output[0]
-        session = policy.session
-        self._binding = session.io_binding()
-        self._binding.bind_cpu_input(INPUT_NAME, self._input)
-        self._binding.bind_output(Q_OUTPUT, "cpu", 0, np.float32, list(self._output.shape),
-                                  self._output.ctypes.data)
+        self.runs = 0
+        self.fallback_runs = 0
         # The C++ session's method directly: InferenceSession.run_with_iobinding is a thin Python wrapper.
-        self._run = session._sess.run_with_iobinding
-        self._native_binding = self._binding._iobinding
+        self._run, self._native_binding, self._binding = self._bind(policy.session)
+        self._fallback = None
+        if policy.fallback is not None:
+            run, native, binding = self._bind(policy.fallback.session)
+            self._fallback = (run, native, binding, policy.min_gap_q)
+
+    def _bind(self, session):
+        binding = session.io_binding()
+        binding.bind_cpu_input(INPUT_NAME, self._input)
+        binding.bind_output(Q_OUTPUT, "cpu", 0, np.float32, list(self._output.shape), self._output.ctypes.data)
+        return session._sess.run_with_iobinding, binding._iobinding, binding
 
     def run(self) -> np.ndarray:
         """Q-values (8,) of :attr:`state`, written into :attr:`q` (returned)."""
         self._run(self._native_binding, None)
+        self.runs += 1
+        fallback = self._fallback
+        if fallback is not None and is_unsure(self.q.tolist(), fallback[3]):
+            fallback[0](fallback[1], None)
+            self.fallback_runs += 1
         return self.q
 
     def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:
@@ -125,4 +169,7 @@ class SingleStateRunner:
             if rows is not None:
                 self.state[:] = rows[i % len(rows)]
             self.run()
+            if self._fallback is not None:  # the fallback's weights warm too, whichever way the state goes
+                self._fallback[0](self._fallback[1], None)
         self.state[:] = 0.0
+        self.runs = self.fallback_runs = 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -235,3 +236,36 @@ def test_agreement_is_split_by_how_clearly_the_teacher_prefers_its_action():
     assert d["all"] == 0.5  # the near-tie (0.01 apart) and a clear preference are missed
     assert d["clear_share"] == 0.75 and abs(d["clear"] - 2 / 3) < 1e-12
     assert abs(d["regret_mean"] - (0.01 + 3.0) / 4) < 1e-12
+
+
+def test_the_card_of_a_student_with_its_teacher_as_fallback(teacher, tmp_path):
+    """With ``fallback_gap_q`` the card evaluates and exports the student with its teacher's ONNX (beside it in
+    the card's folder) as fallback, and its agreement bar is of the two together."""
+    folder = tmp_path / "models"
+    folder.mkdir()
+    shutil.copy(teacher, folder / "teacher.pt")
+    cfg = dataclasses.replace(TINY, fallback_gap_q=0.05, teacher_updates=30, dagger_updates=20)
+    D.distill(cfg, folder / "teacher.pt", tmp_path / "run", progress=False)
+    args = ("card", "--run", str(tmp_path / "run"), "--checkpoint", "student.pt", "--name", "tiny", "--out-dir",
+            str(folder), "--episodes", "8")
+    r = qnav(*args)
+    assert r.returncode == 2 and "teacher's ONNX export (the fallback) not found" in r.stderr, r.stderr
+    ox.export_checkpoint(folder / "teacher.pt", folder / "teacher.onnx", n_verify=2000, log=lambda *_: None)
+    r = qnav(*args)
+    assert r.returncode == 0, r.stderr
+    card = json.loads((folder / "tiny.json").read_text())
+    fb = card["fallback"]
+    assert fb == {"file": "teacher.onnx", "sha256": hashlib.sha256((folder / "teacher.onnx").read_bytes()).hexdigest(),
+                  "min_gap_q": 0.05}
+    policy = OnnxPolicy(folder / "tiny.onnx")
+    assert policy.metadata.fallback == fb and policy.fallback is not None
+    # the bar's agreement is the student's with its fallback, recomputed here; the student's own beside it
+    student = D.q_function(dqn.network_from_checkpoint(load_checkpoint(tmp_path / "run" / "student.pt")))
+    teacher_q = D.q_function(dqn.network_from_checkpoint(load_checkpoint(teacher)))
+    again = D.deployed_agreement(student, teacher_q, "default", 600, 0.05)
+    assert card["agreement"] == again and card["acceptance"]["checks"]["agreement"]["student_visited"] == again[
+        "student_visited"]
+    assert card["student_agreement"]["states"] == 600 and 0 <= card["fallback_share_eval"] <= 1
+    assert again["detail"]["student_visited"]["fallback_share"] > 0
+    md = (folder / "tiny.md").read_text()
+    assert "deployed with its teacher as fallback" in md and "argmax agreement of the student alone" in md

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import io
 import math
 import sys
@@ -45,7 +44,13 @@ import torch
 import torch.nn.functional as F
 from qnav.core import model
 from qnav.core.errors import QnavError
-from qnav.core.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text, machine_description
+from qnav.core.fileio import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    file_sha256,
+    machine_description,
+)
 from qnav.core.maps import load_map
 from qnav.runtime.loop_guard import LoopGuard
 from qnav.sim.world import BatchWorld, WorldConfig
@@ -84,6 +89,9 @@ class DistillConfig(TomlConfig):
     init: str = "pruned"
     """The student's initial weights: "pruned" (the teacher's most important hidden units, see
     :func:`init_from_teacher`; a student as deep as the teacher and at most as wide) or "random"."""
+    fallback_gap_q: float = 0.0
+    """The deployed model's fallback to its teacher: where the student's best two Q-values are less than
+    this apart (Q units), the teacher's Q-values decide (core/fallback.py); 0: the student alone."""
 
     # --- collection worlds -----------------------------------------------------------------------
     map: str = ""
@@ -155,6 +163,7 @@ class DistillConfig(TomlConfig):
         checks = [
             (self.width >= 1 and self.depth >= 1, "width and depth must be ≥ 1"),
             (self.init in ("pruned", "random"), "init must be 'pruned' or 'random'"),
+            (math.isfinite(self.fallback_gap_q) and self.fallback_gap_q >= 0, "fallback_gap_q must be ≥ 0"),
             (0 <= self.n_balls <= model.MAX_BALLS, f"n_balls must be in 0..{model.MAX_BALLS}"),
             (not self.ball_count_weights or (len(self.ball_count_weights) == self.n_balls + 1
                                              and all(math.isfinite(w) and w >= 0 for w in self.ball_count_weights)
@@ -198,15 +207,6 @@ def resolve_teacher(path: str | Path) -> Path:
     if p.suffix != ".pt":
         raise QnavError(f"teacher {p}: expected a .pt checkpoint or a run folder (an .onnx model has no torch weights)")
     return p
-
-
-def file_sha256(path: str | Path) -> str:
-    """sha256 of a file (hex): what ``sha256sum`` prints."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def layers_of(arch: dict) -> str:
@@ -373,6 +373,23 @@ def agreement_detail(q_student: np.ndarray, q_teacher: np.ndarray, clear_gap: fl
             "clear": float(np.mean((a_s == a_t)[clear])) if clear.any() else 1.0,
             "clear_share": float(np.mean(clear)), "clear_gap_q": clear_gap,
             "regret_mean": float(regret.mean()), "regret_p99": float(np.quantile(regret, 0.99))}
+
+
+def deployed_agreement(student_q, teacher_q, map_name: str, n_states: int, min_gap_q: float) -> dict:
+    """The argmax agreement of the student with its teacher as fallback (core/fallback.py) — the deployed
+    model — on ``n_states`` held-out states it visits and as many the teacher visits, like the student's own
+    figures; ``fallback_share``: the share of those states on which the teacher decided."""
+    from qnav.core.fallback import gated_q, gated_q_function
+
+    deployed_q = gated_q_function(student_q, teacher_q, min_gap_q)
+    detail = {}
+    for who, q in (("student_visited", deployed_q), ("teacher_visited", teacher_q)):
+        states = visited_states(q, map_name, n_states)
+        q_dep, rows = gated_q(states, student_q, teacher_q, min_gap_q)
+        detail[who] = agreement_detail(q_dep, teacher_q(states)) | {"fallback_share": float(rows.mean())}
+    return {"student_visited": detail["student_visited"]["all"], "teacher_visited": detail["teacher_visited"]["all"],
+            "detail": detail, "min_gap_q": min_gap_q, "states": n_states, "seed": AGREEMENT_SEED,
+            "n_balls": AGREEMENT_BALLS, "scenarios": list(SCENARIOS), "guard": True}
 
 
 # ----------------------------------------------------------------------------- the kept states

@@ -1,0 +1,82 @@
+"""A distilled model's fallback to its teacher: the small network acts, the large one decides where it is unsure.
+
+A distilled student reproduces its teacher's greedy action wherever the teacher clearly prefers one; where
+the teacher's best two actions are nearly equal, a small network cannot reproduce which one is ahead (docs/
+model.md, "Distillation"). The student's own best two Q-values tell where that is: where they are less than
+``min_gap_q`` apart, the teacher's Q-values are used instead of the student's. Most steps pay only for the
+student; the rest pay for both networks and act exactly as the teacher does.
+
+One rule, written once: :func:`unsure` for batches (evaluation, export checks) and :func:`is_unsure` for
+the runtime's single step (a list of eight floats, no numpy), held equal by a test.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+
+def unsure(q: np.ndarray, min_gap_q: float) -> np.ndarray:
+    """(N,) bool: the rows of ``q`` (N, A) whose best two values are less than ``min_gap_q`` apart."""
+    top2 = np.partition(q, q.shape[1] - 2, axis=1)[:, -2:]
+    return (top2[:, 1] - top2[:, 0]) < min_gap_q
+
+
+def is_unsure(q: Sequence[float], min_gap_q: float) -> bool:
+    """:func:`unsure` of one row."""
+    best = second = -float("inf")
+    for v in q:
+        if v > best:
+            best, second = v, best
+        elif v > second:
+            second = v
+    return best - second < min_gap_q
+
+
+def gated_q(states: np.ndarray, student_q: Callable[[np.ndarray], np.ndarray],
+            teacher_q: Callable[[np.ndarray], np.ndarray], min_gap_q: float) -> tuple[np.ndarray, np.ndarray]:
+    """The Q-values of student and fallback together, and the rows the teacher decided.
+
+    ``student_q`` / ``teacher_q`` map states (N, 24) to Q-values (N, 8); the teacher runs only on the rows
+    where the student is unsure.
+    """
+    q = np.array(student_q(states), dtype=np.float32, copy=True)
+    rows = unsure(q, min_gap_q) if min_gap_q > 0 else np.zeros(len(q), dtype=bool)
+    if rows.any():
+        q[rows] = teacher_q(states[rows])
+    return q, rows
+
+
+def gated_q_function(student_q, teacher_q, min_gap_q: float) -> Callable[[np.ndarray], np.ndarray]:
+    """``q(states) -> Q`` of :func:`gated_q` (the rows it used the teacher on dropped)."""
+    def q(states: np.ndarray) -> np.ndarray:
+        return gated_q(states, student_q, teacher_q, min_gap_q)[0]
+
+    return q
+
+
+class GatedPolicy:
+    """A student policy with its teacher as fallback, for anything with ``q_values(states) -> (N, 8)`` (torch
+    or ONNX): the same ``q_values`` / ``act`` interface; :attr:`fallback_share` is the share of the rows it
+    has used the teacher on so far."""
+
+    def __init__(self, student, teacher, min_gap_q: float):
+        self.student, self.teacher, self.min_gap_q = student, teacher, float(min_gap_q)
+        self.rows = 0
+        self.fallback_rows = 0
+
+    def q_values(self, states: np.ndarray) -> np.ndarray:
+        q, rows = gated_q(states, self.student.q_values, self.teacher.q_values, self.min_gap_q)
+        self.rows += len(rows)
+        self.fallback_rows += int(rows.sum())
+        return q
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        return self.q_values(states).argmax(axis=1)
+
+    __call__ = act
+
+    @property
+    def fallback_share(self) -> float:
+        return self.fallback_rows / self.rows if self.rows else 0.0
