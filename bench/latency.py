@@ -1,12 +1,18 @@
 """``qnav bench latency``: per-step latency of the runtime, as p50 / p99 and ratios against torch eager.
 
-Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one thread everywhere):
+Rows (every one timed call by call with ``perf_counter_ns`` after a warm-up; one thread everywhere). The
+inference, step and cadence rows play a **tape**: consecutive steps of the measured model's own guarded
+six-ball episodes (a third of them in each of the card's scenarios), one scene per call, the guard reset where
+an episode starts, so that the state, the guard's history and — for a model with a fallback
+(core/fallback.py) — the share of steps that also run the teacher are those of driving:
 
 * **state** — :func:`qnav.core.state.fill_state` (the runtime's fast path) and ``build_state`` (the
   batch reference of one state);
 * **inference** — onnxruntime through the runtime's IOBinding runner, onnxruntime ``session.run``, torch
   eager (the same three folded layers as the ONNX graph, ``inference_mode``), plain numpy matmuls
   (preallocated outputs), and the training module ``DuelingQNet`` in torch eager;
+* **fallback** — for a model with one: the same inference and step rows of the student alone, and the
+  share of the tape's steps on which the teacher ran;
 * **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.step.StepPlanner`: state,
   inference, loop guard, setpoint → LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED encode; no network) with
   each inference back end plugged in; the torch-eager step is the baseline of the ratios;
@@ -51,6 +57,8 @@ BASELINE = "step: torch eager"
 #: The live loop's step rate for the cadence rows, and their timed calls (5 s a row).
 CADENCE_HZ = 10.0
 CADENCE_CALLS = 50
+#: Episodes per scenario of the tape the inference and step rows play (about 11 steps each).
+TAPE_EPISODES = 100
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -138,15 +146,103 @@ def make_scene(n_balls: int = 6, seed: int | None = None) -> Scene:
     )
 
 
-class TorchRunner:
-    """torch eager behind the runtime's runner interface (``state``, ``q``, ``run()``)."""
+@dataclass
+class TapeScene:
+    """One step of a recorded episode: what the runtime's step reads, and its state (24,) float32."""
 
-    def __init__(self, net):
+    x: float
+    y: float
+    ranges: list[float]
+    obstacles: list[tuple[float, float]]
+    goal: tuple[float, float]
+    state: object
+    first: bool
+
+
+def record_tape(q_values, episodes_per_scenario: int = TAPE_EPISODES, seed: int | None = None) -> list[TapeScene]:
+    """Consecutive steps of ``q_values``'s guarded greedy episodes at six balls, ``episodes_per_scenario`` in
+    each of the card's scenarios (static, noise, moving + noise): the inference and step rows' input."""
+    import math
+
+    import numpy as np
+    from qnav.core import model
+    from qnav.runtime.loop_guard import LoopGuard
+    from qnav.sim.world import BatchWorld, WorldConfig
+    from qnav.train.evaluate import EVAL_SEED, SCENARIOS
+
+    tape: list[TapeScene] = []
+    for k, opts in enumerate(SCENARIOS.values()):
+        world = BatchWorld(1, WorldConfig(n_balls=model.DEFAULT_BALLS, lam=math.inf, **opts),
+                           seed=(EVAL_SEED if seed is None else seed) + k, autoreset=True)
+        guard = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+        obs, first, done_episodes = world.obs.copy(), True, 0
+        while done_episodes < episodes_per_scenario:
+            tape.append(TapeScene(float(world.pos[0, 0]), float(world.pos[0, 1]), world.sensors()[0].tolist(),
+                                  [tuple(b) for b in world.balls[0].tolist()],
+                                  (float(world.goal[0, 0]), float(world.goal[0, 1])), obs[0].copy(), first))
+            r = world.step(np.asarray(guard.choose(q_values(obs), obs), dtype=np.int64))
+            first = bool(r.terminated[0] or r.truncated[0])
+            if first:
+                done_episodes += 1
+                guard.reset(np.array([0]))
+            obs = r.obs.copy()
+    return tape
+
+
+class TapeCursor:
+    """The tape played one scene per call: :meth:`advance` (untimed, after each call) moves to the next scene
+    and writes its state into ``runner`` (an inference row) or resets ``guard`` where an episode starts (a
+    step row)."""
+
+    def __init__(self, tape: list[TapeScene], runner=None, guard=None):
+        self.tape, self.runner, self.guard, self.i = tape, runner, guard, 0
+        self.scene = tape[0]
+        if runner is not None:
+            runner.state[:] = self.scene.state
+
+    def advance(self) -> None:
+        self.i = (self.i + 1) % len(self.tape)
+        self.scene = scene = self.tape[self.i]
+        if self.runner is not None:
+            self.runner.state[:] = scene.state
+        if self.guard is not None and scene.first:
+            self.guard.reset()
+
+
+class GatedRunner:
+    """A student runner with a teacher runner as fallback (core/fallback.py) behind the runner interface: the
+    baselines' version of what the runtime's runner does for a model with a fallback. The two share the input
+    buffer (the teacher is built on the student's)."""
+
+    def __init__(self, student, teacher, min_gap_q: float):
+        import numpy as np
+        from qnav.core.fallback import is_unsure
+
+        self.student, self.teacher, self.min_gap_q, self.is_unsure = student, teacher, min_gap_q, is_unsure
+        self.state = student.state
+        self.q = np.zeros(8, dtype=np.float32)
+        self.runs = self.fallback_runs = 0
+
+    def run(self):
+        q = self.student.run()
+        self.runs += 1
+        if self.is_unsure(q.tolist(), self.min_gap_q):
+            q = self.teacher.run()
+            self.fallback_runs += 1
+        self.q[:] = q
+        return self.q
+
+
+class TorchRunner:
+    """torch eager behind the runtime's runner interface (``state``, ``q``, ``run()``); ``input`` (1, 24)
+    float32: another runner's input buffer to share."""
+
+    def __init__(self, net, input=None):
         import numpy as np
         import torch
 
         self.torch, self.net = torch, net.eval()
-        self._input = np.zeros((1, 24), dtype=np.float32)
+        self._input = np.zeros((1, 24), dtype=np.float32) if input is None else input
         self.state = self._input[0]
         self.q = np.zeros(8, dtype=np.float32)
         self._tensor = torch.from_numpy(self._input)
@@ -159,13 +255,13 @@ class TorchRunner:
 
 
 class NumpyRunner:
-    """The folded three-layer network as numpy matmuls into preallocated buffers."""
+    """The folded three-layer network as numpy matmuls into preallocated buffers (``input``: as TorchRunner's)."""
 
-    def __init__(self, layers):
+    def __init__(self, layers, input=None):
         import numpy as np
 
         self.layers = [(np.ascontiguousarray(w, dtype=np.float32), np.asarray(b, dtype=np.float32)) for w, b in layers]
-        self._input = np.zeros((1, 24), dtype=np.float32)
+        self._input = np.zeros((1, 24), dtype=np.float32) if input is None else input
         self.state = self._input[0]
         self._hidden = [np.zeros((1, w.shape[1]), dtype=np.float32) for w, _ in self.layers]
         self.q = self._hidden[-1][0]
@@ -242,8 +338,10 @@ def build_cases(
     cadence: bool = False,
     widths: list[int] | tuple[int, ...] = (),
     paper_model: str | Path | None = None,
+    info: dict | None = None,
 ) -> list[Case]:
-    """Every row of the table, ready to time (``paper_model``: also the paper-sized model's rows)."""
+    """Every row of the table, ready to time (``paper_model``: also the paper-sized model's rows); ``info``
+    gets the tape's length and, for a model with a fallback, the share of its steps that run the teacher."""
     import numpy as np
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
     from qnav.core import state as S
@@ -266,26 +364,45 @@ def build_cases(
         Case("state: fill_state (runtime)", lambda: S.fill_state(out, x, y, ranges, obstacles, gx, gy)),
         Case("state: build_state (reference)", lambda: S.build_state(robot, r_arr, o_arr, g_arr)),
     ]
+    tape = record_tape(policy.q_values)
     ort_runner = policy.single_state_runner()
     S.fill_state(ort_runner.state, x, y, ranges, obstacles, gx, gy)
     batch = ort_runner.state.reshape(1, -1).copy()
+    batch_cursor = TapeCursor(tape)
+
+    def session_run():
+        batch[0] = batch_cursor.scene.state
+        return policy.q_values(batch)
+
+    def inference(name: str, runner) -> Case:
+        return Case(name, runner.run, TapeCursor(tape, runner).advance)
+
     cases += [
-        Case("inference: onnxruntime IOBinding (runtime)", ort_runner.run),
-        Case("inference: onnxruntime session.run", lambda: policy.q_values(batch)),
+        inference("inference: onnxruntime IOBinding (runtime)", ort_runner),
+        Case("inference: onnxruntime session.run", session_run, batch_cursor.advance),
     ]
     try:
         layers = folded_layers(model_path)  # needs the onnx package (train extra)
     except ImportError:
         layers = None
+    gap = policy.min_gap_q if policy.fallback is not None else 0.0
+    fallback_layers = folded_layers(policy.fallback.path) if gap and layers is not None else None
+
+    def gated(make, student_layers):
+        """A baseline runner of the model: ``make(layers, input)``; with its teacher as fallback if it has one."""
+        student = make(student_layers, None)
+        if fallback_layers is None:
+            return student
+        return GatedRunner(student, make(fallback_layers, student._input), gap)
+
     runners: dict[str, object] = {"onnxruntime (runtime)": ort_runner}
     if torch and layers is not None:
         import torch as th
 
         th.set_num_threads(1)
-        torch_runner = TorchRunner(torch_sequential(layers))
-        torch_runner.state[:] = ort_runner.state
+        torch_runner = gated(lambda ls, inp: TorchRunner(torch_sequential(ls), inp), layers)
         runners["torch eager"] = torch_runner
-        cases.append(Case("inference: torch eager", torch_runner.run))
+        cases.append(inference("inference: torch eager", torch_runner))
         from qnav.train.network import DuelingQNet
 
         arch = meta.architecture
@@ -299,26 +416,39 @@ def build_cases(
                 int(arch.get("depth", 2)),
             )
         )
-        dueling.state[:] = ort_runner.state
-        cases.append(Case("inference: torch eager, training module", dueling.run))
+        cases.append(inference("inference: torch eager, training module", dueling))
     if layers is not None:
-        numpy_runner = NumpyRunner(layers)
-        numpy_runner.state[:] = ort_runner.state
+        numpy_runner = gated(NumpyRunner, layers)
         runners["numpy"] = numpy_runner
-        cases.append(Case("inference: numpy matmul", numpy_runner.run))
+        cases.append(inference("inference: numpy matmul", numpy_runner))
+    if policy.fallback is not None:
+        from qnav.runtime.policy import OnnxPolicy as _Onnx
 
-    def step_of(runner) -> Callable[[], bytes]:
-        """The runtime's whole step (StepPlanner: state, inference, guard, setpoint) with ``runner``; its
-        ``warm`` attribute is the runtime's warm-up of the same planner."""
+        alone = _Onnx(model_path, fallback=False).single_state_runner()
+        cases.append(inference("fallback: inference, student alone, onnxruntime IOBinding", alone))
+        runners["student alone, onnxruntime"] = alone
+    tape_share = _fallback_share(tape, policy)
+
+    def step_of(runner) -> Case:
+        """The runtime's whole step (StepPlanner: state, inference, guard, setpoint) with ``runner`` on the
+        tape; its ``warm`` attribute is the runtime's warm-up of the same planner on the same scene."""
         guard = LoopGuard(1, np.asarray(meta.actions, dtype=np.float64), meta.b_px)
         packer = SetpointPacker(mavlink.MAVLink(None, srcSystem=1, srcComponent=191), 1, 1)
         planner = StepPlanner(runner, guard, moves, frame, packer, budget_ns=10**12)
+        cursor = TapeCursor(tape, guard=guard)
 
         def step() -> bytes:
-            tx, ty, _ = planner.plan(x, y, ranges, obstacles, gx, gy, time.perf_counter_ns())
+            sc = cursor.scene
+            tx, ty, _ = planner.plan(sc.x, sc.y, sc.ranges, sc.obstacles, sc.goal[0], sc.goal[1],
+                                     time.perf_counter_ns())
             return planner.setpoint(1000, tx, ty, 0.0)
 
-        step.warm = lambda: planner.warm(x, y, ranges, obstacles, gx, gy)  # type: ignore[attr-defined]
+        def warm() -> None:
+            sc = cursor.scene
+            planner.warm(sc.x, sc.y, sc.ranges, sc.obstacles, sc.goal[0], sc.goal[1])
+
+        step.warm = warm  # type: ignore[attr-defined]
+        step.advance = cursor.advance  # type: ignore[attr-defined]
         return step
 
     def cadence_rows(label: str, step) -> list[Case]:
@@ -327,40 +457,63 @@ def build_cases(
         ``DEFAULT_WARM_LEAD_MS`` before the call."""
         period = 1.0 / CADENCE_HZ
         return [
-            Case(f"{label}, {CADENCE_HZ:g} Hz", step, _sleeper(period), calls=CADENCE_CALLS),
+            Case(f"{label}, {CADENCE_HZ:g} Hz", step, _then(step.advance, _sleeper(period)), calls=CADENCE_CALLS),
             Case(f"{label}, {CADENCE_HZ:g} Hz, warm-up {DEFAULT_WARM_LEAD_MS:g} ms before", step,
-                 _warm_sleeper(period, step.warm, DEFAULT_WARM_LEAD_MS / 1000.0), calls=CADENCE_CALLS),
+                 _then(step.advance, _warm_sleeper(period, step.warm, DEFAULT_WARM_LEAD_MS / 1000.0)),
+                 calls=CADENCE_CALLS),
         ]
 
     for label, runner in runners.items():
         step = step_of(runner)
-        cases.append(Case(f"step: {label}", step))
-        if cadence:
+        name = "fallback: step, student alone, onnxruntime" if label.startswith("student alone") else f"step: {label}"
+        cases.append(Case(name, step, step.advance))
+        if cadence and not label.startswith("student alone"):
             cases += cadence_rows(f"cadence: step, {label}", step)
 
     if paper_model is not None:
         paper = OnnxPolicy(paper_model).single_state_runner()
-        paper.state[:] = ort_runner.state
-        cases.append(Case("paper-sized: inference, onnxruntime IOBinding", paper.run))
+        cases.append(inference("paper-sized: inference, onnxruntime IOBinding", paper))
         step = step_of(paper)
-        cases.append(Case("paper-sized: step, onnxruntime (runtime)", step))
+        cases.append(Case("paper-sized: step, onnxruntime (runtime)", step, step.advance))
         if cadence:
             cases += cadence_rows("paper-sized: cadence, step, onnxruntime", step)
+    if info is not None:
+        info.update(tape_steps=len(tape), tape_episodes=3 * TAPE_EPISODES, fallback_share=tape_share,
+                    fallback_min_gap_q=gap or None)
 
     if widths:
         import tempfile
 
         with tempfile.TemporaryDirectory(prefix="qnav-widths-") as tmp:
             for hidden in widths:
-                runner = OnnxPolicy(width_variant(model_path, hidden, Path(tmp))).single_state_runner()
-                runner.state[:] = ort_runner.state
-                cases.append(Case(f"width {hidden}: inference (random weights)", runner.run))
-                cases.append(Case(f"width {hidden}: step (random weights)", step_of(runner)))
+                runner = OnnxPolicy(width_variant(model_path, hidden, Path(tmp)), fallback=False).single_state_runner()
+                cases.append(inference(f"width {hidden}: inference (random weights)", runner))
+                step = step_of(runner)
+                cases.append(Case(f"width {hidden}: step (random weights)", step, step.advance))
 
     cases += _decode_cases()
     if rrt:
         cases.append(_rrt_case(scene, rrt_iterations))
     return cases
+
+
+def _fallback_share(tape: list[TapeScene], policy) -> float | None:
+    """The share of the tape's scenes on which a model with a fallback runs its teacher (None: no fallback)."""
+    import numpy as np
+    from qnav.core.fallback import unsure
+
+    if policy.fallback is None:
+        return None
+    states = np.stack([sc.state for sc in tape])
+    return float(unsure(policy._own_q(states), policy.min_gap_q).mean())
+
+
+def _then(first: Callable[[], object], second: Callable[[], object]) -> Callable[[], None]:
+    def both() -> None:
+        first()
+        second()
+
+    return both
 
 
 def _sleeper(seconds: float) -> Callable[[], None]:
@@ -546,10 +699,12 @@ def default_model() -> Path:
 
 
 def _described(path: Path) -> str:
-    """``models/x.onnx (24-256-256-8 (folded))``."""
+    """``models/x.onnx (24-256-256-8 (folded))``, and its fallback if it has one."""
     from qnav.runtime.policy import OnnxPolicy
 
-    return f"{path} ({OnnxPolicy(path).metadata.architecture.get('layers', '?')})"
+    policy = OnnxPolicy(path)
+    fb = f" with fallback {policy.fallback.path.name}" if policy.fallback is not None else ""
+    return f"{path} ({policy.metadata.architecture.get('layers', '?')}){fb}"
 
 
 def paper_baseline(model_path: Path, given: str | None, enabled: bool) -> Path | None:
@@ -582,7 +737,8 @@ def measure(
 ) -> dict:
     """Build and time every case; the result as a JSON-ready dict."""
     label = machine()
-    cases = build_cases(model_path, torch, rrt, cadence=cadence, widths=widths, paper_model=paper_model)
+    info: dict = {}
+    cases = build_cases(model_path, torch, rrt, cadence=cadence, widths=widths, paper_model=paper_model, info=info)
     rows = [summarize(c.name, *time_case(c, calls, warmup)) for c in cases]
     add_ratios(rows)
     return {
@@ -591,8 +747,19 @@ def measure(
         "model": str(model_path),
         "paper_model": None if paper_model is None else str(paper_model),
         "calls": calls,
+        "tape": info,
         "rows": rows,
     }
+
+
+def describe_tape(info: dict) -> str:
+    """The tape's line under the table."""
+    line = (f"tape: {info['tape_steps']} steps of the model's own guarded six-ball episodes "
+            f"({info['tape_episodes']}, a third in each scenario), one per call")
+    if info.get("fallback_share") is not None:
+        line += (f"; the fallback (the student's best two Q within {info['fallback_min_gap_q']:g}) ran the teacher "
+                 f"on {100 * info['fallback_share']:.1f} % of them")
+    return line
 
 
 def _live_progress(done: int, total: int) -> None:
@@ -644,6 +811,7 @@ def run(args: argparse.Namespace) -> int:
     result = measure(model_path, args.steps, args.warmup, torch, args.rrt, args.cadence, widths, paper)
     print(format_table(result["rows"], result["machine"]))
     print(f"model: {_described(model_path)}" + (f"; paper-sized: {_described(paper)}" if paper else ""))
+    print(describe_tape(result["tape"]))
     if args.live:
         from qnav.bench.live import live_episodes
         from qnav.core.fileio import machine_description

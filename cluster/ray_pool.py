@@ -87,32 +87,38 @@ def _host_port(address: str) -> tuple[str, int]:
 
 @dataclass(frozen=True)
 class ShippedFile:
-    """A file the tasks read (a model), carried to them in the object store with its SHA-256."""
+    """A file the tasks read (a model), carried to them in the object store with its SHA-256; ``beside``: the
+    files that must lie in the same folder (a distilled model's fallback), carried with it."""
 
     path: str
     sha256: str
     data: bytes
+    beside: tuple[ShippedFile, ...] = ()
 
     @classmethod
-    def read(cls, path: str | Path) -> ShippedFile:
+    def read(cls, path: str | Path, beside: tuple[str | Path, ...] | list = ()) -> ShippedFile:
         try:
             data = Path(path).read_bytes()
         except OSError as exc:
             raise ClusterError(f"cannot read {path}: {exc.strerror or exc}") from None
-        return cls(str(path), hashlib.sha256(data).hexdigest(), data)
+        return cls(str(path), hashlib.sha256(data).hexdigest(), data, tuple(cls.read(b) for b in beside))
 
     def local_path(self) -> str:
-        """The file on this node: the original path when it holds these bytes, else a copy in the temp folder."""
+        """The file on this node: the original path when it and the files beside it hold these bytes, else a
+        copy in the temp folder (the files beside it in the same folder)."""
         original = Path(self.path)
-        if _sha256(original) == self.sha256:
+        if _sha256(original) == self.sha256 and all(
+                _sha256(original.parent / Path(b.path).name) == b.sha256 for b in self.beside):
             return str(original)
         from qnav.core.fileio import atomic_write_bytes
 
-        copy = Path(tempfile.gettempdir()) / "qnav-shipped" / self.sha256[:16] / original.name
-        if _sha256(copy) != self.sha256:
-            copy.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_bytes(copy, self.data)
-        return str(copy)
+        folder = Path(tempfile.gettempdir()) / "qnav-shipped" / self.sha256[:16]
+        for item in (*self.beside, self):
+            copy = folder / Path(item.path).name
+            if _sha256(copy) != item.sha256:
+                folder.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes(copy, item.data)
+        return str(folder / original.name)
 
 
 def _sha256(path: Path) -> str | None:

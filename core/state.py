@@ -125,14 +125,11 @@ def fill_state(
             near.append((d, k, ox, oy))  # k breaks ties: input order, as the stable argsort
     near.sort()
     values = [robot_x, robot_y, *ranges]
-    for j in range(N_OBSTACLE_SLOTS):
-        if j < len(near):
-            values.append(near[j][2])
-            values.append(near[j][3])
-        else:
-            values.extend(PAD_POINT)
-    values.append(goal_x)
-    values.append(goal_y)
+    for _, _, ox, oy in near[:N_OBSTACLE_SLOTS]:
+        values += (ox, oy)
+    if len(near) < N_OBSTACLE_SLOTS:
+        values += PAD_POINT * (N_OBSTACLE_SLOTS - len(near))
+    values += (goal_x, goal_y)
     try:
         _STATE_STRUCT.pack_into(out, 0, *values)  # float64 → float32 rounds to nearest, like numpy
     except (OverflowError, struct.error, TypeError):

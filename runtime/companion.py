@@ -552,6 +552,14 @@ class Companion(VehicleHandshake):
             self.options.notice(obstacle_notice(n, trained))
         self.max_tracked = n
 
+    def _fallback_summary(self) -> dict | None:
+        """A model with a fallback (core/fallback.py): on how many of the steps' inferences its teacher ran."""
+        fallback = self.policy.fallback
+        if fallback is None:
+            return None
+        return {"file": fallback.path.name, "min_gap_q": self.policy.min_gap_q,
+                "inferences": self.runner.runs, "teacher_ran": self.runner.fallback_runs}
+
     def summary(self) -> dict:
         from qnav.core.version import qnav_version
 
@@ -566,6 +574,7 @@ class Companion(VehicleHandshake):
                 "map_name": self.meta.map_name,
                 "map_hash": self.meta.map_hash,
                 "train_config_hash": self.meta.train_config_hash,
+                "fallback": self._fallback_summary(),
             },
             "connection": link.url,
             "vehicle": {

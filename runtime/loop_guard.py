@@ -33,8 +33,6 @@ them to the same choices.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from qnav.core import model
 from qnav.core import state as S
@@ -50,6 +48,8 @@ DEVIATION_PX = 1e-3
 _REAL_SLOT_X = S.PAD_POINT[0] / 2
 #: The state indices of the obstacle slots' x, and the action indices (the one-episode path's loops).
 _SLOT_X = tuple(range(S.OBSTACLES.start, S.OBSTACLES.stop, 2))
+_SLOTS_X = slice(S.OBSTACLES.start, S.OBSTACLES.stop, 2)
+_SLOTS_Y = slice(S.OBSTACLES.start + 1, S.OBSTACLES.stop, 2)
 _ACTIONS8 = tuple(range(model.N_ACTIONS))
 
 
@@ -136,7 +136,11 @@ class LoopGuard:
         if one is None:
             one = self._one = _OneEpisode(self.horizon)
         x, y = state[0], state[1]
-        balls = [(state[k], state[k + 1]) for k in _SLOT_X if state[k] > _REAL_SLOT_X]
+        slot_x = state[_SLOTS_X]
+        if min(slot_x) > _REAL_SLOT_X:  # every slot holds a ball (the state builders write no NaN)
+            balls = list(zip(slot_x, state[_SLOTS_Y], strict=True))
+        else:
+            balls = [(state[k], state[k + 1]) for k in _SLOT_X if state[k] > _REAL_SLOT_X]
         uncertain = one.uncertain
         if one.last is not None and not uncertain:
             lx, ly, la = one.last
@@ -144,8 +148,7 @@ class LoopGuard:
             if abs(x - (lx + mx)) > DEVIATION_PX or abs(y - (ly + my)) > DEVIATION_PX:
                 uncertain = True
             elif balls:
-                before = one.last_balls
-                uncertain = any(b not in before for b in balls)
+                uncertain = not one.last_balls.issuperset(balls)  # a ball that was not there a step before
         # The greedy action first (max: ties by index, like argmax); the rest are ranked only when it fails.
         best = q.index(max(q))
         history = one.history
@@ -166,7 +169,10 @@ class LoopGuard:
         if not commit:
             return best
         one.uncertain = uncertain
-        one.history[self.head % self.horizon] = (x, y)
+        history = one.history
+        history.append((x, y))
+        if len(history) > self.horizon:
+            del history[0]
         self.head += 1
         one.last = (x, y, best)
         if not uncertain:  # the balls seen are compared only while the world still looks deterministic
@@ -179,7 +185,7 @@ class LoopGuard:
         r2 = self.radius2
         for hx, hy in history:
             dx, dy = cx - hx, cy - hy
-            if dx * dx + dy * dy < r2:  # False for an empty (NaN) slot
+            if dx * dx + dy * dy < r2:
                 return True
         return False
 
@@ -200,7 +206,7 @@ class _OneEpisode:
     """:meth:`LoopGuard.choose_one`'s memory in Python objects (no numpy in the runtime's step)."""
 
     def __init__(self, horizon: int):
-        self.history: list[tuple[float, float]] = [(math.nan, math.nan)] * horizon
+        self.history: list[tuple[float, float]] = []  # the last ``horizon`` positions, oldest first
         self.last: tuple[float, float, int] | None = None
         self.last_balls: set[tuple[float, float]] = set()
         self.uncertain = False

@@ -48,6 +48,15 @@ def session_options(intra_threads: int = 1, optimized_path: str | None = None):
     return so
 
 
+def files_beside(path: str | Path) -> list[Path]:
+    """The files a model needs in its folder to load: an ONNX model's fallback, if its metadata names one."""
+    p = Path(path)
+    if p.suffix != ".onnx":
+        return []
+    policy = OnnxPolicy(p)
+    return [] if policy.fallback is None else [policy.fallback.path]
+
+
 class OnnxPolicy:
     """An exported qnav model run by onnxruntime on the CPU (with its fallback, if its metadata names one and
     ``fallback`` is true; :attr:`fallback` is then that model's policy, else None)."""
@@ -162,14 +171,23 @@ class SingleStateRunner:
             self.fallback_runs += 1
         return self.q
 
+    def run_both(self) -> np.ndarray:
+        """:meth:`run`, with the fallback's network run too whatever the gate says, and nothing counted: the
+        runtime's cache warm-up before a step, which keeps both networks' weights warm."""
+        self._run(self._native_binding, None)
+        if self._fallback is not None:
+            q = self.q.copy()
+            self._fallback[0](self._fallback[1], None)
+            if not is_unsure(q.tolist(), self._fallback[3]):
+                self.q[:] = q
+        return self.q
+
     def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:
         """Run the session on representative states so that the first real step is not the slow one."""
         rows = np.asarray(states, dtype=np.float32).reshape(-1, S.STATE_DIM) if states is not None else None
         for i in range(rounds):
             if rows is not None:
                 self.state[:] = rows[i % len(rows)]
-            self.run()
-            if self._fallback is not None:  # the fallback's weights warm too, whichever way the state goes
-                self._fallback[0](self._fallback[1], None)
+            self.run_both()
         self.state[:] = 0.0
         self.runs = self.fallback_runs = 0

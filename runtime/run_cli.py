@@ -296,7 +296,15 @@ def format_result(summary: dict) -> str:
         f"{misses['setpoint_after_budget']} late setpoints; "
         f"{summary['failsafes']['stale_holds']} stale-telemetry holds; "
         f"{sum(summary['sanitised'].values())} sanitised values"
+        + _fallback_line(summary["model"].get("fallback"))
     )
+
+
+def _fallback_line(fb: dict | None) -> str:
+    if not fb:
+        return ""
+    return (f"\n  fallback {fb['file']} (the student's best two Q within {fb['min_gap_q']:g}): ran on "
+            f"{fb['teacher_ran']} of {fb['inferences']} inferences")
 
 
 def progress_printer(stream=None, every: int = 10):

@@ -79,7 +79,7 @@ class StepPlanner:
         runner = self.runner
         S.fill_state(runner.state, x, y, ranges, obstacles, goal_x, goal_y)
         try:
-            runner.run()
+            getattr(runner, "run_both", runner.run)()  # a model with a fallback: both networks warm
             q = runner.q.tolist()
             total = sum(q)
             if self.guard is not None and total - total == 0.0:

@@ -164,3 +164,25 @@ def test_the_metadata_round_trips_its_fallback(models):
     props = {p.key: p.value for p in m.metadata_props}
     meta = ModelMetadata.from_json(props[METADATA_KEY])
     assert ModelMetadata.from_json(meta.to_json()) == meta and meta.fallback["min_gap_q"] == GAP
+
+
+def test_a_model_shipped_to_another_node_carries_its_fallback(models, tmp_path):
+    """Ray tasks get a model's bytes through the object store (qnav.cluster.ShippedFile): the fallback goes with
+    it into the same folder, so a node without the original files loads the pair."""
+    from qnav.cluster import ShippedFile
+    from qnav.runtime.policy import files_beside
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("student.onnx", "teacher.onnx"):
+        shutil.copy(models / name, src / name)
+    assert files_beside(src / "student.onnx") == [src / "teacher.onnx"] and files_beside(src / "teacher.onnx") == []
+    shipped = ShippedFile.read(src / "student.onnx", files_beside(src / "student.onnx"))
+    assert shipped.local_path() == str(src / "student.onnx")  # this node has them
+    shutil.rmtree(src)  # as on a node that never had them
+    local = Path(shipped.local_path())
+    assert local.parent != src and (local.parent / "teacher.onnx").is_file()
+    policy = OnnxPolicy(local)
+    assert policy.fallback is not None
+    x = _states(50)
+    np.testing.assert_array_equal(policy.q_values(x), OnnxPolicy(models / "student.onnx").q_values(x))

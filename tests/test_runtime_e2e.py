@@ -356,3 +356,25 @@ def test_a_world_within_the_trained_counts_gives_no_notice(policy):
     summary = run_against(sim, policy, max_steps=5, notice=notices.append)
     assert summary["obstacles"]["max_tracked"] == trained and not summary["obstacles"]["more_than_trained"]
     assert notices == []
+
+
+def test_a_model_with_a_fallback_drives_as_qnav_eval_and_counts_the_teachers_steps():
+    """The shipped distilled model loads with its teacher as fallback (core/fallback.py): over MAVLink it takes
+    `qnav eval`'s path of the same pair, and its summary counts the inferences its teacher ran on."""
+    from qnav.core.fallback import GatedPolicy
+    from qnav.runtime.policy import OnnxPolicy
+
+    distilled = model_path().parent / "qnav-distilled.onnx"
+    policy = load_onnx_policy(str(distilled))
+    assert policy.fallback is not None and policy.fallback.path.name == "qnav-default.onnx"
+    scenario = first_solved(
+        policy, [Scenario(seed=ev.EVAL_SEED + k, obstacles=6, kappa=0.0, max_steps=150) for k in range(10)]
+    )
+    counted = GatedPolicy(OnnxPolicy(distilled, fallback=False), policy.fallback, policy.min_gap_q)
+    records, _, _ = ev.run_episodes(ev.guarded(counted, 1).act, scenario.world_config().replace(max_steps=150), 1,
+                                    seed=scenario.seed)
+    summary = run_against(start_sim(scenario), policy, budget_ms=10_000.0)
+    assert summary["outcome"] == records[0].outcome == "goal" and summary["steps"] == records[0].steps
+    fb = summary["model"]["fallback"]
+    assert fb["file"] == "qnav-default.onnx" and fb["min_gap_q"] == policy.min_gap_q
+    assert fb["inferences"] == summary["steps"] and fb["teacher_ran"] == counted.fallback_rows

@@ -65,7 +65,9 @@ def evaluate_on_ray(
 ) -> tuple[dict, list[EpisodeRecord]]:
     """What :func:`qnav.train.evaluate.evaluate` returns for the same episodes, computed on Ray in chunks of
     ``chunk`` episodes (default :func:`default_chunk`)."""
-    model = ShippedFile.read(model_path)
+    from qnav.runtime.policy import files_beside
+
+    model = ShippedFile.read(model_path, files_beside(model_path))
     with ray_session(address) as pool:
         size = chunk or default_chunk(episodes, pool.cpus)
         starts = range(0, episodes, size)

@@ -313,8 +313,9 @@ def measure(cfg: TablesConfig, progress=None, isolate: bool = False, partial: Pa
 
     if ray is not None and payloads:
         from qnav.cluster import ShippedFile, ray_session
+        from qnav.runtime.policy import files_beside
 
-        model = None if cfg.oracle else ShippedFile.read(cfg.model)
+        model = None if cfg.oracle else ShippedFile.read(cfg.model, files_beside(cfg.model))
         with ray_session(ray) as pool:
             if progress is not None:
                 progress(f"Ray at {ray}: {pool.cpus} CPUs for {len(payloads)} environments")
