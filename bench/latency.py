@@ -35,7 +35,8 @@ an episode starts, so that the state, the guard's history and — for a model wi
 * **rt-rrt\\*** — one replanning step of the RT-RRT* baseline (``RTRRTAgent.decide``: re-root, update the
   balls, one round of a fixed number of tree expansions, take the step) on the same kind of episode.
 
-The cases are shared with the pytest-benchmark suite ``bench/test_bench_runtime.py``. Timings depend on
+The hot rows are timed interleaved, in ten rounds of every row in turn (:func:`time_interleaved`). The cases
+are shared with the pytest-benchmark suite ``bench/test_bench_runtime.py``. Timings depend on
 the machine and its load: the table says which machine, and ratios are measured in the same run.
 """
 
@@ -57,6 +58,8 @@ BASELINE = "step: torch eager"
 #: The live loop's step rate for the cadence rows, and their timed calls (5 s a row).
 CADENCE_HZ = 10.0
 CADENCE_CALLS = 50
+#: Rounds the hot rows are timed in, every row in turn (:func:`time_interleaved`).
+BLOCKS = 10
 #: Episodes per scenario of the tape the inference and step rows play (about 11 steps each).
 TAPE_EPISODES = 100
 
@@ -505,7 +508,7 @@ def _fallback_share(tape: list[TapeScene], policy) -> float | None:
     if policy.fallback is None:
         return None
     states = np.stack([sc.state for sc in tape])
-    return float(unsure(policy._own_q(states), policy.min_gap_q).mean())
+    return float(unsure(policy.q_values_alone(states), policy.min_gap_q).mean())
 
 
 def _then(first: Callable[[], object], second: Callable[[], object]) -> Callable[[], None]:
@@ -616,6 +619,29 @@ def time_case(case: Case, calls: int, warmup: int):
         if after is not None:
             after()
     return wall, cpu
+
+
+def time_interleaved(cases: list[Case], calls: int, warmup: int, blocks: int = BLOCKS) -> list[dict]:
+    """Every case's row: the hot rows (no ``calls`` of their own) timed in ``blocks`` rounds, each round
+    ``calls / blocks`` calls of every hot row in turn after ``warmup / blocks`` untimed ones (at least 100), so
+    that a disturbance of the machine — another tenant, a frequency change — falls on every row alike and the
+    ratios of one run compare like with like; the slow rows (cadence, RT-RRT*) once each, after them."""
+    import numpy as np
+
+    hot = [c for c in cases if c.calls is None]
+    per_block = max(1, calls // blocks)
+    samples: dict[str, list] = {c.name: [] for c in hot}
+    for _ in range(blocks):
+        for case in hot:
+            samples[case.name].append(time_case(case, per_block, max(100, warmup // blocks)))
+    rows = {}
+    for case in hot:
+        wall, cpu = zip(*samples[case.name], strict=True)
+        rows[case.name] = summarize(case.name, np.concatenate(wall), np.concatenate(cpu))
+    for case in cases:
+        if case.calls is not None:
+            rows[case.name] = summarize(case.name, *time_case(case, calls, warmup))
+    return [rows[c.name] for c in cases]
 
 
 def summarize(name: str, ns, cpu_ns=None) -> dict:
@@ -739,7 +765,7 @@ def measure(
     label = machine()
     info: dict = {}
     cases = build_cases(model_path, torch, rrt, cadence=cadence, widths=widths, paper_model=paper_model, info=info)
-    rows = [summarize(c.name, *time_case(c, calls, warmup)) for c in cases]
+    rows = time_interleaved(cases, calls, warmup)
     add_ratios(rows)
     return {
         "format": "qnav-bench-latency/1",
@@ -779,6 +805,8 @@ def format_live(live: dict) -> str:
         f"setpoints after the budget {live['setpoint_after_budget']}, stale holds {live['stale_holds']}",
         f"  success {100 * live['success']:.1f} %, outcomes equal to qnav eval's {live['outcomes_equal_to_eval']}"
         f"/{live['episodes']}, errors {len(live['errors'])}; {live['wall_s']} s",
+        *([f"  the fallback ran on {live['fallback_ran']} of {live['inferences']} inferences "
+           f"({100 * live['fallback_ran'] / live['inferences']:.1f} %)"] if live.get("inferences") else []),
     ])
 
 

@@ -83,7 +83,7 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
     in_out: list[float] = []
     decoded_out: list[float] = []
     totals = {"hold_over_budget": 0, "hold_inference_failed": 0, "setpoint_after_budget": 0, "stale_holds": 0,
-              "warmups": 0}
+              "warmups": 0, "inferences": 0, "fallback_ran": 0}
     outcomes, agree, errors = [], 0, []
     t0 = time.monotonic()
     try:
@@ -109,6 +109,10 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
                 totals[k] += int(s["misses"][k])
             totals["stale_holds"] += int(s["failsafes"]["stale_holds"])
             totals["warmups"] += int(s.get("warmups", 0))
+            fb = s["model"].get("fallback")
+            if fb:
+                totals["inferences"] += int(fb["inferences"])
+                totals["fallback_ran"] += int(fb["teacher_ran"])
             if s["outcome"] in ("error", "link_lost", "world_lost"):
                 errors.append([i, s["outcome"], s.get("outcome_detail", "")])
             outcomes.append(outcome)

@@ -216,8 +216,8 @@ def render_markdown(card: dict) -> str:
         f"student's best two Q-values are less than {fb['min_gap_q']:g} apart, the teacher's Q-values decide "
         f"(`{fb['file']}`, sha256 `{fb['sha256'][:16]}…`, beside this model; `qnav run`, `qnav eval` and `qnav "
         f"bench` load it with it); everything below is of the student with its fallback"
-        + (f"; the teacher decided on {100 * card['fallback_share_eval']:.1f} % of the evaluation's steps"
-           if "fallback_share_eval" in card else ""),
+        + (f"; over the whole evaluation below (every ball count, with and without the guard) the teacher decided "
+           f"on {100 * card['fallback_share_eval']:.1f} % of the states" if "fallback_share_eval" in card else ""),
     ] if fb else []
     lines = [
         f"# Model card: {card['name']}",
@@ -243,7 +243,8 @@ def render_markdown(card: dict) -> str:
         f"(κ = {c['kappa_moving']:g}) in {c['moving_fraction']:.0%}, ε up to {c['epsilon']:g}",
         "",
         f"**Against the teacher** (the same {e['episodes']} six-ball episodes per scenario, both with the guard): "
-        f"the bar is {'met' if card['acceptance']['meets_bar'] else '**not met**'}.",
+        f"the quality bar is {'met' if card['acceptance']['meets_bar'] else '**not met**'} (the latency bar is "
+        "`qnav bench latency`'s: docs/runtime.md, \"Benchmarks\").",
         "",
         "| check | student | teacher | difference (bar) | met |",
         "|---|---|---|---|---|",

@@ -111,14 +111,15 @@ class OnnxPolicy:
             raise ModelMetadataError(f"{path}: the fallback's map, actions or scale differ from {self.path.name}'s")
         return teacher, float(fb["min_gap_q"])
 
-    def _own_q(self, x: np.ndarray) -> np.ndarray:
+    def q_values_alone(self, x: np.ndarray) -> np.ndarray:
+        """This network's own Q-values of states (N, 24) float32, C-contiguous, without its fallback."""
         return self.session.run(self._q_only, {INPUT_NAME: x})[0]
 
     def q_values(self, states: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(states, dtype=np.float32).reshape(-1, S.STATE_DIM)
         if self.fallback is None:
-            return self._own_q(x)
-        return gated_q(x, self._own_q, self.fallback._own_q, self.min_gap_q)[0]
+            return self.q_values_alone(x)
+        return gated_q(x, self.q_values_alone, self.fallback.q_values_alone, self.min_gap_q)[0]
 
     def act(self, states: np.ndarray) -> np.ndarray:
         return self.q_values(states).argmax(axis=1)
@@ -172,14 +173,18 @@ class SingleStateRunner:
         return self.q
 
     def run_both(self) -> np.ndarray:
-        """:meth:`run`, with the fallback's network run too whatever the gate says, and nothing counted: the
-        runtime's cache warm-up before a step, which keeps both networks' weights warm."""
+        """:meth:`run`'s Q-values, with the fallback's network run too whatever the gate says, and nothing
+        counted: the runtime's cache warm-up before a step, which brings both networks' weights back into the
+        caches — the teacher's first, so that the student's, needed at every step, are the most recent."""
+        fallback = self._fallback
+        if fallback is None:
+            self._run(self._native_binding, None)
+            return self.q
+        fallback[0](fallback[1], None)
+        teacher_q = self.q.copy()
         self._run(self._native_binding, None)
-        if self._fallback is not None:
-            q = self.q.copy()
-            self._fallback[0](self._fallback[1], None)
-            if not is_unsure(q.tolist(), self._fallback[3]):
-                self.q[:] = q
+        if is_unsure(self.q.tolist(), fallback[3]):
+            self.q[:] = teacher_q
         return self.q
 
     def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:

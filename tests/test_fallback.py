@@ -186,3 +186,14 @@ def test_a_model_shipped_to_another_node_carries_its_fallback(models, tmp_path):
     assert policy.fallback is not None
     x = _states(50)
     np.testing.assert_array_equal(policy.q_values(x), OnnxPolicy(models / "student.onnx").q_values(x))
+
+
+def test_the_warm_up_run_gives_the_same_q_values_and_counts_nothing(models):
+    policy = OnnxPolicy(models / "student.onnx")
+    runner = policy.single_state_runner()
+    x = _states(100)
+    reference = policy.q_values(x)
+    for s, q_ref in zip(x, reference, strict=True):
+        runner.state[:] = s
+        np.testing.assert_array_equal(runner.run_both(), q_ref)
+    assert runner.runs == runner.fallback_runs == 0
