@@ -66,7 +66,7 @@ TAPE_EPISODES = 100
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", metavar="FILE",
-                   help="exported .onnx model (default: the shipped model, models/qnav-distilled.onnx)")
+                   help="exported .onnx model (default: the shipped default model, core/shipped.py)")
     p.add_argument("--paper-model", metavar="FILE",
                    help="the paper-sized model timed beside it in the same run (default: the shipped "
                         "models/qnav-default.onnx when --model is another model)")
