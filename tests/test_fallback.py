@@ -197,3 +197,11 @@ def test_the_warm_up_run_gives_the_same_q_values_and_counts_nothing(models):
         runner.state[:] = s
         np.testing.assert_array_equal(runner.run_both(), q_ref)
     assert runner.runs == runner.fallback_runs == 0
+
+
+def test_qnav_eval_names_the_fallback_it_evaluates_with(models, tmp_path):
+    r = _qnav("eval", "--model", str(models / "student.onnx"), "--episodes", "3", "--no-lattice", "--json",
+              str(tmp_path / "eval.json"))
+    assert r.returncode == 0, r.stderr
+    assert "fallback=teacher.onnx (gap 0.02)" in r.stdout.splitlines()[0]
+    assert json.loads((tmp_path / "eval.json").read_text())["fallback"] == {"file": "teacher.onnx", "min_gap_q": GAP}

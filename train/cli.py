@@ -211,13 +211,19 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
     summary.update(model=str(args.model), seed=seed, noise=args.noise, kappa=args.kappa, n_balls=wc.n_balls,
                    map=wc.map, loop_guard=args.loop_guard,
                    max_trained_balls=defaults["max_trained_balls"],
-                   more_balls_than_trained=notice is not None)
+                   more_balls_than_trained=notice is not None, fallback=_fallback_of(policy))
     print(format_summary(summary))
     if args.json:
         _write_json(args.json, summary)
     if args.episodes_json:
         _write_json(args.episodes_json, [r.evaluation() for r in records])
     return 0
+
+
+def _fallback_of(policy) -> dict | None:
+    """A model with a fallback (core/fallback.py): its file and gap, as the summary names them."""
+    fallback = getattr(policy, "fallback", None)
+    return None if fallback is None else {"file": fallback.path.name, "min_gap_q": policy.min_gap_q}
 
 
 def format_summary(s: dict) -> str:
@@ -245,7 +251,8 @@ def format_summary(s: dict) -> str:
     width = max(len(k) for k, _ in rows)
     head = (f"qnav eval  model={s.get('model')}  map={s.get('map')}  balls={s.get('n_balls')}"
             f"  noise={s.get('noise')}  kappa={s.get('kappa')}"
-            f"  loop_guard={s.get('loop_guard')}")
+            f"  loop_guard={s.get('loop_guard')}"
+            + (f"  fallback={s['fallback']['file']} (gap {s['fallback']['min_gap_q']:g})" if s.get("fallback") else ""))
     return "\n".join([head] + [f"  {k:<{width}}  {v}" for k, v in rows])
 
 
