@@ -11,8 +11,8 @@ an episode starts, so that the state, the guard's history and — for a model wi
 * **inference** — onnxruntime through the runtime's IOBinding runner, onnxruntime ``session.run``, torch
   eager (the same three folded layers as the ONNX graph, ``inference_mode``), plain numpy matmuls
   (preallocated outputs), and the training module ``DuelingQNet`` in torch eager;
-* **fallback** — for a model with one: the same inference and step rows of the student alone, and the
-  share of the tape's steps on which the teacher ran;
+* **fallback** — for a model with one: the inference and step rows of the student alone (onnxruntime, and
+  torch eager as their baseline), and the share of the tape's steps on which the teacher ran;
 * **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.step.StepPlanner`: state,
   inference, loop guard, setpoint → LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED encode; no network) with
   each inference back end plugged in; the torch-eager step is the baseline of the ratios;
@@ -150,16 +150,11 @@ def make_scene(n_balls: int = 6, seed: int | None = None) -> Scene:
 
 
 @dataclass
-class TapeScene:
-    """One step of a recorded episode: what the runtime's step reads, and its state (24,) float32."""
+class TapeScene(Scene):
+    """One step of a recorded episode: a scene, its state (24,) float32 and whether an episode starts there."""
 
-    x: float
-    y: float
-    ranges: list[float]
-    obstacles: list[tuple[float, float]]
-    goal: tuple[float, float]
-    state: object
-    first: bool
+    state: object = None
+    first: bool = False
 
 
 def record_tape(q_values, episodes_per_scenario: int = TAPE_EPISODES, seed: int | None = None) -> list[TapeScene]:
@@ -182,7 +177,8 @@ def record_tape(q_values, episodes_per_scenario: int = TAPE_EPISODES, seed: int 
         while done_episodes < episodes_per_scenario:
             tape.append(TapeScene(float(world.pos[0, 0]), float(world.pos[0, 1]), world.sensors()[0].tolist(),
                                   [tuple(b) for b in world.balls[0].tolist()],
-                                  (float(world.goal[0, 0]), float(world.goal[0, 1])), obs[0].copy(), first))
+                                  (float(world.goal[0, 0]), float(world.goal[0, 1])), state=obs[0].copy(),
+                                  first=first))
             r = world.step(np.asarray(guard.choose(q_values(obs), obs), dtype=np.int64))
             first = bool(r.terminated[0] or r.truncated[0])
             if first:
@@ -430,6 +426,10 @@ def build_cases(
         alone = _Onnx(model_path, fallback=False).single_state_runner()
         cases.append(inference("fallback: inference, student alone, onnxruntime IOBinding", alone))
         runners["student alone, onnxruntime"] = alone
+        if "torch eager" in runners:
+            torch_alone = TorchRunner(torch_sequential(layers))
+            cases.append(inference("fallback: inference, student alone, torch eager", torch_alone))
+            runners["student alone, torch eager"] = torch_alone
     tape_share = _fallback_share(tape, policy)
 
     def step_of(runner) -> Case:
@@ -468,7 +468,7 @@ def build_cases(
 
     for label, runner in runners.items():
         step = step_of(runner)
-        name = "fallback: step, student alone, onnxruntime" if label.startswith("student alone") else f"step: {label}"
+        name = f"fallback: step, {label}" if label.startswith("student alone") else f"step: {label}"
         cases.append(Case(name, step, step.advance))
         if cadence and not label.startswith("student alone"):
             cases += cadence_rows(f"cadence: step, {label}", step)
@@ -675,9 +675,10 @@ def add_ratios(rows: list[dict]) -> None:
         if "warm-up" in r["name"]:
             cadence_base += f", warm-up {DEFAULT_WARM_LEAD_MS:g} ms before"
         decode_base = next((n for n in by_name if n.startswith("decode:") and n.endswith("pymavlink")), "")
+        fallback_base = f"fallback: {r['name'].split(':')[1].split(',')[0].strip()}, student alone, torch eager"
         base = by_name.get(
             {"step": BASELINE, "inference": "inference: torch eager", "cadence": cadence_base,
-             "decode": decode_base}.get(group, "")
+             "decode": decode_base, "fallback": fallback_base}.get(group, "")
         )
         if base is None:
             continue
