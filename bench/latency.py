@@ -763,20 +763,29 @@ def measure(
     paper_model: str | Path | None = None,
 ) -> dict:
     """Build and time every case; the result as a JSON-ready dict."""
-    label = machine()
+    from qnav.core.fileio import cpu_ticks, stolen_share
+
     info: dict = {}
     cases = build_cases(model_path, torch, rrt, cadence=cadence, widths=widths, paper_model=paper_model, info=info)
+    before = cpu_ticks()
     rows = time_interleaved(cases, calls, warmup)
+    stolen = stolen_share(before, cpu_ticks())
     add_ratios(rows)
     return {
         "format": "qnav-bench-latency/1",
-        "machine": label,
+        "machine": machine() + describe_stolen(stolen),
+        "cpu_stolen_share": stolen,
         "model": str(model_path),
         "paper_model": None if paper_model is None else str(paper_model),
         "calls": calls,
         "tape": info,
         "rows": rows,
     }
+
+
+def describe_stolen(share: float | None) -> str:
+    """The machine label's note of the CPU time the host took while the rows were timed ("" if unknown)."""
+    return "" if share is None else f", host took {100 * share:.1f} % of CPU time (steal)"
 
 
 def describe_tape(info: dict) -> str:
@@ -792,7 +801,10 @@ def describe_tape(info: dict) -> str:
 def _live_progress(done: int, total: int) -> None:
     import sys
 
-    print(f"\rlive: episode {done}/{total}", end="\n" if done == total else "", file=sys.stderr, flush=True)
+    if sys.stderr.isatty():
+        print(f"\rlive: episode {done}/{total}", end="\n" if done == total else "", file=sys.stderr, flush=True)
+    elif done == total or done % 50 == 0:  # a log file gets a line now and then, not one endless line
+        print(f"live: episode {done}/{total}", file=sys.stderr, flush=True)
 
 
 def format_live(live: dict) -> str:
@@ -843,10 +855,12 @@ def run(args: argparse.Namespace) -> int:
     print(describe_tape(result["tape"]))
     if args.live:
         from qnav.bench.live import live_episodes
-        from qnav.core.fileio import machine_description
+        from qnav.core.fileio import cpu_ticks, stolen_share
 
+        before = cpu_ticks()
         live = live_episodes(str(model_path), args.live, progress=_live_progress)
-        live["machine"] = machine_description(load=True)
+        live["cpu_stolen_share"] = stolen_share(before, cpu_ticks())
+        live["machine"] = machine() + describe_stolen(live["cpu_stolen_share"])
         result["live"] = live
         print(format_live(live))
     if args.json:

@@ -78,6 +78,30 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_ticks() -> tuple[int, int] | None:
+    """(stolen, total) CPU ticks of all cores since boot, from /proc/stat; None where there is none.
+
+    Stolen ticks are the time a virtual machine's cores were runnable but the host ran something else: the
+    share stolen over a benchmark says how shared the host was, which the guest's load average cannot.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    ticks = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal (guest is in user)
+    return (ticks[7] if len(ticks) > 7 else 0), sum(ticks)
+
+
+def stolen_share(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """The share of CPU time the host stole between two :func:`cpu_ticks` readings (None if unknown)."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
+
+
 def machine_description(load: bool = False) -> str:
     """CPU model, core count, OS and Python: the label every benchmark figure and model card carries.
 

@@ -55,6 +55,8 @@ def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
     warmed = f"cadence: step, torch eager, 10 Hz, warm-up {DEFAULT_WARM_LEAD_MS:g} ms before"
     assert rows[warmed]["x_vs_torch_p50"] == 1.0
     assert "cores" in result["machine"] and "× p50" in r.stdout
+    if result["cpu_stolen_share"] is not None:  # a Linux machine: the host's share is stated beside the figures
+        assert 0.0 <= result["cpu_stolen_share"] <= 1.0 and "(steal)" in result["machine"]
     live = result["live"]  # two real-time episodes against a sim in its own process
     assert live["episodes"] == 2 and live["steps"] > 0 and live["errors"] == []
     assert live["hold_inference_failed"] == 0 and live["telemetry_in_to_setpoint_out_us"]["p50"] > 0
@@ -86,3 +88,13 @@ def test_width_variant_is_the_shipped_graph_with_another_hidden_width(tmp_path):
     }
     q = OnnxPolicy(path).q_values(np.zeros((3, 24), dtype=np.float32))  # loads like the shipped model
     assert q.shape == (3, 8) and np.isfinite(q).all()
+
+
+def test_stolen_share_is_the_stolen_part_of_the_ticks_between_two_readings():
+    from qnav.core.fileio import cpu_ticks, stolen_share
+
+    assert stolen_share((10, 1000), (30, 1400)) == 0.05
+    assert stolen_share(None, (30, 1400)) is None and stolen_share((10, 1000), (10, 1000)) is None
+    now = cpu_ticks()
+    if now is not None:  # /proc/stat: stolen ticks are a part of all ticks
+        assert 0 <= now[0] <= now[1]
