@@ -152,6 +152,7 @@ class SingleStateRunner:
         # The C++ session's method directly: InferenceSession.run_with_iobinding is a thin Python wrapper.
         self._run, self._native_binding, self._binding = self._bind(policy.session)
         self._fallback = None
+        self._teacher_q = np.zeros(8, dtype=np.float32)  # run_both's copy of the teacher's values
         if policy.fallback is not None:
             run, native, binding = self._bind(policy.fallback.session)
             self._fallback = (run, native, binding, policy.min_gap_q)
@@ -181,10 +182,10 @@ class SingleStateRunner:
             self._run(self._native_binding, None)
             return self.q
         fallback[0](fallback[1], None)
-        teacher_q = self.q.copy()
+        np.copyto(self._teacher_q, self.q)
         self._run(self._native_binding, None)
         if is_unsure(self.q.tolist(), fallback[3]):
-            self.q[:] = teacher_q
+            np.copyto(self.q, self._teacher_q)
         return self.q
 
     def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:
