@@ -94,7 +94,8 @@ def test_px4_takeover_and_link_loss_stop_the_runtime(tmp_path):
 
         summary = ap.run_drive(policy, autopilot, control, first, origin, 900, progress=take_over)
         assert summary["outcome"] == "takeover" and "AUTO.LOITER" in summary["outcome_detail"]
-        assert first.mode_after_end == "AUTO.LOITER" and first.moved_last_second_m < ap.STILL_M
+        # PX4 keeps the pilot's mode, and its loiter keeps the rover near, not still (0.8 m in the last second once)
+        assert first.mode_after_end == "AUTO.LOITER" and first.moved_after_end_m < PX4_LOITER_M, first.index
 
         def kill(p) -> None:
             if p.step == 30:
