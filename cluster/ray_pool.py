@@ -122,8 +122,10 @@ class ShippedFile:
 
 
 def _sha256(path: Path) -> str | None:
+    from qnav.core.fileio import file_sha256
+
     try:
-        return hashlib.sha256(path.read_bytes()).hexdigest()
+        return file_sha256(path)
     except OSError:
         return None
 

@@ -554,11 +554,10 @@ class Companion(VehicleHandshake):
 
     def _fallback_summary(self) -> dict | None:
         """A model with a fallback (core/fallback.py): on how many of the steps' inferences its teacher ran."""
-        fallback = self.policy.fallback
-        if fallback is None:
+        named = self.policy.fallback_summary()
+        if named is None:
             return None
-        return {"file": fallback.path.name, "min_gap_q": self.policy.min_gap_q,
-                "inferences": self.runner.runs, "teacher_ran": self.runner.fallback_runs}
+        return named | {"inferences": self.runner.runs, "teacher_ran": self.runner.fallback_runs}
 
     def summary(self) -> dict:
         from qnav.core.version import qnav_version

@@ -111,6 +111,10 @@ class OnnxPolicy:
             raise ModelMetadataError(f"{path}: the fallback's map, actions or scale differ from {self.path.name}'s")
         return teacher, float(fb["min_gap_q"])
 
+    def fallback_summary(self) -> dict | None:
+        """The fallback as summaries name it (``file``, ``min_gap_q``); None for a model without one."""
+        return None if self.fallback is None else {"file": self.fallback.path.name, "min_gap_q": self.min_gap_q}
+
     def q_values_alone(self, x: np.ndarray) -> np.ndarray:
         """This network's own Q-values of states (N, 24) float32, C-contiguous, without its fallback."""
         return self.session.run(self._q_only, {INPUT_NAME: x})[0]

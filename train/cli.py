@@ -221,9 +221,9 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
 
 
 def _fallback_of(policy) -> dict | None:
-    """A model with a fallback (core/fallback.py): its file and gap, as the summary names them."""
-    fallback = getattr(policy, "fallback", None)
-    return None if fallback is None else {"file": fallback.path.name, "min_gap_q": policy.min_gap_q}
+    """An ONNX model's fallback (core/fallback.py) as the summary names it; None for none or a torch model."""
+    summary = getattr(policy, "fallback_summary", None)
+    return None if summary is None else summary()
 
 
 def format_summary(s: dict) -> str:
