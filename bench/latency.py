@@ -225,7 +225,7 @@ class GatedRunner:
     def run(self):
         q = self.student.run()
         self.runs += 1
-        if self.is_unsure(q.tolist(), self.min_gap_q):
+        if self.is_unsure(q, self.min_gap_q):
             q = self.teacher.run()
             self.fallback_runs += 1
         self.q[:] = q

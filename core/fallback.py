@@ -7,31 +7,28 @@ model.md, "Distillation"). The student's own best two Q-values tell where that i
 student; the rest pay for both networks and act exactly as the teacher does.
 
 One rule, written once: :func:`unsure` for batches (evaluation, export checks) and :func:`is_unsure` for
-the runtime's single step (a list of eight floats, no numpy), held equal by a test.
+the runtime's single step (the eight floats of the runner's output buffer, in C), held equal by a test.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
+from qnav.core.state import _hotpath  # the compiled step path, imported and checked there
 
 
 def unsure(q: np.ndarray, min_gap_q: float) -> np.ndarray:
-    """(N,) bool: the rows of ``q`` (N, A) whose best two values are less than ``min_gap_q`` apart."""
-    top2 = np.partition(q, q.shape[1] - 2, axis=1)[:, -2:]
+    """(N,) bool: the rows of ``q`` (N, A) whose best two values are less than ``min_gap_q`` apart (the
+    difference taken in float64, as the single step takes it: in float32 a gap of exactly ``min_gap_q``
+    would round the other way)."""
+    top2 = np.partition(np.asarray(q, dtype=np.float64), q.shape[1] - 2, axis=1)[:, -2:]
     return (top2[:, 1] - top2[:, 0]) < min_gap_q
 
 
-def is_unsure(q: Sequence[float], min_gap_q: float) -> bool:
-    """:func:`unsure` of one row."""
-    best = second = -float("inf")
-    for v in q:
-        if v > best:
-            best, second = v, best
-        elif v > second:
-            second = v
-    return best - second < min_gap_q
+#: :func:`unsure` of one row: ``is_unsure(q, min_gap_q) -> bool`` for a float32 buffer or a sequence of floats
+#: (``core/_hotpath.c``; NaN values are passed over).
+is_unsure = _hotpath.is_unsure
 
 
 def gated_q(states: np.ndarray, student_q: Callable[[np.ndarray], np.ndarray],

@@ -15,9 +15,13 @@ the network, so callers pass raw px.
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
+
+try:
+    from qnav.core import _hotpath
+except ImportError as exc:  # a checkout used without installing it
+    raise ImportError(f"qnav's compiled step path (core/_hotpath.c) is not built ({exc}): install qnav with pip "
+                      "(make setup)") from None
 
 STATE_LAYOUT_VERSION = 1
 STATE_DIM = 24
@@ -100,41 +104,30 @@ def build_state(
     return res[0]
 
 
-def fill_state(
-    out: np.ndarray,
-    robot_x: float,
-    robot_y: float,
-    ranges: list[float],
-    obstacles: list[tuple[float, float]],
-    goal_x: float,
-    goal_y: float,
-) -> np.ndarray:
-    """The runtime's per-step fast path: one state written into ``out`` (24,) float32, no numpy temporaries.
+#: The runtime's per-step fast path (``core/_hotpath.c``): ``fill_state(out, robot_x, robot_y, ranges, obstacles,
+#: goal_x, goal_y) -> out`` writes one state into ``out`` (24,) float32 (C-contiguous, writable), no numpy
+#: temporaries. Same values as :func:`build_state` of the same inputs (a test proves it): the real obstacles
+#: are the ``obstacles`` (x, y) pairs, ordered by squared distance from the robot (stable on ties), the first
+#: :data:`N_OBSTACLE_SLOTS` kept; a pair with a non-finite distance counts as missing (as in
+#: :func:`build_states`); empty slots get :data:`PAD_POINT`; values beyond float32 become ±inf, as in numpy.
+fill_state = _hotpath.fill_state
 
-    Same values as :func:`build_state` of the same inputs (a test proves it): the real obstacles are the
-    ``obstacles`` pairs, ordered by squared distance from the robot (stable on ties), the first
-    :data:`N_OBSTACLE_SLOTS` kept; a pair with a non-finite distance counts as missing (as in
-    :func:`build_states`); empty slots get :data:`PAD_POINT`. ``out`` must be C-contiguous.
-    """
-    near = []
-    for k, (ox, oy) in enumerate(obstacles):
-        dx = ox - robot_x
-        dy = oy - robot_y
-        d = dx * dx + dy * dy
-        if d - d == 0.0:  # finite (inf − inf and NaN are NaN)
-            near.append((d, k, ox, oy))  # k breaks ties: input order, as the stable argsort
-    near.sort()
-    values = [robot_x, robot_y, *ranges]
-    for _, _, ox, oy in near[:N_OBSTACLE_SLOTS]:
-        values += (ox, oy)
-    if len(near) < N_OBSTACLE_SLOTS:
-        values += PAD_POINT * (N_OBSTACLE_SLOTS - len(near))
-    values += (goal_x, goal_y)
-    try:
-        _STATE_STRUCT.pack_into(out, 0, *values)  # float64 → float32 rounds to nearest, like numpy
-    except (OverflowError, struct.error, TypeError):
-        out[:] = values  # beyond float32 (numpy makes ±inf) or an unusual buffer
-    return out
+_LAYOUT = {"STATE_DIM": STATE_DIM, "N_RANGES": N_RANGES, "N_OBSTACLE_SLOTS": N_OBSTACLE_SLOTS,
+           "RANGES_START": RANGES.start, "OBSTACLES_START": OBSTACLES.start, "GOAL_START": GOAL.start,
+           "PAD_POINT": PAD_POINT}
+if any(getattr(_hotpath, name) != value for name, value in _LAYOUT.items()):
+    raise ImportError("qnav.core._hotpath was built for another state layout: reinstall qnav (make setup)")
 
 
-_STATE_STRUCT = struct.Struct(f"={STATE_DIM}f")
+def _check_build() -> None:
+    """Refuse a build older than the C source beside it (a checkout edited after its install)."""
+    import hashlib
+    from pathlib import Path
+
+    source = Path(_hotpath.__file__).with_name("_hotpath.c")
+    if source.is_file() and hashlib.sha256(source.read_bytes()).hexdigest() != _hotpath.SOURCE_SHA256:
+        raise ImportError(f"qnav.core._hotpath was built from another {source.name} than {source}: rebuild it "
+                          "(make setup, or pip install -e .)")
+
+
+_check_build()

@@ -9,14 +9,13 @@ building a message object or running pymavlink's pure-Python CRC per frame.
 
 Both share the encoder's sequence number, system and component ids and signing state, so their frames
 interleave exactly with pymavlink's, and both finish a frame the same way (:func:`finish_frame`): the CRC is
-X.25 (CRC-16/MCRF4XX) over the frame after the magic byte and the message's CRC_EXTRA (``binascii.crc_hqx``
-on bit-reversed bytes), then the signature when the encoder signs. Like pymavlink, a MAVLink 2 payload
+X.25 (CRC-16/MCRF4XX) over the frame after the magic byte and the message's CRC_EXTRA (in C, the step's
+compiled path ``core/_hotpath.c``), then the signature when the encoder signs. Like pymavlink, a MAVLink 2 payload
 loses its trailing zero bytes (at least one byte stays).
 """
 
 from __future__ import annotations
 
-import binascii
 import hashlib
 import inspect
 import os
@@ -28,20 +27,20 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from qnav.link.mavwire import HEADER_V2, IFLAG_SIGNED, MAGIC_V2, REVERSE_BITS
+from qnav.core.state import _hotpath  # the compiled step path, imported and checked there
+from qnav.link.mavwire import HEADER_V2, IFLAG_SIGNED, MAGIC_V2
+
+append_crc = _hotpath.append_crc
 
 _FIELD = re.compile(r"(\d*)([a-zA-Z?])")
 _SIGNATURE_HEAD = struct.Struct("<BQ")
 
 
-def finish_frame(mav: Any, body: bytes, crc_extra: bytes) -> bytes:
-    """``body`` (header and payload, the signed flag already set as ``mav`` signs) with its CRC and, when
-    ``mav`` signs, its signature (the signing timestamp advances by one, as in pymavlink).
-
-    ``crc_extra`` is the message's CRC_EXTRA byte, bit-reversed (the CRC runs unreflected in C).
-    """
-    c = binascii.crc_hqx(crc_extra, binascii.crc_hqx(body[1:].translate(REVERSE_BITS), 0xFFFF))
-    frame = body + bytes((REVERSE_BITS[c >> 8], REVERSE_BITS[c & 0xFF]))
+def finish_frame(mav: Any, body: bytes, crc_extra: int) -> bytes:
+    """``body`` (header and payload, the signed flag already set as ``mav`` signs) with its CRC (the
+    message's ``crc_extra``) and, when ``mav`` signs, its signature (the signing timestamp advances by one,
+    as in pymavlink)."""
+    frame = append_crc(body, crc_extra)
     sig = mav.signing
     if sig.sign_outgoing:
         frame += _SIGNATURE_HEAD.pack(sig.link_id, sig.timestamp)[:7]
@@ -73,7 +72,7 @@ class MessagePacker:
         #: Without numeric arrays the wire-order values are one itemgetter call on the arguments.
         self._order = tuple(i for i, _ in self._plan)
         self._flat = not any(count for _, count in self._plan)
-        self._crc_extra_rev = bytes([REVERSE_BITS[cls.crc_extra]])
+        self._crc_extra = int(cls.crc_extra)
         self._wire_v2 = float(getattr(sys.modules[cls.__module__], "WIRE_PROTOCOL_VERSION", "1.0")) == 2.0
 
     def encode(self, *args: Any) -> Packed:
@@ -108,7 +107,7 @@ class MessagePacker:
         body = HEADER_V2.pack(
             MAGIC_V2, len(payload), flags, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16
         ) + payload
-        return finish_frame(mav, body, self._crc_extra_rev)
+        return finish_frame(mav, body, self._crc_extra)
 
 
 class Packed:
@@ -169,7 +168,7 @@ class SetpointPacker:
                  "coordinate_frame": coordinate_frame, "type_mask": type_mask}
         self._tail = struct.pack("<" + wire[4:], *(fixed.get(n, 0.0) for n in names[4:]))
         self._length = _SPT.unpacker.size
-        self._crc_extra = bytes([REVERSE_BITS[_SPT.crc_extra]])
+        self._crc_extra = int(_SPT.crc_extra)
         msgid = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
         self._msgid = (msgid & 0xFFFF, msgid >> 16)
 

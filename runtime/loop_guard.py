@@ -27,7 +27,7 @@ tabu) safe, then the plain argmax — that is, the least ``(tabu, unsafe)`` and,
 (ties: the lowest index, like argmax). Only the state and the guard's memory of the last step are used,
 so the guard is the same in `qnav eval`, the SITL experiments and `qnav run` (no train/serve skew);
 `--no-loop-guard` evaluates the bare network. :meth:`LoopGuard.choose` serves N episodes with numpy (the
-evaluation), :meth:`LoopGuard.choose_one` one episode in Python floats (the runtime's step); a test holds
+evaluation), :meth:`LoopGuard.choose_one` one episode in C (the runtime's step, ``core/_hotpath.c``); a test holds
 them to the same choices.
 """
 
@@ -36,6 +36,7 @@ from __future__ import annotations
 import numpy as np
 from qnav.core import model
 from qnav.core import state as S
+from qnav.core.state import _hotpath  # the compiled step path, imported and checked there
 
 DEFAULT_HORIZON = 8
 DEFAULT_RADIUS = 10.0
@@ -46,11 +47,8 @@ DEFAULT_BALL_MARGIN = 10.0
 DEVIATION_PX = 1e-3
 #: Obstacle slots with x below this hold the padding point, not a ball.
 _REAL_SLOT_X = S.PAD_POINT[0] / 2
-#: The state indices of the obstacle slots' x, and the action indices (the one-episode path's loops).
-_SLOT_X = tuple(range(S.OBSTACLES.start, S.OBSTACLES.stop, 2))
-_SLOTS_X = slice(S.OBSTACLES.start, S.OBSTACLES.stop, 2)
-_SLOTS_Y = slice(S.OBSTACLES.start + 1, S.OBSTACLES.stop, 2)
-_ACTIONS8 = tuple(range(model.N_ACTIONS))
+if _hotpath.N_ACTIONS != model.N_ACTIONS:
+    raise ImportError("qnav.core._hotpath was built for another action set: reinstall qnav (make setup)")
 
 
 def _sensor_of(actions: np.ndarray) -> list[int]:
@@ -65,14 +63,13 @@ class LoopGuard:
     def __init__(self, n: int, actions: np.ndarray, b_px: float, horizon: int = DEFAULT_HORIZON,
                  radius: float = DEFAULT_RADIUS, margin: float = DEFAULT_MARGIN,
                  ball_margin: float = DEFAULT_BALL_MARGIN, ball_radius: float = model.BALL_RADIUS):
-        self.n, self.horizon, self.radius2 = n, horizon, radius * radius
+        self.n, self.horizon, self.radius, self.radius2 = n, horizon, radius, radius * radius
         self.moves = b_px * np.asarray(actions, dtype=np.float64)  # (8, 2)
         self.reach = np.hypot(self.moves[:, 0], self.moves[:, 1]) + margin  # range needed along each move
         self.ball_reach = ball_radius + ball_margin
         self._ball_reach2 = self.ball_reach * self.ball_reach
         self.sensor = _sensor_of(np.asarray(actions, dtype=np.float64))
         self._move_list = self.moves.tolist()
-        self._tabu_reach2 = (float(np.hypot(self.moves[:, 0], self.moves[:, 1]).max()) + radius) ** 2
         self._reach_list = self.reach.tolist()
         self.history = np.full((n, horizon, 2), np.nan)
         self.head = 0
@@ -80,7 +77,7 @@ class LoopGuard:
         self._last_pos = np.full((n, 2), np.nan)  # NaN: no step yet
         self._last_action = np.zeros(n, dtype=np.int64)
         self._last_balls = np.zeros((n, S.N_OBSTACLE_SLOTS, 2))
-        self._one: _OneEpisode | None = None
+        self._one: _hotpath.OneEpisodeGuard | None = None
 
     def reset(self, envs: np.ndarray | None = None) -> None:
         """Forget the given envs (all by default): a new episode starts there."""
@@ -88,7 +85,8 @@ class LoopGuard:
         self.history[rows] = np.nan
         self.uncertain[rows] = False
         self._last_pos[rows] = np.nan
-        self._one = None
+        if self._one is not None:
+            self._one.reset()
 
     # ------------------------------------------------------------------------------ N episodes
     def choose(self, q: np.ndarray, states: np.ndarray) -> np.ndarray:
@@ -121,95 +119,29 @@ class LoopGuard:
         return choice
 
     # ------------------------------------------------------------------------------ one episode
-    def choose_one(self, q: list[float], state: list[float], commit: bool = True) -> int:
-        """:meth:`choose` of one episode (n = 1) in Python floats: the runtime's step.
-
-        ``q`` holds the 8 finite Q-values, ``state`` the 24 state values (as float32 gives them). The same
-        choice and memory as ``choose(q[None], state[None])`` on a guard that only ever runs this method
-        (a test proves it). Actions are tried best Q first; the first that is neither tabu nor unsafe wins
-        without the others being looked at. ``commit=False`` chooses without remembering anything (the
-        runtime's cache warm-up before a step).
-        """
+    def one_episode(self) -> _hotpath.OneEpisodeGuard:
+        """The one-episode guard (n = 1) that :meth:`choose_one` uses, in C (``core/_hotpath.c``): its
+        ``choose(q, state, commit=True)`` reads the runner's float32 buffers directly (the runtime's step binds
+        it once; :meth:`reset` clears it in place)."""
         if self.n != 1:
             raise ValueError("choose_one needs a guard of one episode (n = 1)")
-        one = self._one
-        if one is None:
-            one = self._one = _OneEpisode(self.horizon)
-        x, y = state[0], state[1]
-        slot_x = state[_SLOTS_X]
-        if min(slot_x) > _REAL_SLOT_X:  # every slot holds a ball (the state builders write no NaN)
-            balls = list(zip(slot_x, state[_SLOTS_Y], strict=True))
-        else:
-            balls = [(state[k], state[k + 1]) for k in _SLOT_X if state[k] > _REAL_SLOT_X]
-        uncertain = one.uncertain
-        if one.last is not None and not uncertain:
-            lx, ly, la = one.last
-            mx, my = self._move_list[la]
-            if abs(x - (lx + mx)) > DEVIATION_PX or abs(y - (ly + my)) > DEVIATION_PX:
-                uncertain = True
-            elif balls:
-                uncertain = not one.last_balls.issuperset(balls)  # a ball that was not there a step before
-        # The greedy action first (max: ties by index, like argmax); the rest are ranked only when it fails.
-        best = q.index(max(q))
-        history = one.history
-        if (uncertain and self._unsafe(best, x, y, state, balls)) or self._tabu(best, x, y, history):
-            # The first action, best Q first (stable: ties by index), that is neither tabu nor unsafe; if none
-            # is, the least (tabu, unsafe). Only the remembered positions within the longest move plus the
-            # radius can make a move tabu (the triangle inequality), each counted once: usually the last one
-            # or two, one when the robot is stuck on the spot.
-            reach2 = self._tabu_reach2
-            history = {(hx, hy) for hx, hy in history if (x - hx) * (x - hx) + (y - hy) * (y - hy) < reach2}
-            best_rank = 4
-            for a in sorted(_ACTIONS8, key=q.__getitem__, reverse=True):
-                rank = 2 * self._tabu(a, x, y, history) + (uncertain and self._unsafe(a, x, y, state, balls))
-                if rank < best_rank:
-                    best, best_rank = a, rank
-                    if rank == 0:
-                        break
-        if not commit:
-            return best
-        one.uncertain = uncertain
-        history = one.history
-        history.append((x, y))
-        if len(history) > self.horizon:
-            del history[0]
-        self.head += 1
-        one.last = (x, y, best)
-        if not uncertain:  # the balls seen are compared only while the world still looks deterministic
-            one.last_balls = set(balls)
-        return best
+        if self._one is None:
+            self._one = _hotpath.OneEpisodeGuard(
+                self._move_list, self._reach_list, self.sensor, self.radius, self.ball_reach,
+                self.horizon, DEVIATION_PX, _REAL_SLOT_X,
+            )
+        return self._one
 
-    def _tabu(self, action: int, x: float, y: float, history) -> bool:
-        mx, my = self._move_list[action]
-        cx, cy = x + mx, y + my
-        r2 = self.radius2
-        for hx, hy in history:
-            dx, dy = cx - hx, cy - hy
-            if dx * dx + dy * dy < r2:
-                return True
-        return False
+    def choose_one(self, q, state, commit: bool = True) -> int:
+        """:meth:`choose` of one episode (n = 1): the runtime's step.
 
-    def _unsafe(self, action: int, x: float, y: float, state: list[float], balls: list) -> bool:
-        if state[S.RANGES.start + self.sensor[action]] < self._reach_list[action]:
-            return True
-        mx, my = self._move_list[action]
-        cx, cy = x + mx, y + my
-        r2 = self._ball_reach2
-        for bx, by in balls:
-            dx, dy = cx - bx, cy - by
-            if dx * dx + dy * dy < r2:
-                return True
-        return False
-
-
-class _OneEpisode:
-    """:meth:`LoopGuard.choose_one`'s memory in Python objects (no numpy in the runtime's step)."""
-
-    def __init__(self, horizon: int):
-        self.history: list[tuple[float, float]] = []  # the last ``horizon`` positions, oldest first
-        self.last: tuple[float, float, int] | None = None
-        self.last_balls: set[tuple[float, float]] = set()
-        self.uncertain = False
+        ``q`` holds the 8 finite Q-values, ``state`` the 24 state values (float32 buffers, or sequences of the
+        values float32 holds). The same choice and memory as ``choose(q[None], state[None])`` on a guard that
+        only ever runs this method (a test proves it): the greedy action unless it is tabu or, once the world
+        is uncertain, unsafe; then the best-Q action of the least (tabu, unsafe). ``commit=False`` chooses
+        without remembering anything (the runtime's cache warm-up before a step).
+        """
+        return self.one_episode().choose(q, state, commit)
 
 
 class GuardedPolicy:

@@ -172,7 +172,7 @@ class SingleStateRunner:
         self._run(self._native_binding, None)
         self.runs += 1
         fallback = self._fallback
-        if fallback is not None and is_unsure(self.q.tolist(), fallback[3]):
+        if fallback is not None and is_unsure(self.q, fallback[3]):
             fallback[0](fallback[1], None)
             self.fallback_runs += 1
         return self.q
@@ -188,7 +188,7 @@ class SingleStateRunner:
         fallback[0](fallback[1], None)
         np.copyto(self._teacher_q, self.q)
         self._run(self._native_binding, None)
-        if is_unsure(self.q.tolist(), fallback[3]):
+        if is_unsure(self.q, fallback[3]):
             np.copyto(self.q, self._teacher_q)
         return self.q
 

@@ -8,8 +8,11 @@ import time
 os.environ.setdefault("MAVLINK20", "1")
 
 from qnav.core import state as S
+from qnav.core.state import _hotpath
 from qnav.runtime.loop_guard import LoopGuard
 from qnav.runtime.telemetry import ScalarFrame
+
+finite_argmax = _hotpath.finite_argmax
 
 
 # ------------------------------------------------------------------------------------- the hot path
@@ -32,6 +35,8 @@ class StepPlanner:
     ):
         self.runner, self.guard, self.moves, self.frame, self.packer = runner, guard, moves, frame, packer
         self.budget_ns = budget_ns
+        # The guard's C chooser, bound once (LoopGuard.reset clears it in place); no guard: the first best.
+        self._choose = guard.one_episode().choose if guard is not None else None
         self.inference_ns = 0
         self.hold_reason = ""
         self.last_ned = (0.0, 0.0)
@@ -52,22 +57,21 @@ class StepPlanner:
         t0 = time.perf_counter_ns()
         try:
             runner.run()
-            q = runner.q.tolist()
-            total = sum(q)  # NaN or ±inf if any value is (8 float32 values cannot overflow a float64)
-            ok = total - total == 0.0
+            action = finite_argmax(runner.q)  # −1 if any value is NaN or ±inf
         except Exception:  # any failure of the session is a hold, not a crash
-            ok = False
+            action = -1
         t1 = time.perf_counter_ns()
         self.inference_ns = t1 - t0
-        if not ok:
+        if action < 0:
             self.hold_reason = "inference"
             return x, y, -1
         if t1 - rx_ns > self.budget_ns:
             self.hold_reason = "budget"
             return x, y, -1
-        # The guard gets the state as float32 holds it, as in eval; without one, the first best, like argmax.
-        guard = self.guard
-        action = guard.choose_one(q, runner.state.tolist()) if guard is not None else q.index(max(q))
+        # The guard reads the state as float32 holds it, as in eval; without one, the first best, like argmax.
+        choose = self._choose
+        if choose is not None:
+            action = choose(runner.q, runner.state)
         mx, my = self.moves[action]
         return x + mx, y + my, action
 
@@ -80,10 +84,8 @@ class StepPlanner:
         S.fill_state(runner.state, x, y, ranges, obstacles, goal_x, goal_y)
         try:
             getattr(runner, "run_both", runner.run)()  # a model with a fallback: both networks warm
-            q = runner.q.tolist()
-            total = sum(q)
-            if self.guard is not None and total - total == 0.0:
-                self.guard.choose_one(q, runner.state.tolist(), commit=False)
+            if self._choose is not None and finite_argmax(runner.q) >= 0:
+                self._choose(runner.q, runner.state, commit=False)
         except Exception:  # the real step will find and count whatever is wrong
             return
         self.frame.to_ned(x, y)

@@ -42,6 +42,7 @@ def test_the_single_step_rule_is_the_batch_rule(rows, gap):
     q = _q_rows(rows)
     batch = unsure(q, gap)
     assert [is_unsure(r.tolist(), gap) for r in q] == batch.tolist()
+    assert [is_unsure(r, gap) for r in q] == batch.tolist()  # the runner's float32 buffer, read in C
     # by definition: the best two values (a tie counts twice) less than gap apart
     top = np.sort(q.astype(np.float64), axis=1)
     assert batch.tolist() == ((top[:, -1] - top[:, -2]) < gap).tolist()

@@ -18,6 +18,28 @@ def test_x25_crc_equals_pymavlink(data):
     assert mavwire.x25_crc(data) == mavlink.x25crc(data).crc
 
 
+@given(st.binary(min_size=1, max_size=300), st.integers(0, 255))
+def test_the_compiled_frame_checksum_is_the_x25_crc(body, extra):
+    """The C checksum the packers append (core/_hotpath.c) is the X.25 CRC of all but the magic byte and then
+    CRC_EXTRA, low byte first."""
+    from qnav.core.state import _hotpath
+
+    frame = _hotpath.append_crc(body, extra)
+    assert frame[:-2] == body
+    assert int.from_bytes(frame[-2:], "little") == mavwire.x25_crc(body[1:] + bytes((extra,)))
+    assert _hotpath.append_crc(bytearray(body), extra) == frame
+
+
+def test_the_compiled_frame_checksum_refuses_what_is_not_a_frame():
+    import pytest
+    from qnav.core.state import _hotpath
+
+    for body, extra, error in ((b"", 1, ValueError), (b"\xfd", 256, ValueError), (b"\xfd", -1, ValueError),
+                               ("text", 1, TypeError)):
+        with pytest.raises(error):
+            _hotpath.append_crc(body, extra)
+
+
 def _frames() -> list[bytes]:
     v2 = mavlink.MAVLink(None, srcSystem=3, srcComponent=7)
     signed = mavlink.MAVLink(None, srcSystem=3, srcComponent=7)

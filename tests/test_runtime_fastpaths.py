@@ -64,6 +64,67 @@ def test_fill_state_keeps_the_six_nearest_and_pads():
     assert out[state.OBSTACLES].reshape(-1, 2)[1:].tolist() == [list(state.PAD_POINT)] * 5
 
 
+def test_fill_state_takes_arrays_and_numbers_of_any_kind():
+    """Ranges and obstacles as numpy arrays (float64 or float32) or lists, coordinates as ints or numpy
+    scalars: the same state as from Python floats."""
+    obstacles = [(130.0, 100.0), (90.0, 120.0)]
+    expected = state.fill_state(np.zeros(24, np.float32), 100.0, 100.0, [150.0] * 8, obstacles, 500.0, 400.0)
+    for ranges, obs in [(np.full(8, 150.0), np.array(obstacles)), (np.full(8, 150.0, np.float32), obstacles),
+                        ([150] * 8, [np.array(o) for o in obstacles]), ((150.0,) * 8, [list(o) for o in obstacles])]:
+        out = np.zeros(24, np.float32)
+        state.fill_state(out, np.float64(100.0), 100, ranges, obs, np.float32(500.0), 400)
+        np.testing.assert_array_equal(out, expected)
+    strided = np.zeros((8, 2))[:, 0] + 150.0  # a non-contiguous view is read as a sequence
+    np.testing.assert_array_equal(
+        state.fill_state(np.zeros(24, np.float32), 100.0, 100.0, strided[::1], obstacles, 500.0, 400.0), expected)
+
+
+@pytest.mark.parametrize(
+    ("args", "error", "words"),
+    [
+        ((np.zeros(24), 1.0, 2.0, [150.0] * 8, [], 3.0, 4.0), ValueError, "float32"),
+        ((np.zeros(23, np.float32), 1.0, 2.0, [150.0] * 8, [], 3.0, 4.0), ValueError, "24 float32"),
+        ((np.zeros(48, np.float32)[::2], 1.0, 2.0, [150.0] * 8, [], 3.0, 4.0), ValueError, "C-contiguous"),
+        ((bytes(96), 1.0, 2.0, [150.0] * 8, [], 3.0, 4.0), ValueError, "writable"),
+        ((np.zeros(24, np.float32), 1.0, 2.0, [150.0] * 7, [], 3.0, 4.0), ValueError, "needs 8 values, got 7"),
+        ((np.zeros(24, np.float32), 1.0, 2.0, [150.0] * 8, [(1.0, 2.0, 3.0)], 3.0, 4.0), ValueError, "obstacle"),
+        ((np.zeros(24, np.float32), 1.0, 2.0, [150.0] * 8, [1.0], 3.0, 4.0), TypeError, "obstacle"),
+        ((np.zeros(24, np.float32), "1", 2.0, [150.0] * 8, [], 3.0, 4.0), TypeError, "real number"),
+        ((np.zeros(24, np.float32), 1.0, 2.0, [150.0] * 8, None, 3.0, 4.0), TypeError, "obstacles"),
+    ],
+)
+def test_fill_state_refuses_what_it_cannot_read(args, error, words):
+    with pytest.raises(error, match=words) as err:
+        state.fill_state(*args)
+    assert "\n" not in str(err.value)
+
+
+def test_finite_argmax_is_argmax_or_minus_one():
+    from qnav.core.state import _hotpath
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        q = rng.integers(-3, 3, size=8).astype(np.float32)  # ties are common
+        assert _hotpath.finite_argmax(q) == int(np.argmax(q)) == _hotpath.finite_argmax(q.tolist())
+    for bad in (math.nan, math.inf, -math.inf):
+        q = np.zeros(8, np.float32)
+        q[5] = bad
+        assert _hotpath.finite_argmax(q) == -1
+
+
+def test_choose_one_refuses_non_finite_q_and_wrong_sizes():
+    guard = LoopGuard(1, model.ACTIONS, model.B_GAIN)
+    s = _guard_state((100.0, 100.0), [150.0] * 8, [])
+    with pytest.raises(ValueError, match="finite"):
+        guard.choose_one([0.0] * 7 + [math.nan], s)
+    with pytest.raises(ValueError, match="needs 8 values"):
+        guard.choose_one([0.0] * 7, s)
+    with pytest.raises(ValueError, match="needs 24 values"):
+        guard.choose_one([0.0] * 8, s[:20])
+    assert guard.one_episode().history == []  # nothing remembered from a refused call
+    assert guard.choose_one(np.arange(8, dtype=np.float32), s) == 7
+
+
 def _guard_state(pos: tuple[float, float], ranges: list[float], balls: list[tuple[float, float]]) -> np.ndarray:
     return state.build_state(np.array(pos), np.array(ranges), np.array(balls).reshape(-1, 2), np.array([500.0, 500.0]))
 
@@ -108,14 +169,15 @@ def test_choose_one_equals_choose(steps):
         s = _guard_state(pos, ranges, balls)
         qa = np.array([q], dtype=np.float32)
         a_vec = int(vec.choose(qa, s[None])[0])
-        a_one = one.choose_one(qa[0].tolist(), s.tolist())
+        a_one = one.choose_one(qa[0], s)  # the runtime's float32 buffers
         assert a_one == a_vec
-        assert peeked.choose_one(qa[0].tolist(), s.tolist(), commit=False) == a_one
+        assert peeked.choose_one(qa[0].tolist(), s.tolist(), commit=False) == a_one  # the same values as lists
         assert peeked.choose_one(qa[0].tolist(), s.tolist()) == a_one
-        assert bool(vec.uncertain[0]) == one._one.uncertain
+        assert bool(vec.uncertain[0]) == one.one_episode().uncertain
         action = a_vec
-    assert vec.head == one.head == peeked.head
-    assert peeked._one.history == one._one.history and peeked._one.uncertain == one._one.uncertain
+    remembered = [tuple(p) for p in np.roll(vec.history[0], -vec.head, axis=0).tolist() if not math.isnan(p[0])]
+    assert one.one_episode().history == peeked.one_episode().history == remembered
+    assert peeked.one_episode().uncertain == one.one_episode().uncertain
 
 
 def test_margin_guard_only_once_the_world_is_uncertain():
@@ -130,10 +192,10 @@ def test_margin_guard_only_once_the_world_is_uncertain():
     assert guard.choose_one(q, _guard_state((100.0, 100.0), ranges, []).tolist()) == right
     # the move landed exactly: still deterministic, the same choice
     assert guard.choose_one(q, _guard_state((130.0, 100.0), ranges, []).tolist()) == right
-    assert not guard._one.uncertain
+    assert not guard.one_episode().uncertain
     # this one lands 1.5 px off the nominal (160, 100): uncertain from now on, the short move is unsafe
     assert guard.choose_one(q, _guard_state((160.0, 101.5), ranges, []).tolist()) == 0
-    assert guard._one.uncertain
+    assert guard.one_episode().uncertain
 
 
 def test_margin_guard_keeps_clear_of_balls_that_move():
@@ -145,7 +207,7 @@ def test_margin_guard_keeps_clear_of_balls_that_move():
     assert guard.choose_one(q, _guard_state((110.0, 100.0), ranges, [ball]).tolist()) == 2
     moved = (ball[0] + 5.0, ball[1])
     assert guard.choose_one(q, _guard_state((140.0, 100.0), ranges, [moved]).tolist()) in (3, 4, 0, 1)
-    assert guard._one.uncertain
+    assert guard.one_episode().uncertain
 
 
 def test_choose_one_needs_a_single_episode():

@@ -94,8 +94,10 @@ def test_the_warm_up_leaves_the_plan_of_every_step_unchanged(companion_of):
         x = min(max(a[0] + rng.normal(0.0, 2.0), 0.0), 600.0)
         y = min(max(a[1] + rng.normal(0.0, 2.0), 0.0), 600.0)
         obstacles = [(ox + 5.0, oy) for ox, oy in obstacles]
-    assert plain.guard._one.history == warmed.guard._one.history
-    assert plain.guard.head == warmed.guard.head == 60
+    one_plain, one_warmed = plain.guard.one_episode(), warmed.guard.one_episode()
+    assert len(one_plain.history) == plain.guard.horizon
+    assert one_plain.history == one_warmed.history and one_plain.last == one_warmed.last
+    assert one_plain.uncertain == one_warmed.uncertain
     assert warmed.link.stats.frames_out == frames_before
 
 

@@ -80,26 +80,44 @@ _SOURCE_PACKAGES = (
 
 
 def source_snapshot() -> dict[str, list]:
-    """(SHA-256, mtime in ns, size) of every qnav module's source file, taken when a run starts."""
+    """(SHA-256, mtime in ns, size) of every qnav module's file, taken when a run starts (a compiled
+    module's SHA-256 is its C source's, compiled into it: setup.py)."""
     import importlib.util
 
     snap: dict[str, list] = {}
     for package in _SOURCE_PACKAGES:
         spec = importlib.util.find_spec(package)
         for folder in (spec.submodule_search_locations or []) if spec else []:
-            for path in sorted(Path(folder).glob("*.py")):
-                name = package if path.stem == "__init__" else f"{package}.{path.stem}"
-                snap[name] = _file_state(path)
+            for path in sorted(Path(folder).iterdir()):
+                stem = _module_stem(path.name)
+                if stem is not None:
+                    name = package if stem == "__init__" else f"{package}.{stem}"
+                    snap[name] = _file_state(path, name)
     return snap
 
 
-def _file_state(path: Path) -> list | None:
+def _module_stem(filename: str) -> str | None:
+    """The module name of a source or compiled module file (None for any other file)."""
+    from importlib.machinery import EXTENSION_SUFFIXES
+
+    if filename.endswith(".py"):
+        return filename[:-3]
+    suffix = next((s for s in EXTENSION_SUFFIXES if filename.endswith(s)), None)
+    return filename[: -len(suffix)] if suffix else None
+
+
+def _file_state(path: Path, name: str) -> list | None:
     import hashlib
+    import importlib
 
     try:
         st = path.stat()
-        return [hashlib.sha256(path.read_bytes()).hexdigest(), st.st_mtime_ns, st.st_size]
-    except OSError:
+        if path.name.endswith(".py"):
+            sha = hashlib.sha256(path.read_bytes()).hexdigest()
+        else:  # a compiled module names the source it was built from
+            sha = importlib.import_module(name).SOURCE_SHA256
+        return [sha, st.st_mtime_ns, st.st_size]
+    except (OSError, ImportError, AttributeError):
         return None
 
 
@@ -120,7 +138,8 @@ def loaded_code(snapshot: dict[str, list]) -> dict:
     other source than the snapshot says, so such a result gets no digest and is run again on resume.
     """
     names = sorted(m for m, mod in sys.modules.items() if m.startswith("qnav.") and getattr(mod, "__file__", None))
-    changed = [m for m in names if snapshot.get(m) is None or _file_state(Path(sys.modules[m].__file__)) != snapshot[m]]
+    changed = [m for m in names
+               if snapshot.get(m) is None or _file_state(Path(sys.modules[m].__file__), m) != snapshot[m]]
     digest = None if changed else _digest((m, snapshot[m][0]) for m in names)
     return {"modules": names, "sha256": digest, "changed_during_run": changed}
 
@@ -133,7 +152,7 @@ def code_digest(modules: list[str]) -> str | None:
     for name in modules:
         try:
             spec = importlib.util.find_spec(name)
-            state = _file_state(Path(spec.origin)) if spec and spec.origin else None
+            state = _file_state(Path(spec.origin), name) if spec and spec.origin else None
         except (ImportError, ValueError):
             state = None
         if state is None:

@@ -1,0 +1,620 @@
+/* The runtime step's per-call paths in C: the state builder's one-state path, the fallback's gate, the
+ * one-episode loop guard and the MAVLink frame checksum (docs/runtime.md, "Latency budget and timing").
+ *
+ * Each function here is the fast path of a reference that stays in Python and numpy, and a test holds the
+ * two equal value for value: fill_state ≡ qnav.core.state.build_state, is_unsure ≡ qnav.core.fallback.unsure,
+ * OneEpisodeGuard.choose ≡ qnav.runtime.loop_guard.LoopGuard.choose, append_crc ≡ qnav.link.mavwire.x25_crc
+ * (tests/test_runtime_fastpaths.py, tests/test_mavwire.py).
+ * The arithmetic is the references' own, in the same order, in IEEE doubles; the build turns floating-point
+ * contraction off (no fused multiply-add), so a squared distance rounds as numpy's does on every CPU.
+ *
+ * The state layout (qnav.core.state) is exported as constants, and SOURCE_SHA256 is this file's SHA-256 as
+ * setup.py compiled it in; qnav.core.state checks both at import.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+#define STATE_DIM 24
+#define N_RANGES 8
+#define N_SLOTS 6
+#define RANGES_AT 2
+#define SLOTS_AT 10
+#define GOAL_AT 22
+#define N_ACTIONS 8
+#define MAX_VALUES 64
+static const double PAD_X = -100.0, PAD_Y = -100.0;
+#ifndef QNAV_SOURCE_SHA256
+#define QNAV_SOURCE_SHA256 "" /* built without setup.py */
+#endif
+
+/* ------------------------------------------------------------------------------------------ reading */
+
+static int is_format(const char *format, char code) {
+    /* A buffer format of one native-order value of type `code` ("f", "@f", "=f", "<f" on little-endian). */
+    if (format == NULL)
+        return code == 'B';
+    if (format[0] == '@' || format[0] == '=')
+        format++;
+#if PY_LITTLE_ENDIAN
+    else if (format[0] == '<')
+        format++;
+#endif
+    return format[0] == code && format[1] == '\0';
+}
+
+static inline int as_double(PyObject *o, double *v) {
+    if (PyFloat_CheckExact(o)) {
+        *v = PyFloat_AS_DOUBLE(o);
+        return 0;
+    }
+    *v = PyFloat_AsDouble(o);
+    return (*v == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+/* Values of a float32 or float64 C-contiguous buffer, or of a sequence of numbers, into `dst` (at most
+ * `cap`). Returns how many, or -1 with an exception set. */
+static Py_ssize_t read_values(PyObject *obj, double *dst, Py_ssize_t cap, const char *what) {
+    if (PyObject_CheckBuffer(obj)) {
+        Py_buffer view;
+        if (PyObject_GetBuffer(obj, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
+            Py_ssize_t n = -1;
+            if (view.itemsize == 4 && is_format(view.format, 'f')) {
+                n = view.len / 4;
+                if (n <= cap)
+                    for (Py_ssize_t i = 0; i < n; i++)
+                        dst[i] = ((const float *)view.buf)[i];
+            } else if (view.itemsize == 8 && is_format(view.format, 'd')) {
+                n = view.len / 8;
+                if (n <= cap)
+                    memcpy(dst, view.buf, (size_t)n * sizeof(double));
+            }
+            PyBuffer_Release(&view);
+            if (n >= 0 && n <= cap)
+                return n;
+            PyErr_Format(PyExc_ValueError, "%s: needs at most %zd float32 or float64 values in one C-contiguous "
+                         "buffer", what, cap);
+            return -1;
+        }
+        PyErr_Clear(); /* not contiguous: read it as a sequence */
+    }
+    PyObject *seq = PySequence_Fast(obj, "");
+    if (seq == NULL) {
+        PyErr_Format(PyExc_TypeError, "%s: needs a sequence of numbers, got %.80s", what, Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    if (n > cap) {
+        Py_DECREF(seq);
+        PyErr_Format(PyExc_ValueError, "%s: needs at most %zd values, got %zd", what, cap, n);
+        return -1;
+    }
+    PyObject **items = PySequence_Fast_ITEMS(seq);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (as_double(items[i], &dst[i]) < 0) {
+            Py_DECREF(seq);
+            return -1;
+        }
+    }
+    Py_DECREF(seq);
+    return n;
+}
+
+static int read_exactly(PyObject *obj, double *dst, Py_ssize_t n, const char *what) {
+    double tmp[MAX_VALUES];
+    Py_ssize_t got = read_values(obj, tmp, MAX_VALUES, what);
+    if (got < 0)
+        return -1;
+    if (got != n) {
+        PyErr_Format(PyExc_ValueError, "%s: needs %zd values, got %zd", what, n, got);
+        return -1;
+    }
+    memcpy(dst, tmp, (size_t)n * sizeof(double));
+    return 0;
+}
+
+/* --------------------------------------------------------------------------------------- fill_state */
+
+PyDoc_STRVAR(fill_state_doc,
+"fill_state(out, robot_x, robot_y, ranges, obstacles, goal_x, goal_y) -> out\n\n"
+"One state written into ``out`` (a writable C-contiguous float32 buffer of 24 values): the same values as\n"
+"build_state of the same inputs. The obstacles are (x, y) pairs, ordered by squared distance from the\n"
+"robot (stable on ties), the nearest 6 kept; a pair with a non-finite distance counts as missing; empty\n"
+"slots get PAD_POINT. Doubles round to float32 to nearest (beyond float32: ±inf, as numpy).");
+
+static PyObject *fill_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 7) {
+        PyErr_Format(PyExc_TypeError, "fill_state takes 7 arguments (%zd given)", nargs);
+        return NULL;
+    }
+    double rx, ry, gx, gy, ranges[N_RANGES];
+    if (as_double(args[1], &rx) < 0 || as_double(args[2], &ry) < 0 || as_double(args[5], &gx) < 0 ||
+        as_double(args[6], &gy) < 0 || read_exactly(args[3], ranges, N_RANGES, "fill_state: ranges") < 0)
+        return NULL;
+
+    double kd[N_SLOTS], kx[N_SLOTS], ky[N_SLOTS]; /* the nearest so far, nearest first */
+    int kept = 0;
+    PyObject *seq = PySequence_Fast(args[4], "fill_state: obstacles must be a sequence of (x, y) pairs");
+    if (seq == NULL)
+        return NULL;
+    Py_ssize_t k = PySequence_Fast_GET_SIZE(seq);
+    PyObject **items = PySequence_Fast_ITEMS(seq);
+    for (Py_ssize_t i = 0; i < k; i++) {
+        double ox, oy;
+        PyObject *pair = items[i];
+        if (PyTuple_CheckExact(pair) && PyTuple_GET_SIZE(pair) == 2) {
+            if (as_double(PyTuple_GET_ITEM(pair, 0), &ox) < 0 || as_double(PyTuple_GET_ITEM(pair, 1), &oy) < 0)
+                goto fail;
+        } else {
+            double xy[2];
+            if (read_exactly(pair, xy, 2, "fill_state: an obstacle") < 0)
+                goto fail;
+            ox = xy[0];
+            oy = xy[1];
+        }
+        double dx = ox - rx, dy = oy - ry;
+        double d = dx * dx + dy * dy;
+        if (!isfinite(d))
+            continue;
+        if (kept == N_SLOTS && !(d < kd[N_SLOTS - 1]))
+            continue;
+        int j = kept < N_SLOTS ? kept++ : N_SLOTS - 1;
+        for (; j > 0 && d < kd[j - 1]; j--) { /* strict: an equal distance stays behind (input order) */
+            kd[j] = kd[j - 1];
+            kx[j] = kx[j - 1];
+            ky[j] = ky[j - 1];
+        }
+        kd[j] = d;
+        kx[j] = ox;
+        ky[j] = oy;
+    }
+    Py_DECREF(seq);
+    seq = NULL;
+
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_SetString(PyExc_ValueError, "fill_state: out must be a writable C-contiguous float32 buffer");
+        return NULL;
+    }
+    if (view.itemsize != 4 || !is_format(view.format, 'f') || view.len != STATE_DIM * 4) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_ValueError, "fill_state: out must hold 24 float32 values");
+        return NULL;
+    }
+    float *out = (float *)view.buf;
+    out[0] = (float)rx;
+    out[1] = (float)ry;
+    for (int i = 0; i < N_RANGES; i++)
+        out[RANGES_AT + i] = (float)ranges[i];
+    for (int j = 0; j < N_SLOTS; j++) {
+        out[SLOTS_AT + 2 * j] = (float)(j < kept ? kx[j] : PAD_X);
+        out[SLOTS_AT + 2 * j + 1] = (float)(j < kept ? ky[j] : PAD_Y);
+    }
+    out[GOAL_AT] = (float)gx;
+    out[GOAL_AT + 1] = (float)gy;
+    PyBuffer_Release(&view);
+    Py_INCREF(args[0]);
+    return args[0];
+
+fail:
+    Py_XDECREF(seq);
+    return NULL;
+}
+
+/* ---------------------------------------------------------------------------------- Q-value checks */
+
+PyDoc_STRVAR(is_unsure_doc,
+"is_unsure(q, min_gap_q) -> bool\n\n"
+"Whether the best two of the values ``q`` (a float32/float64 buffer or a sequence) are less than\n"
+"``min_gap_q`` apart: qnav.core.fallback.unsure of one row (NaN values are passed over).");
+
+static PyObject *is_unsure(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_Format(PyExc_TypeError, "is_unsure takes 2 arguments (%zd given)", nargs);
+        return NULL;
+    }
+    double q[MAX_VALUES], gap;
+    Py_ssize_t n = read_values(args[0], q, MAX_VALUES, "is_unsure: q");
+    if (n < 0 || as_double(args[1], &gap) < 0)
+        return NULL;
+    double best = -INFINITY, second = -INFINITY;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double v = q[i];
+        if (v > best) {
+            second = best;
+            best = v;
+        } else if (v > second) {
+            second = v;
+        }
+    }
+    return PyBool_FromLong(best - second < gap);
+}
+
+PyDoc_STRVAR(finite_argmax_doc,
+"finite_argmax(q) -> int\n\n"
+"The index of the first largest of the values ``q``, or -1 if any of them is NaN or ±inf.");
+
+static PyObject *finite_argmax(PyObject *self, PyObject *arg) {
+    (void)self;
+    double q[MAX_VALUES];
+    Py_ssize_t n = read_values(arg, q, MAX_VALUES, "finite_argmax: q");
+    if (n < 0)
+        return NULL;
+    long best = n > 0 ? 0 : -1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (!isfinite(q[i]))
+            return PyLong_FromLong(-1);
+        if (q[i] > q[best])
+            best = (long)i;
+    }
+    return PyLong_FromLong(best);
+}
+
+/* --------------------------------------------------------------------------------------- append_crc */
+
+PyDoc_STRVAR(append_crc_doc,
+"append_crc(body, crc_extra) -> bytes\n\n"
+"``body`` (a MAVLink frame's magic byte, header and payload) with its checksum appended: MAVLink's X.25\n"
+"CRC (CRC-16/MCRF4XX) of everything after the magic byte and then the message's ``crc_extra`` byte, low byte\n"
+"first; the same as qnav.link.mavwire.x25_crc.");
+
+static PyObject *append_crc(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_Format(PyExc_TypeError, "append_crc takes 2 arguments (%zd given)", nargs);
+        return NULL;
+    }
+    long extra = PyLong_AsLong(args[1]);
+    if (extra == -1 && PyErr_Occurred())
+        return NULL;
+    if (extra < 0 || extra > 255) {
+        PyErr_SetString(PyExc_ValueError, "append_crc: crc_extra must be a byte (0..255)");
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0)
+        return NULL;
+    if (view.len < 1) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_ValueError, "append_crc: the body needs at least its magic byte");
+        return NULL;
+    }
+    const unsigned char *data = (const unsigned char *)view.buf;
+    unsigned int crc = 0xFFFF;
+    for (Py_ssize_t i = 1; i <= view.len; i++) {
+        unsigned int tmp = (i < view.len ? data[i] : (unsigned int)extra) ^ (crc & 0xFF);
+        tmp ^= (tmp << 4) & 0xFF;
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF;
+    }
+    PyObject *out = PyBytes_FromStringAndSize(NULL, view.len + 2);
+    if (out != NULL) {
+        char *dst = PyBytes_AS_STRING(out);
+        memcpy(dst, data, (size_t)view.len);
+        dst[view.len] = (char)(crc & 0xFF);
+        dst[view.len + 1] = (char)(crc >> 8);
+    }
+    PyBuffer_Release(&view);
+    return out;
+}
+
+/* ---------------------------------------------------------------------------------- OneEpisodeGuard */
+
+typedef struct {
+    PyObject_HEAD
+    double move_x[N_ACTIONS], move_y[N_ACTIONS], reach[N_ACTIONS];
+    int sensor[N_ACTIONS];
+    double radius2, ball_reach2, deviation, real_slot_x;
+    int horizon;
+    int count, oldest;          /* positions remembered, and the ring index of the oldest */
+    double *hist_x, *hist_y;    /* `horizon` each */
+    int has_last, last_action, uncertain;
+    double last_x, last_y;
+    int n_last_balls;
+    double last_bx[N_SLOTS], last_by[N_SLOTS];
+} GuardObject;
+
+static void guard_dealloc(GuardObject *g) {
+    PyMem_Free(g->hist_x);
+    PyMem_Free(g->hist_y);
+    Py_TYPE(g)->tp_free((PyObject *)g);
+}
+
+static void guard_forget(GuardObject *g) {
+    g->count = g->oldest = 0;
+    g->has_last = g->last_action = g->uncertain = 0;
+    g->n_last_balls = 0;
+}
+
+static int guard_init(GuardObject *g, PyObject *args, PyObject *kwargs) {
+    static char *names[] = {"moves", "reach", "sensor", "radius", "ball_reach", "horizon", "deviation",
+                            "real_slot_x", NULL};
+    PyObject *moves, *reach, *sensor;
+    double radius, ball_reach, deviation, real_slot_x;
+    int horizon;
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOddidd", names, &moves, &reach, &sensor, &radius,
+                                     &ball_reach, &horizon, &deviation, &real_slot_x))
+        return -1;
+    double flat[2 * N_ACTIONS], sensors[N_ACTIONS];
+    PyObject *seq = PySequence_Fast(moves, "OneEpisodeGuard: moves must be 8 (x, y) pairs");
+    if (seq == NULL)
+        return -1;
+    if (PySequence_Fast_GET_SIZE(seq) != N_ACTIONS) {
+        Py_DECREF(seq);
+        PyErr_SetString(PyExc_ValueError, "OneEpisodeGuard: moves must be 8 (x, y) pairs");
+        return -1;
+    }
+    for (int a = 0; a < N_ACTIONS; a++) {
+        if (read_exactly(PySequence_Fast_GET_ITEM(seq, a), &flat[2 * a], 2, "OneEpisodeGuard: a move") < 0) {
+            Py_DECREF(seq);
+            return -1;
+        }
+    }
+    Py_DECREF(seq);
+    if (read_exactly(reach, g->reach, N_ACTIONS, "OneEpisodeGuard: reach") < 0 ||
+        read_exactly(sensor, sensors, N_ACTIONS, "OneEpisodeGuard: sensor") < 0)
+        return -1;
+    if (horizon < 1) {
+        PyErr_SetString(PyExc_ValueError, "OneEpisodeGuard: horizon must be at least 1");
+        return -1;
+    }
+    for (int a = 0; a < N_ACTIONS; a++) {
+        g->move_x[a] = flat[2 * a];
+        g->move_y[a] = flat[2 * a + 1];
+        if (!(sensors[a] >= 0 && sensors[a] < N_RANGES) || sensors[a] != (int)sensors[a]) {
+            PyErr_SetString(PyExc_ValueError, "OneEpisodeGuard: a sensor index is not 0..7");
+            return -1;
+        }
+        g->sensor[a] = (int)sensors[a];
+    }
+    g->radius2 = radius * radius;
+    g->ball_reach2 = ball_reach * ball_reach;
+    g->deviation = deviation;
+    g->real_slot_x = real_slot_x;
+    PyMem_Free(g->hist_x);
+    PyMem_Free(g->hist_y);
+    g->hist_x = PyMem_New(double, horizon);
+    g->hist_y = PyMem_New(double, horizon);
+    if (g->hist_x == NULL || g->hist_y == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    g->horizon = horizon;
+    guard_forget(g);
+    return 0;
+}
+
+static int tabu(const GuardObject *g, int a, double x, double y) {
+    double cx = x + g->move_x[a], cy = y + g->move_y[a];
+    for (int i = 0; i < g->count; i++) {
+        int k = (g->oldest + i) % g->horizon;
+        double dx = cx - g->hist_x[k], dy = cy - g->hist_y[k];
+        if (dx * dx + dy * dy < g->radius2)
+            return 1;
+    }
+    return 0;
+}
+
+static int unsafe(const GuardObject *g, int a, double x, double y, const double *state, int nb,
+                  const double *bx, const double *by) {
+    if (state[RANGES_AT + g->sensor[a]] < g->reach[a])
+        return 1;
+    double cx = x + g->move_x[a], cy = y + g->move_y[a];
+    for (int j = 0; j < nb; j++) {
+        double dx = cx - bx[j], dy = cy - by[j];
+        if (dx * dx + dy * dy < g->ball_reach2)
+            return 1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(guard_choose_doc,
+"choose(q, state, commit=True) -> int\n\n"
+"LoopGuard.choose of one episode: the action from the 8 finite Q-values ``q`` and the 24 state values\n"
+"``state`` they were computed from (float32 buffers, or sequences of the values float32 holds).\n"
+"``commit=False`` chooses without remembering anything.");
+
+static PyObject *guard_choose(GuardObject *g, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames) {
+    Py_ssize_t nkw = kwnames == NULL ? 0 : PyTuple_GET_SIZE(kwnames);
+    PyObject *commit_obj = nargs > 2 ? args[2] : NULL;
+    if (nargs < 2 || nargs + nkw > 3 ||
+        (nkw == 1 && (commit_obj != NULL ||
+                      !PyUnicode_Check(PyTuple_GET_ITEM(kwnames, 0)) ||
+                      PyUnicode_CompareWithASCIIString(PyTuple_GET_ITEM(kwnames, 0), "commit") != 0))) {
+        PyErr_SetString(PyExc_TypeError, "choose(q, state, commit=True)");
+        return NULL;
+    }
+    if (nkw == 1)
+        commit_obj = args[nargs];
+    int commit = 1;
+    if (commit_obj != NULL && (commit = PyObject_IsTrue(commit_obj)) < 0)
+        return NULL;
+    double q[N_ACTIONS], s[STATE_DIM];
+    if (read_exactly(args[0], q, N_ACTIONS, "choose: q") < 0 || read_exactly(args[1], s, STATE_DIM, "choose: state") < 0)
+        return NULL;
+    for (int a = 0; a < N_ACTIONS; a++) {
+        if (!isfinite(q[a])) {
+            PyErr_SetString(PyExc_ValueError, "choose: the Q-values must be finite");
+            return NULL;
+        }
+    }
+    double x = s[0], y = s[1];
+    double bx[N_SLOTS], by[N_SLOTS];
+    int nb = 0;
+    for (int j = 0; j < N_SLOTS; j++) {
+        if (s[SLOTS_AT + 2 * j] > g->real_slot_x) { /* the padding point (and NaN) is not a ball */
+            bx[nb] = s[SLOTS_AT + 2 * j];
+            by[nb] = s[SLOTS_AT + 2 * j + 1];
+            nb++;
+        }
+    }
+    int uncertain = g->uncertain;
+    if (g->has_last && !uncertain) {
+        double nx = g->last_x + g->move_x[g->last_action], ny = g->last_y + g->move_y[g->last_action];
+        if (fabs(x - nx) > g->deviation || fabs(y - ny) > g->deviation) {
+            uncertain = 1;
+        } else {
+            for (int j = 0; j < nb && !uncertain; j++) { /* a ball that was not there a step before */
+                int seen = 0;
+                for (int i = 0; i < g->n_last_balls && !seen; i++)
+                    seen = bx[j] == g->last_bx[i] && by[j] == g->last_by[i];
+                uncertain = !seen;
+            }
+        }
+    }
+    /* The greedy action first (ties: the lowest index, like argmax); the others only when it fails. */
+    int best = 0;
+    for (int a = 1; a < N_ACTIONS; a++)
+        if (q[a] > q[best])
+            best = a;
+    if ((uncertain && unsafe(g, best, x, y, s, nb, bx, by)) || tabu(g, best, x, y)) {
+        /* The first action, best Q first (ties by index), that is neither tabu nor unsafe; if none is, the
+         * least (tabu, unsafe), best Q first: the least rank and, among those, the highest Q. */
+        int order[N_ACTIONS];
+        for (int i = 0; i < N_ACTIONS; i++) {
+            int j = i;
+            for (; j > 0 && q[order[j - 1]] < q[i]; j--)
+                order[j] = order[j - 1];
+            order[j] = i;
+        }
+        int best_rank = 4;
+        for (int i = 0; i < N_ACTIONS; i++) {
+            int a = order[i];
+            int rank = 2 * tabu(g, a, x, y) + (uncertain && unsafe(g, a, x, y, s, nb, bx, by));
+            if (rank < best_rank) {
+                best = a;
+                best_rank = rank;
+                if (rank == 0)
+                    break;
+            }
+        }
+    }
+    if (commit) {
+        g->uncertain = uncertain;
+        if (g->count < g->horizon) {
+            int k = (g->oldest + g->count) % g->horizon;
+            g->hist_x[k] = x;
+            g->hist_y[k] = y;
+            g->count++;
+        } else {
+            g->hist_x[g->oldest] = x;
+            g->hist_y[g->oldest] = y;
+            g->oldest = (g->oldest + 1) % g->horizon;
+        }
+        g->has_last = 1;
+        g->last_x = x;
+        g->last_y = y;
+        g->last_action = best;
+        if (!uncertain) { /* the balls seen are compared only while the world still looks deterministic */
+            g->n_last_balls = nb;
+            memcpy(g->last_bx, bx, sizeof(bx));
+            memcpy(g->last_by, by, sizeof(by));
+        }
+    }
+    return PyLong_FromLong(best);
+}
+
+static PyObject *guard_reset(GuardObject *g, PyObject *unused) {
+    (void)unused;
+    guard_forget(g);
+    Py_RETURN_NONE;
+}
+
+static PyObject *guard_history(GuardObject *g, void *closure) {
+    (void)closure;
+    PyObject *list = PyList_New(g->count);
+    if (list == NULL)
+        return NULL;
+    for (int i = 0; i < g->count; i++) {
+        int k = (g->oldest + i) % g->horizon;
+        PyObject *pair = Py_BuildValue("(dd)", g->hist_x[k], g->hist_y[k]);
+        if (pair == NULL) {
+            Py_DECREF(list);
+            return NULL;
+        }
+        PyList_SET_ITEM(list, i, pair);
+    }
+    return list;
+}
+
+static PyObject *guard_uncertain(GuardObject *g, void *closure) {
+    (void)closure;
+    return PyBool_FromLong(g->uncertain);
+}
+
+static PyObject *guard_last(GuardObject *g, void *closure) {
+    (void)closure;
+    if (!g->has_last)
+        Py_RETURN_NONE;
+    return Py_BuildValue("(ddi)", g->last_x, g->last_y, g->last_action);
+}
+
+static PyMethodDef guard_methods[] = {
+    {"choose", (PyCFunction)(void (*)(void))guard_choose, METH_FASTCALL | METH_KEYWORDS, guard_choose_doc},
+    {"reset", (PyCFunction)guard_reset, METH_NOARGS, "Forget the episode: a new one starts."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyGetSetDef guard_getset[] = {
+    {"history", (getter)guard_history, NULL, "The remembered positions (x, y), oldest first.", NULL},
+    {"uncertain", (getter)guard_uncertain, NULL, "Whether the episode has shown the world is not deterministic.",
+     NULL},
+    {"last", (getter)guard_last, NULL, "(x, y, action) of the last committed step, or None.", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyTypeObject GuardType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "qnav.core._hotpath.OneEpisodeGuard",
+    .tp_doc = PyDoc_STR("OneEpisodeGuard(moves, reach, sensor, radius, ball_reach, horizon, deviation, real_slot_x)\n\n"
+                        "The memory and choice of qnav.runtime.loop_guard.LoopGuard for one episode."),
+    .tp_basicsize = sizeof(GuardObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)guard_init,
+    .tp_dealloc = (destructor)guard_dealloc,
+    .tp_methods = guard_methods,
+    .tp_getset = guard_getset,
+};
+
+/* ------------------------------------------------------------------------------------------- module */
+
+static PyMethodDef module_methods[] = {
+    {"fill_state", (PyCFunction)(void (*)(void))fill_state, METH_FASTCALL, fill_state_doc},
+    {"is_unsure", (PyCFunction)(void (*)(void))is_unsure, METH_FASTCALL, is_unsure_doc},
+    {"finite_argmax", (PyCFunction)finite_argmax, METH_O, finite_argmax_doc},
+    {"append_crc", (PyCFunction)(void (*)(void))append_crc, METH_FASTCALL, append_crc_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "qnav.core._hotpath",
+    "The runtime step's per-call paths in C (fill_state, is_unsure, finite_argmax, append_crc, OneEpisodeGuard).",
+    -1,
+    module_methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__hotpath(void) {
+    if (PyType_Ready(&GuardType) < 0)
+        return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL)
+        return NULL;
+    Py_INCREF(&GuardType);
+    if (PyModule_AddObject(m, "OneEpisodeGuard", (PyObject *)&GuardType) < 0 ||
+        PyModule_AddIntConstant(m, "STATE_DIM", STATE_DIM) < 0 ||
+        PyModule_AddIntConstant(m, "N_RANGES", N_RANGES) < 0 ||
+        PyModule_AddIntConstant(m, "N_OBSTACLE_SLOTS", N_SLOTS) < 0 ||
+        PyModule_AddIntConstant(m, "RANGES_START", RANGES_AT) < 0 ||
+        PyModule_AddIntConstant(m, "OBSTACLES_START", SLOTS_AT) < 0 ||
+        PyModule_AddIntConstant(m, "GOAL_START", GOAL_AT) < 0 ||
+        PyModule_AddIntConstant(m, "N_ACTIONS", N_ACTIONS) < 0 ||
+        PyModule_AddObject(m, "PAD_POINT", Py_BuildValue("(dd)", PAD_X, PAD_Y)) < 0 ||
+        PyModule_AddStringConstant(m, "SOURCE_SHA256", QNAV_SOURCE_SHA256) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
