@@ -451,18 +451,19 @@ def build_cases(
             planner.warm(sc.x, sc.y, sc.ranges, sc.obstacles, sc.goal[0], sc.goal[1])
 
         step.warm = warm  # type: ignore[attr-defined]
+        step.rewarm = planner.rewarm  # type: ignore[attr-defined]
         step.advance = cursor.advance  # type: ignore[attr-defined]
         return step
 
     def cadence_rows(label: str, step) -> list[Case]:
         """The step at the live loop's rate: the thread sleeps between calls as the runtime does between
         telemetry steps (caches, TLBs and branch predictors go cold), without and with the runtime's warm-up
-        ``DEFAULT_WARM_LEAD_MS`` before the call."""
+        ``DEFAULT_WARM_LEAD_MS`` before the call and its spin's re-warms until the call."""
         period = 1.0 / CADENCE_HZ
         return [
             Case(f"{label}, {CADENCE_HZ:g} Hz", step, _then(step.advance, _sleeper(period)), calls=CADENCE_CALLS),
             Case(f"{label}, {CADENCE_HZ:g} Hz, warm-up {DEFAULT_WARM_LEAD_MS:g} ms before", step,
-                 _then(step.advance, _warm_sleeper(period, step.warm, DEFAULT_WARM_LEAD_MS / 1000.0)),
+                 _then(step.advance, _warm_spinner(period, step.warm, step.rewarm, DEFAULT_WARM_LEAD_MS / 1000.0)),
                  calls=CADENCE_CALLS),
         ]
 
@@ -523,13 +524,21 @@ def _sleeper(seconds: float) -> Callable[[], None]:
     return lambda: time.sleep(seconds)
 
 
-def _warm_sleeper(seconds: float, warm: Callable[[], None], lead: float) -> Callable[[], None]:
-    """Sleep ``seconds`` with the warm-up ``lead`` s before the end, as the runtime's loop does."""
+def _warm_spinner(seconds: float, warm: Callable[[], None], rewarm: Callable[[], None],
+                  lead: float) -> Callable[[], None]:
+    """Wait ``seconds`` as the runtime's loop does: asleep until the warm-up ``lead`` s before the end, then
+    awake, the student network re-run every ``REWARM_MS``."""
+    from qnav.runtime.options import REWARM_MS
 
     def wait() -> None:
+        end = time.perf_counter() + seconds
         time.sleep(seconds - lead)
         warm()
-        time.sleep(lead)
+        warmed = time.perf_counter()
+        while (now := time.perf_counter()) < end:
+            if now - warmed >= REWARM_MS / 1000.0:
+                rewarm()
+                warmed = time.perf_counter()
 
     return wait
 
@@ -814,6 +823,8 @@ def format_live(live: dict) -> str:
         f"live: {live['episodes']} real-time episodes ({live['world']}), {live['steps']} steps — {live['machine']}",
         f"  telemetry in → setpoint out    p50 {a['p50']} µs  p99 {a['p99']} µs  max {a['max']} µs",
         f"  position decoded → setpoint out p50 {b['p50']} µs  p99 {b['p99']} µs  max {b['max']} µs",
+        *([f"  of which inference           p50 {c['p50']} µs  p99 {c['p99']} µs  max {c['max']} µs"]
+          if (c := live.get("inference_us")) else []),
         f"  over-budget holds {live['hold_over_budget']}, failed inferences {live['hold_inference_failed']}, "
         f"setpoints after the budget {live['setpoint_after_budget']}, stale holds {live['stale_holds']}",
         f"  success {100 * live['success']:.1f} %, outcomes equal to qnav eval's {live['outcomes_equal_to_eval']}"

@@ -4,9 +4,10 @@ The rows of ``qnav bench latency --live N``: N held-out six-ball episodes (κ = 
 seeds), each a fresh real-time sim (10 Hz world steps, speed-up 1) served by one child process — so the sim
 never shares the runtime's interpreter, as on a vehicle — and driven by the runtime's real loop
 (:func:`qnav.runtime.run_cli.drive`: socket read, decode, step, setpoint out). Collected per step:
-telemetry in → setpoint out (the datagram's read to the setpoint's send) and position decoded → setpoint
-out; per run: over-budget holds, failed inferences, setpoints sent after the budget, stale holds, and the
-outcomes beside ``qnav eval``'s of the same episodes.
+telemetry in → setpoint out (the datagram's read to the setpoint's send), position decoded → setpoint
+out, and the inference inside it (the network with the caches the live loop leaves it); per run:
+over-budget holds, failed inferences, setpoints sent after the budget, stale holds, and the outcomes
+beside ``qnav eval``'s of the same episodes.
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
         os.sched_setaffinity(0, runtime_cpus)
     in_out: list[float] = []
     decoded_out: list[float] = []
+    inference: list[float] = []
     totals = {"hold_over_budget": 0, "hold_inference_failed": 0, "setpoint_after_budget": 0, "stale_holds": 0,
               "warmups": 0, "inferences": 0, "fallback_ran": 0}
     outcomes, agree, errors = [], 0, []
@@ -96,6 +98,7 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
             def at_step(p) -> None:
                 in_out.append(p.latency_us)
                 decoded_out.append(p.decoded_latency_us)
+                inference.append(p.inference_us)
 
             try:
                 options = RunOptions(connect_timeout_s=20.0, progress=at_step, **run_options)
@@ -135,6 +138,7 @@ def live_episodes(model_path: str, episodes: int, progress=None, speedup: float 
         "world": f"{LIVE_BALLS} balls, kappa {LIVE_KAPPA:g}, held-out eval seeds from {ev.EVAL_SEED}",
         "telemetry_in_to_setpoint_out_us": pct(in_out),
         "position_decoded_to_setpoint_out_us": pct(decoded_out),
+        "inference_us": pct(inference),
         **totals,
         "cpus": {"runtime": sorted(runtime_cpus or []), "sim": sorted(sim_cpus or [])},
         "success": round(sum(o == "goal" for o in outcomes) / max(1, len(outcomes)), 4),

@@ -56,6 +56,7 @@ from qnav.runtime.loop_guard import LoopGuard
 from qnav.runtime.options import (
     HANDED_BACK_ENDS,
     NORMAL_ENDS,
+    REWARM_MS,
     RUN_SUMMARY_FORMAT,
     SIM_PARAMS,
     Progress,
@@ -81,6 +82,8 @@ _STEP_IDS = frozenset({_POSITION, _RANGE, _BALL, mavlink.MAVLINK_MSG_ID_DEBUG_VE
 #: 10 Hz is in; a lockstep or burst rate, or a gap, is not).
 WARM_MIN_PERIOD_S = 0.005
 WARM_MAX_PERIOD_S = 1.0
+#: The warm-up's period is the median of this many of the last intervals between positions.
+WARM_INTERVALS = 5
 
 
 class Companion(VehicleHandshake):
@@ -140,8 +143,10 @@ class Companion(VehicleHandshake):
         self._stepped_ms = -1
         #: Telemetry period (s, smoothed over the stepped positions' arrivals) and when the warm-up is due.
         self._period_s: float | None = None
-        self._last_step_wall = -math.inf
+        self._intervals: list[float] = []  # the last WARM_INTERVALS intervals between positions (s)
+        self._last_position_wall = -math.inf
         self._warm_due = math.inf
+        self._rewarm_s = REWARM_MS / 1000.0
         self.warmups = 0
         #: Waypoint mode: the last step's target (None after a hold) and when it was sent.
         self._waypoint: tuple[float, float] | None = None
@@ -218,6 +223,8 @@ class Companion(VehicleHandshake):
                 fresh |= self._handle(inc.msg, inc.t_ns)
             except Exception:  # a message no handler foresaw must never end the run
                 self.telemetry._count("message_handler_error")
+            if k == last_lpn and fresh and not self.lockstep:
+                self._time_position(self.telemetry.position_wall)
             if k == last_lpn and fresh and self.engaged and self.outcome is None:
                 decoded_ns = time.perf_counter_ns()
                 self._check_end()
@@ -436,30 +443,49 @@ class Companion(VehicleHandshake):
             return True
         return False
 
+    def _time_position(self, arrived: float) -> None:
+        """A new position arrived at ``arrived`` (monotonic s), engaged or not: the telemetry's period is the
+        median of the last few intervals between positions, known before the first step and moved by no single
+        late datagram; a gap or a burst outside the warm-up's periods starts it again."""
+        dt = arrived - self._last_position_wall
+        self._last_position_wall = arrived
+        intervals = self._intervals
+        if not WARM_MIN_PERIOD_S <= dt <= WARM_MAX_PERIOD_S:
+            intervals.clear()
+            self._period_s = None
+            return
+        intervals.append(dt)
+        if len(intervals) > WARM_INTERVALS:
+            del intervals[0]
+        self._period_s = sorted(intervals)[len(intervals) // 2]  # the median (the upper one of an even count)
+
     def _schedule_warm(self, arrived: float) -> None:
         """After a step on telemetry that arrived at ``arrived`` (monotonic s): when to warm up for the next."""
         lead = self.options.warm_lead_ms / 1000.0
         self._warm_due = math.inf
-        if lead <= 0.0 or self.lockstep:
-            self._last_step_wall = arrived
+        if lead <= 0.0 or self.lockstep or self._period_s is None:
             return
-        dt = arrived - self._last_step_wall
-        self._last_step_wall = arrived
-        if not WARM_MIN_PERIOD_S <= dt <= WARM_MAX_PERIOD_S:
-            return
-        self._period_s = dt if self._period_s is None else 0.8 * self._period_s + 0.2 * dt
         if self._period_s > 4.0 * lead:  # at a faster rate the caches are still warm from the last step
             self._warm_due = arrived + self._period_s - lead
 
     def _spin(self) -> None:
         """After the warm-up: poll without sleeping until the telemetry comes or ``spin_ms`` has passed, so that
-        the core stays awake and its caches warm (a sleeping virtual CPU's core serves others meanwhile)."""
+        the core stays awake and its caches warm (a sleeping virtual CPU's core serves others meanwhile); every
+        ``REWARM_MS`` the student network runs again without effect."""
         spin = self.options.spin_ms / 1000.0
         if spin <= 0.0:
             return
         steps, deadline = self.steps, time.monotonic() + spin
-        while self.outcome is None and self.steps == steps and time.monotonic() < deadline:
+        rewarm = self._rewarm_s
+        warmed = time.monotonic()
+        while self.outcome is None and self.steps == steps:
             self._poll(0.0)
+            now = time.monotonic()
+            if now >= deadline:
+                break
+            if self.steps == steps and now - warmed >= rewarm:  # keep the student's weights in the caches
+                self.planner.rewarm()
+                warmed = time.monotonic()
 
     def _warm(self) -> None:
         """The step once on the last telemetry, without effect, just before the next is due."""
@@ -543,7 +569,7 @@ class Companion(VehicleHandshake):
             g = self.goal
             dist = math.hypot(x - g[0], y - g[1])
             self.options.progress(Progress(self.steps, t_ms, (x, y), g, dist, action, step_ns / 1000.0,
-                                           (t_out - decoded_ns) / 1000.0))
+                                           (t_out - decoded_ns) / 1000.0, planner.inference_ns / 1000.0))
 
     def _more_tracked(self, n: int) -> None:
         """A step saw ``n`` tracks, more than any before: the notice, once, when it exceeds training's."""

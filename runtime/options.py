@@ -51,13 +51,18 @@ NORMAL_ENDS = frozenset({"goal", "max_steps", "interrupted"})
 HANDED_BACK_ENDS = frozenset({"takeover", "disarmed"})
 #: ``--abnormal-end`` choices (:attr:`RunOptions.abnormal_end`).
 ABNORMAL_END_CHOICES = ("hold", "leave")
-#: The warm-up's lead before the next telemetry is due (ms): measured in docs/runtime.md, "Benchmarks" (the
-#: caches cool within a millisecond or two; a shorter lead leaves them warmer at the step).
-DEFAULT_WARM_LEAD_MS = 0.5
+#: The warm-up's lead before the next telemetry is due (ms): the telemetry's arrival jitters by ±0.7 ms at 10
+#: Hz on a virtual machine, so the warm-up comes early enough to be before it, and the spin's re-warms keep the
+#: caches warm until it comes (docs/runtime.md, "Benchmarks").
+DEFAULT_WARM_LEAD_MS = 1.5
 #: After the warm-up, poll without sleeping for up to this long (ms) until the telemetry comes: a sleeping
 #: virtual CPU's core serves others and comes back with cold caches (docs/runtime.md, "Benchmarks"). At 10 Hz
-#: it costs at most 1 % of a core (the warm-up's lead, 0.5 ms, is the usual wait).
-DEFAULT_SPIN_MS = 1.0
+#: it costs about 1.5 % of a core (the warm-up's lead is the usual wait; at most 3 %).
+DEFAULT_SPIN_MS = 3.0
+#: While it spins, the student network runs again (without effect) once this long (ms) has passed since it last
+#: ran: on a host whose other tenants share the core's caches, a network's weights leave them within a few
+#: hundred µs (docs/runtime.md, "Benchmarks"). One run is ≈ 15 µs hot, the longest a datagram then waits.
+REWARM_MS = 0.1
 
 
 class RunError(QnavError):
@@ -161,3 +166,4 @@ class Progress:
     action: int  # −1: a hold setpoint
     latency_us: float  # telemetry in → setpoint out
     decoded_latency_us: float = 0.0  # position decoded → setpoint out
+    inference_us: float = 0.0  # the step's inference (both networks where a fallback ran); 0 for a stale hold

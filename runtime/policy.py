@@ -192,6 +192,12 @@ class SingleStateRunner:
             np.copyto(self.q, self._teacher_q)
         return self.q
 
+    def run_student(self) -> np.ndarray:
+        """The model's own network (a fallback's student) on :attr:`state`, into :attr:`q`, nothing counted and
+        no fallback: the spin's re-warm between steps."""
+        self._run(self._native_binding, None)
+        return self.q
+
     def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:
         """Run the session on representative states so that the first real step is not the slow one."""
         rows = np.asarray(states, dtype=np.float32).reshape(-1, S.STATE_DIM) if states is not None else None

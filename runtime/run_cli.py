@@ -150,8 +150,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the step once without effect MS before the next telemetry is due, so that it meets "
                         f"warm caches (default {DEFAULT_WARM_LEAD_MS:g}; 0 off; never in lockstep)")
     p.add_argument("--spin", type=float, default=DEFAULT_SPIN_MS, metavar="MS",
-                   help="after the warm-up, poll without sleeping for up to MS until the telemetry comes: the core "
-                        f"stays awake, at the cost of up to MS of CPU a step (default {DEFAULT_SPIN_MS:g}; 0: sleep)")
+                   help="after the warm-up, poll without sleeping for up to MS until the telemetry comes, re-running "
+                        "the network every 0.1 ms: the core and its caches stay warm, at the cost of up to MS of CPU "
+                        f"a step (default {DEFAULT_SPIN_MS:g}; 0: sleep)")
     p.add_argument(
         "--sysid", type=int, default=1, metavar="N", help="own MAVLink system id (default 1, the vehicle's)"
     )

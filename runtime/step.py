@@ -90,6 +90,15 @@ class StepPlanner:
             return
         self.frame.to_ned(x, y)
 
+    def rewarm(self) -> None:
+        """The network that runs at every step (a fallback's student) once more on the state of the last
+        :meth:`warm`, nothing counted or kept: its weights back in the caches while the step waits."""
+        runner = self.runner
+        try:
+            getattr(runner, "run_student", runner.run)()
+        except Exception:  # the real step will find and count whatever is wrong
+            return
+
     def setpoint(self, time_ms: int, x: float, y: float, down: float) -> bytes | None:
         """The SET_POSITION_TARGET_LOCAL_NED frame of target (x, y) px; None if it would not be finite."""
         north, east = self.frame.to_ned(x, y)

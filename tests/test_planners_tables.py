@@ -169,8 +169,9 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path, monkeypatch):
     a = {key(r): r for r in first["records"]}
     b = {key(r): r for r in second["records"]}
     assert a.keys() == b.keys()
-    for k, r in a.items():  # env 0 read back from its file, bit for bit; env 1 re-run, same outcome
-        assert r["solved"] == b[k]["solved"] and r["valid"] == b[k]["valid"]
+    # Env 0 is read back from its file, bit for bit; env 1 is run again (its records are new: the per-step
+    # planners stop on a CPU-time budget, so their outcomes may differ on a loaded machine).
+    for k, r in a.items():
         if k[2] == 0:
             assert r == b[k] or all(
                 (x == y) or (isinstance(x, float) and math.isnan(x) and math.isnan(y)) for x, y in

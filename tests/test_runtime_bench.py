@@ -61,6 +61,8 @@ def test_bench_latency_reports_every_row_and_the_ratios(tmp_path):
     assert live["episodes"] == 2 and live["steps"] > 0 and live["errors"] == []
     assert live["hold_inference_failed"] == 0 and live["telemetry_in_to_setpoint_out_us"]["p50"] > 0
     assert "telemetry in → setpoint out" in r.stdout
+    inference, decoded = live["inference_us"], live["position_decoded_to_setpoint_out_us"]
+    assert 0 < inference["p50"] <= decoded["max"] and "of which inference" in r.stdout  # inside the step's span
 
 
 def test_bench_latency_without_a_model_is_a_one_line_error(tmp_path):

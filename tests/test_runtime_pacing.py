@@ -124,6 +124,25 @@ def test_the_links_warm_up_delivers_counts_and_logs_nothing(tmp_path):
     assert len(tlog.read_bytes()) == len(datagram) + 8 * 3  # the three frames once, each with its timestamp
 
 
+def test_the_warm_ups_period_is_the_median_of_the_last_position_intervals(companion_of):
+    """The period is measured on every position, engaged or not: the short first interval (telemetry heard
+    before arming) and one late datagram do not move it, and a gap starts it again."""
+    c = companion_of()
+    t = 100.0
+    c._time_position(t)
+    assert c._period_s is None  # one position: no interval yet
+    for dt in (0.046, 0.1, 0.1004, 0.0993, 0.1, 0.13, 0.0998):
+        t += dt
+        c._time_position(t)
+    assert c._period_s == pytest.approx(0.1)
+    c._schedule_warm(t)
+    assert c._warm_due == pytest.approx(t + 0.1 - c.options.warm_lead_ms / 1000.0)
+    c._time_position(t + 5.0)  # a gap: measured again, and no warm-up until then
+    assert c._period_s is None
+    c._schedule_warm(t + 5.0)
+    assert c._warm_due == math.inf
+
+
 def test_a_real_time_run_warms_up_and_spins_before_its_steps():
     """Real time (speed-up 4): the period is measured, a warm-up runs before the steps and the spin hands
     over to the step when the telemetry comes; the run ends as runs do and nothing is counted as failed."""
