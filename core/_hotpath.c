@@ -31,6 +31,14 @@ static const double PAD_X = -100.0, PAD_Y = -100.0;
 
 /* ------------------------------------------------------------------------------------------ reading */
 
+static int takes(const char *name, Py_ssize_t nargs, Py_ssize_t want) {
+    /* 0 if a function called with `nargs` positional arguments takes `want`; else -1 with a TypeError. */
+    if (nargs == want)
+        return 0;
+    PyErr_Format(PyExc_TypeError, "%s takes %zd arguments (%zd given)", name, want, nargs);
+    return -1;
+}
+
 static int is_format(const char *format, char code) {
     /* A buffer format of one native-order value of type `code` ("f", "@f", "=f", "<f" on little-endian). */
     if (format == NULL)
@@ -125,10 +133,8 @@ PyDoc_STRVAR(fill_state_doc,
 
 static PyObject *fill_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 7) {
-        PyErr_Format(PyExc_TypeError, "fill_state takes 7 arguments (%zd given)", nargs);
+    if (takes("fill_state", nargs, 7) < 0)
         return NULL;
-    }
     double rx, ry, gx, gy, ranges[N_RANGES];
     if (as_double(args[1], &rx) < 0 || as_double(args[2], &ry) < 0 || as_double(args[5], &gx) < 0 ||
         as_double(args[6], &gy) < 0 || read_exactly(args[3], ranges, N_RANGES, "fill_state: ranges") < 0)
@@ -212,10 +218,8 @@ PyDoc_STRVAR(is_unsure_doc,
 
 static PyObject *is_unsure(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 2) {
-        PyErr_Format(PyExc_TypeError, "is_unsure takes 2 arguments (%zd given)", nargs);
+    if (takes("is_unsure", nargs, 2) < 0)
         return NULL;
-    }
     double q[MAX_VALUES], gap;
     Py_ssize_t n = read_values(args[0], q, MAX_VALUES, "is_unsure: q");
     if (n < 0 || as_double(args[1], &gap) < 0)
@@ -263,10 +267,8 @@ PyDoc_STRVAR(append_crc_doc,
 
 static PyObject *append_crc(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 2) {
-        PyErr_Format(PyExc_TypeError, "append_crc takes 2 arguments (%zd given)", nargs);
+    if (takes("append_crc", nargs, 2) < 0)
         return NULL;
-    }
     long extra = PyLong_AsLong(args[1]);
     if (extra == -1 && PyErr_Occurred())
         return NULL;
