@@ -141,7 +141,7 @@ class Companion(VehicleHandshake):
         self._last_send = -math.inf
         self._last_heartbeat_out = -math.inf
         self._stepped_ms = -1
-        #: Telemetry period (s, smoothed over the stepped positions' arrivals) and when the warm-up is due.
+        #: Telemetry period (s, the median of the last intervals between positions) and when the warm-up is due.
         self._period_s: float | None = None
         self._intervals: list[float] = []  # the last WARM_INTERVALS intervals between positions (s)
         self._last_position_wall = -math.inf
