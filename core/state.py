@@ -121,11 +121,12 @@ if any(getattr(_hotpath, name) != value for name, value in _LAYOUT.items()):
 
 def _check_build() -> None:
     """Refuse a build older than the C source beside it (a checkout edited after its install)."""
-    import hashlib
     from pathlib import Path
 
+    from qnav.core.fileio import file_sha256
+
     source = Path(_hotpath.__file__).with_name("_hotpath.c")
-    if source.is_file() and hashlib.sha256(source.read_bytes()).hexdigest() != _hotpath.SOURCE_SHA256:
+    if source.is_file() and file_sha256(source) != _hotpath.SOURCE_SHA256:
         raise ImportError(f"qnav.core._hotpath was built from another {source.name} than {source}: rebuild it "
                           "(make setup, or pip install -e .)")
 

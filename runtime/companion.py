@@ -146,7 +146,6 @@ class Companion(VehicleHandshake):
         self._intervals: list[float] = []  # the last WARM_INTERVALS intervals between positions (s)
         self._last_position_wall = -math.inf
         self._warm_due = math.inf
-        self._rewarm_s = REWARM_MS / 1000.0
         self.warmups = 0
         #: Waypoint mode: the last step's target (None after a hold) and when it was sent.
         self._waypoint: tuple[float, float] | None = None
@@ -476,7 +475,7 @@ class Companion(VehicleHandshake):
         if spin <= 0.0:
             return
         steps, deadline = self.steps, time.monotonic() + spin
-        rewarm = self._rewarm_s
+        rewarm = REWARM_MS / 1000.0
         warmed = time.monotonic()
         while self.outcome is None and self.steps == steps:
             self._poll(0.0)

@@ -107,15 +107,14 @@ def _module_stem(filename: str) -> str | None:
 
 
 def _file_state(path: Path, name: str) -> list | None:
-    import hashlib
     import importlib
+
+    from qnav.core.fileio import file_sha256
 
     try:
         st = path.stat()
-        if path.name.endswith(".py"):
-            sha = hashlib.sha256(path.read_bytes()).hexdigest()
-        else:  # a compiled module names the source it was built from
-            sha = importlib.import_module(name).SOURCE_SHA256
+        # A compiled module names the source it was built from (setup.py compiles its SHA-256 in).
+        sha = file_sha256(path) if path.name.endswith(".py") else importlib.import_module(name).SOURCE_SHA256
         return [sha, st.st_mtime_ns, st.st_size]
     except (OSError, ImportError, AttributeError):
         return None
