@@ -14,6 +14,9 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define STATE_DIM 24
@@ -259,6 +262,16 @@ static PyObject *finite_argmax(PyObject *self, PyObject *arg) {
 
 /* --------------------------------------------------------------------------------------- append_crc */
 
+static unsigned int x25(const unsigned char *data, Py_ssize_t n, unsigned int crc) {
+    /* MAVLink's X.25 CRC (CRC-16/MCRF4XX) of n bytes, continued from `crc` (0xFFFF to start). */
+    for (Py_ssize_t i = 0; i < n; i++) {
+        unsigned int tmp = data[i] ^ (crc & 0xFF);
+        tmp ^= (tmp << 4) & 0xFF;
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF;
+    }
+    return crc;
+}
+
 PyDoc_STRVAR(append_crc_doc,
 "append_crc(body, crc_extra) -> bytes\n\n"
 "``body`` (a MAVLink frame's magic byte, header and payload) with its checksum appended: MAVLink's X.25\n"
@@ -285,12 +298,8 @@ static PyObject *append_crc(PyObject *self, PyObject *const *args, Py_ssize_t na
         return NULL;
     }
     const unsigned char *data = (const unsigned char *)view.buf;
-    unsigned int crc = 0xFFFF;
-    for (Py_ssize_t i = 1; i <= view.len; i++) {
-        unsigned int tmp = (i < view.len ? data[i] : (unsigned int)extra) ^ (crc & 0xFF);
-        tmp ^= (tmp << 4) & 0xFF;
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF;
-    }
+    unsigned char last = (unsigned char)extra;
+    unsigned int crc = x25(&last, 1, x25(data + 1, view.len - 1, 0xFFFF));
     PyObject *out = PyBytes_FromStringAndSize(NULL, view.len + 2);
     if (out != NULL) {
         char *dst = PyBytes_AS_STRING(out);
@@ -581,6 +590,579 @@ static PyTypeObject GuardType = {
     .tp_getset = guard_getset,
 };
 
+/* -------------------------------------------------------------------------------------- FrameReader */
+
+#if !PY_LITTLE_ENDIAN
+#error "FrameReader reads MAVLink's little-endian fields in place"
+#endif
+#define MAGIC_V2 0xFD
+#define MAGIC_V1 0xFE
+#define HEADER_V2_LEN 10
+#define HEADER_V1_LEN 6
+#define CHECKSUM_LEN 2
+#define SIGNATURE_LEN 13
+#define IFLAG_SIGNED 0x01
+#define MAX_PAYLOAD 255
+
+/* The messages FrameReader decodes itself: their wire layouts (MAVLink's order: the base fields by type size,
+ * stable, then the extensions), one field per entry. Types: B H I Q (unsigned 8/16/32/64 bits), f (float32;
+ * `count` 4: a list of four), s (char[count]: the text up to its first NUL, ASCII with replacement characters,
+ * as pymavlink gives it). tests/test_fastdecode.py holds each layout to pymavlink's format string and every
+ * decoded field to pymavlink's decode of the same frame. */
+typedef struct {
+    const char *name;
+    char type;
+    int count;
+} FieldSpec;
+typedef struct {
+    unsigned long msgid;
+    const char *msgname;
+    const FieldSpec *fields;
+    int n_fields;
+} Layout;
+
+static const FieldSpec LOCAL_POSITION_NED_FIELDS[] = {
+    {"time_boot_ms", 'I', 1}, {"x", 'f', 1}, {"y", 'f', 1}, {"z", 'f', 1},
+    {"vx", 'f', 1}, {"vy", 'f', 1}, {"vz", 'f', 1},
+};
+static const FieldSpec DISTANCE_SENSOR_FIELDS[] = {
+    {"time_boot_ms", 'I', 1}, {"min_distance", 'H', 1}, {"max_distance", 'H', 1}, {"current_distance", 'H', 1},
+    {"type", 'B', 1}, {"id", 'B', 1}, {"orientation", 'B', 1}, {"covariance", 'B', 1},
+    {"horizontal_fov", 'f', 1}, {"vertical_fov", 'f', 1}, {"quaternion", 'f', 4}, {"signal_quality", 'B', 1},
+};
+static const FieldSpec OBSTACLE_DISTANCE_3D_FIELDS[] = {
+    {"time_boot_ms", 'I', 1}, {"x", 'f', 1}, {"y", 'f', 1}, {"z", 'f', 1}, {"min_distance", 'f', 1},
+    {"max_distance", 'f', 1}, {"obstacle_id", 'H', 1}, {"sensor_type", 'B', 1}, {"frame", 'B', 1},
+};
+static const FieldSpec DEBUG_VECT_FIELDS[] = {
+    {"time_usec", 'Q', 1}, {"x", 'f', 1}, {"y", 'f', 1}, {"z", 'f', 1}, {"name", 's', 10},
+};
+#define N_LAYOUTS 4
+#define MAX_FIELDS 16
+static const Layout LAYOUTS[N_LAYOUTS] = {
+    {32, "LOCAL_POSITION_NED", LOCAL_POSITION_NED_FIELDS, 7},
+    {132, "DISTANCE_SENSOR", DISTANCE_SENSOR_FIELDS, 12},
+    {11037, "OBSTACLE_DISTANCE_3D", OBSTACLE_DISTANCE_3D_FIELDS, 9},
+    {250, "DEBUG_VECT", DEBUG_VECT_FIELDS, 5},
+};
+
+static int field_size(const FieldSpec *f) {
+    switch (f->type) {
+    case 'B': case 's': return f->count;
+    case 'H': return 2 * f->count;
+    case 'I': case 'f': return 4 * f->count;
+    default: return 8 * f->count; /* Q */
+    }
+}
+
+static int layout_size(const Layout *l) {
+    int size = 0;
+    for (int k = 0; k < l->n_fields; k++)
+        size += field_size(&l->fields[k]);
+    return size;
+}
+
+static PyObject *wire_formats(void) {
+    /* {msgid: struct format of the layout}, e.g. 32: "<Iffffff" (the tests compare it with pymavlink's). */
+    PyObject *out = PyDict_New();
+    for (int k = 0; out != NULL && k < N_LAYOUTS; k++) {
+        char format[64] = "<";
+        size_t at = 1;
+        for (int j = 0; j < LAYOUTS[k].n_fields; j++) {
+            const FieldSpec *f = &LAYOUTS[k].fields[j];
+            if (f->count > 1)
+                at += (size_t)snprintf(format + at, sizeof format - at, "%d", f->count);
+            format[at++] = f->type;
+            format[at] = '\0';
+        }
+        PyObject *key = PyLong_FromUnsignedLong(LAYOUTS[k].msgid), *value = PyUnicode_FromString(format);
+        if (key == NULL || value == NULL || PyDict_SetItem(out, key, value) < 0)
+            Py_CLEAR(out);
+        Py_XDECREF(key);
+        Py_XDECREF(value);
+    }
+    return out;
+}
+
+static PyObject *field_value(const FieldSpec *f, const unsigned char *p) {
+    if (f->type == 'f' && f->count > 1) {
+        PyObject *list = PyList_New(f->count);
+        for (int k = 0; list != NULL && k < f->count; k++) {
+            float v;
+            memcpy(&v, p + 4 * k, 4);
+            PyObject *item = PyFloat_FromDouble((double)v);
+            if (item == NULL)
+                Py_CLEAR(list);
+            else
+                PyList_SET_ITEM(list, k, item);
+        }
+        return list;
+    }
+    switch (f->type) {
+    case 'B': return PyLong_FromUnsignedLong(p[0]);
+    case 'H': { uint16_t v; memcpy(&v, p, 2); return PyLong_FromUnsignedLong(v); }
+    case 'I': { uint32_t v; memcpy(&v, p, 4); return PyLong_FromUnsignedLong(v); }
+    case 'Q': { uint64_t v; memcpy(&v, p, 8); return PyLong_FromUnsignedLongLong(v); }
+    case 'f': { float v; memcpy(&v, p, 4); return PyFloat_FromDouble((double)v); }
+    default: { /* s */
+        const void *nul = memchr(p, 0, (size_t)f->count);
+        Py_ssize_t len = nul == NULL ? f->count : (const unsigned char *)nul - p;
+        return PyUnicode_DecodeASCII((const char *)p, len, "replace");
+    }
+    }
+}
+
+typedef struct {
+    PyObject_HEAD
+    /* The dialect's ids and CRC_EXTRA bytes, sorted by id; the wanted ids, sorted (none: every id). */
+    unsigned long *ids;
+    unsigned char *extras;
+    Py_ssize_t n_ids;
+    unsigned long *wanted;
+    Py_ssize_t n_wanted;
+    int any_wanted;
+    long max_failed;
+    /* Per layout: the class its messages are made of (NULL: decoded by `slow`), its field names interned. */
+    PyTypeObject *cls[N_LAYOUTS];
+    PyObject *names[N_LAYOUTS][MAX_FIELDS];
+    int size[N_LAYOUTS];
+    PyObject *slow;
+} ReaderObject;
+
+static PyObject *str_seq, *str_src_system, *str_src_component;
+
+static int reader_traverse(ReaderObject *r, visitproc visit, void *arg) {
+    for (int k = 0; k < N_LAYOUTS; k++)
+        Py_VISIT(r->cls[k]);
+    Py_VISIT(r->slow);
+    return 0;
+}
+
+static int reader_clear(ReaderObject *r) {
+    /* `slow` is usually a bound method of the reader's owner, which holds the reader: a cycle. */
+    for (int k = 0; k < N_LAYOUTS; k++)
+        Py_CLEAR(r->cls[k]);
+    Py_CLEAR(r->slow);
+    return 0;
+}
+
+static void reader_dealloc(ReaderObject *r) {
+    PyObject_GC_UnTrack(r);
+    reader_clear(r);
+    PyMem_Free(r->ids);
+    PyMem_Free(r->extras);
+    PyMem_Free(r->wanted);
+    for (int k = 0; k < N_LAYOUTS; k++)
+        for (int j = 0; j < MAX_FIELDS; j++)
+            Py_XDECREF(r->names[k][j]);
+    Py_TYPE(r)->tp_free((PyObject *)r);
+}
+
+static int by_id(const void *a, const void *b) {
+    unsigned long x = *(const unsigned long *)a, y = *(const unsigned long *)b;
+    return (x > y) - (x < y);
+}
+
+static Py_ssize_t find_id(const unsigned long *ids, Py_ssize_t n, unsigned long id) {
+    Py_ssize_t lo = 0, hi = n;
+    while (lo < hi) {
+        Py_ssize_t mid = (lo + hi) / 2;
+        if (ids[mid] < id)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo < n && ids[lo] == id ? lo : -1;
+}
+
+static int set_fast_class(ReaderObject *r, PyObject *key, PyObject *cls) {
+    /* One entry of `fast`: a message id FrameReader has a layout for, and a class whose `fieldnames` and
+     * `msgname` are the layout's (its instances get the fields, `_seq`, `_src_system`, `_src_component`). */
+    unsigned long msgid = PyLong_AsUnsignedLong(key);
+    if (msgid == (unsigned long)-1 && PyErr_Occurred())
+        return -1;
+    int k = 0;
+    while (k < N_LAYOUTS && LAYOUTS[k].msgid != msgid)
+        k++;
+    if (k == N_LAYOUTS) {
+        PyErr_Format(PyExc_ValueError, "FrameReader has no layout for message id %lu", msgid);
+        return -1;
+    }
+    if (!PyType_Check(cls)) {
+        PyErr_Format(PyExc_TypeError, "FrameReader: the class of message id %lu is not a class", msgid);
+        return -1;
+    }
+    const Layout *l = &LAYOUTS[k];
+    PyObject *msgname = PyObject_GetAttrString(cls, "msgname");
+    PyObject *fieldnames = msgname == NULL ? NULL : PyObject_GetAttrString(cls, "fieldnames");
+    PyObject *wire = fieldnames == NULL ? NULL : PySet_New(fieldnames);
+    PyObject *mine = wire == NULL ? NULL : PySet_New(NULL);
+    int ok = mine != NULL;
+    for (int j = 0; ok && j < l->n_fields; j++) {
+        PyObject *name = PyUnicode_InternFromString(l->fields[j].name);
+        ok = name != NULL && PySet_Add(mine, name) == 0;
+        Py_XSETREF(r->names[k][j], name);
+    }
+    if (ok) {
+        int same = PyUnicode_Check(msgname) && PyUnicode_CompareWithASCIIString(msgname, l->msgname) == 0 &&
+                   PySequence_Size(fieldnames) == l->n_fields && PyObject_RichCompareBool(wire, mine, Py_EQ) == 1;
+        if (!same) {
+            PyErr_Format(PyExc_ValueError, "FrameReader: the class of message id %lu does not have the fields of "
+                         "its wire layout (%s)", msgid, l->msgname);
+            ok = 0;
+        }
+    }
+    Py_XDECREF(msgname);
+    Py_XDECREF(fieldnames);
+    Py_XDECREF(wire);
+    Py_XDECREF(mine);
+    if (!ok)
+        return -1;
+    Py_INCREF(cls);
+    Py_XSETREF(r->cls[k], (PyTypeObject *)cls);
+    r->size[k] = layout_size(l);
+    return 0;
+}
+
+static int reader_init(ReaderObject *r, PyObject *args, PyObject *kwargs) {
+    static char *names[] = {"crc_extras", "wanted", "fast", "slow", "max_failed", NULL};
+    PyObject *extras, *wanted, *fast, *slow;
+    long max_failed;
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "O!OO!Ol:FrameReader", names, &PyDict_Type, &extras, &wanted,
+                                     &PyDict_Type, &fast, &slow, &max_failed))
+        return -1;
+    if (!PyCallable_Check(slow)) {
+        PyErr_SetString(PyExc_TypeError, "FrameReader: slow must be callable");
+        return -1;
+    }
+    Py_ssize_t n = PyDict_Size(extras), pos = 0, k = 0;
+    PyObject *key, *value;
+    unsigned long (*pairs)[2] = PyMem_Calloc((size_t)(n > 0 ? n : 1), sizeof *pairs);
+    if (pairs == NULL) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    while (PyDict_Next(extras, &pos, &key, &value)) {
+        unsigned long id = PyLong_AsUnsignedLong(key), extra = PyLong_AsUnsignedLong(value);
+        if (PyErr_Occurred() || id > 0xFFFFFF || extra > 255) {
+            PyMem_Free(pairs);
+            if (!PyErr_Occurred())
+                PyErr_SetString(PyExc_ValueError, "FrameReader: crc_extras maps 24-bit ids to bytes");
+            return -1;
+        }
+        pairs[k][0] = id;
+        pairs[k][1] = extra;
+        k++;
+    }
+    qsort(pairs, (size_t)n, sizeof *pairs, by_id);
+    PyMem_Free(r->ids);
+    PyMem_Free(r->extras);
+    r->ids = PyMem_Calloc((size_t)(n > 0 ? n : 1), sizeof *r->ids);
+    r->extras = PyMem_Calloc((size_t)(n > 0 ? n : 1), 1);
+    if (r->ids == NULL || r->extras == NULL) {
+        PyMem_Free(pairs);
+        PyErr_NoMemory();
+        return -1;
+    }
+    for (k = 0; k < n; k++) {
+        r->ids[k] = pairs[k][0];
+        r->extras[k] = (unsigned char)pairs[k][1];
+    }
+    r->n_ids = n;
+    PyMem_Free(pairs);
+    PyMem_Free(r->wanted);
+    r->wanted = NULL;
+    r->n_wanted = 0;
+    r->any_wanted = wanted == Py_None;
+    if (!r->any_wanted) {
+        PyObject *seq = PySequence_Fast(wanted, "FrameReader: wanted must be None or a collection of ids");
+        if (seq == NULL)
+            return -1;
+        Py_ssize_t m = PySequence_Fast_GET_SIZE(seq);
+        r->wanted = PyMem_Calloc((size_t)(m > 0 ? m : 1), sizeof *r->wanted);
+        if (r->wanted == NULL) {
+            Py_DECREF(seq);
+            PyErr_NoMemory();
+            return -1;
+        }
+        for (k = 0; k < m; k++) {
+            r->wanted[k] = PyLong_AsUnsignedLong(PySequence_Fast_GET_ITEM(seq, k));
+            if (PyErr_Occurred()) {
+                Py_DECREF(seq);
+                return -1;
+            }
+        }
+        Py_DECREF(seq);
+        qsort(r->wanted, (size_t)m, sizeof *r->wanted, by_id);
+        r->n_wanted = m;
+    }
+    pos = 0;
+    while (PyDict_Next(fast, &pos, &key, &value))
+        if (set_fast_class(r, key, value) < 0)
+            return -1;
+    Py_INCREF(slow);
+    Py_XSETREF(r->slow, slow);
+    r->max_failed = max_failed;
+    return 0;
+}
+
+static Py_ssize_t frame_length(const unsigned char *b, Py_ssize_t n, Py_ssize_t i) {
+    /* The whole length of the frame that starts at b[i] as its header claims; 0: b ends before the length is
+     * known; -1: no frame starts here (no magic byte, or MAVLink 2 incompatibility flags no version defines). */
+    if (b[i] == MAGIC_V2) {
+        if (n - i < 3)
+            return 0;
+        if (b[i + 2] & ~IFLAG_SIGNED)
+            return -1;
+        return HEADER_V2_LEN + b[i + 1] + CHECKSUM_LEN + (b[i + 2] ? SIGNATURE_LEN : 0);
+    }
+    if (b[i] == MAGIC_V1) {
+        if (n - i < 2)
+            return 0;
+        return HEADER_V1_LEN + b[i + 1] + CHECKSUM_LEN;
+    }
+    return -1;
+}
+
+static Py_ssize_t next_magic(const unsigned char *b, Py_ssize_t n, Py_ssize_t i) {
+    while (i < n && b[i] != MAGIC_V2 && b[i] != MAGIC_V1)
+        i++;
+    return i;
+}
+
+static unsigned long frame_id(const unsigned char *f) {
+    return f[0] == MAGIC_V2 ? (unsigned long)f[7] | ((unsigned long)f[8] << 8) | ((unsigned long)f[9] << 16) : f[5];
+}
+
+static int fast_layout(const ReaderObject *r, unsigned long msgid) {
+    for (int k = 0; k < N_LAYOUTS; k++)
+        if (LAYOUTS[k].msgid == msgid)
+            return r->cls[k] != NULL ? k : -1;
+    return -1;
+}
+
+static int set_int_attr(PyObject *o, PyObject *name, unsigned long v) {
+    PyObject *value = PyLong_FromUnsignedLong(v);
+    int rc = value == NULL ? -1 : PyObject_SetAttr(o, name, value);
+    Py_XDECREF(value);
+    return rc;
+}
+
+static PyObject *decode_layout(const ReaderObject *r, int k, const unsigned char *f, Py_ssize_t total) {
+    /* The message of layout k in the complete frame f: its payload zero-padded to the layout's size (MAVLink 2
+     * cuts trailing zeros) and cut to it (bytes past this version's fields are ignored), as pymavlink does. */
+    int v2 = f[0] == MAGIC_V2;
+    Py_ssize_t start = v2 ? HEADER_V2_LEN : HEADER_V1_LEN, len = f[1];
+    if (start + len + CHECKSUM_LEN > total) {
+        PyErr_SetString(PyExc_ValueError, "FrameReader: the frame is shorter than its header says");
+        return NULL;
+    }
+    unsigned char payload[MAX_PAYLOAD + 8];
+    memset(payload, 0, sizeof payload);
+    memcpy(payload, f + start, (size_t)(len < r->size[k] ? len : r->size[k]));
+    PyTypeObject *cls = r->cls[k];
+    PyObject *o = cls->tp_alloc(cls, 0);
+    if (o == NULL)
+        return NULL;
+    const Layout *l = &LAYOUTS[k];
+    const unsigned char *p = payload;
+    for (int j = 0; j < l->n_fields; j++) {
+        PyObject *value = field_value(&l->fields[j], p);
+        if (value == NULL || PyObject_SetAttr(o, r->names[k][j], value) < 0) {
+            Py_XDECREF(value);
+            Py_DECREF(o);
+            return NULL;
+        }
+        Py_DECREF(value);
+        p += field_size(&l->fields[j]);
+    }
+    const unsigned char *h = v2 ? f + 4 : f + 2; /* seq, sysid, compid */
+    if (set_int_attr(o, str_seq, h[0]) < 0 || set_int_attr(o, str_src_system, h[1]) < 0 ||
+        set_int_attr(o, str_src_component, h[2]) < 0) {
+        Py_DECREF(o);
+        return NULL;
+    }
+    return o;
+}
+
+static PyObject *decode_frame(ReaderObject *r, PyObject *frame) {
+    /* The message of a complete bytes frame: from its layout when the id has a class, else slow(frame). */
+    const unsigned char *f = (const unsigned char *)PyBytes_AS_STRING(frame);
+    Py_ssize_t total = PyBytes_GET_SIZE(frame);
+    if (total < HEADER_V1_LEN || (f[0] == MAGIC_V2 && total < HEADER_V2_LEN) ||
+        (f[0] != MAGIC_V2 && f[0] != MAGIC_V1)) {
+        PyErr_SetString(PyExc_ValueError, "FrameReader: not a MAVLink frame");
+        return NULL;
+    }
+    int k = fast_layout(r, frame_id(f));
+    if (k >= 0)
+        return decode_layout(r, k, f, total);
+    if (r->slow == NULL) {
+        PyErr_SetString(PyExc_ValueError, "FrameReader: no decoder for this message id");
+        return NULL;
+    }
+    return PyObject_CallOneArg(r->slow, frame);
+}
+
+PyDoc_STRVAR(reader_decode_doc,
+"decode(frame) -> message\n\n"
+"The message of one complete frame (bytes; its CRC is not checked): built from the wire layout when its id is\n"
+"one of ``fast``, else ``slow(frame)``.");
+
+static PyObject *reader_decode(ReaderObject *r, PyObject *frame) {
+    if (!PyBytes_Check(frame)) {
+        PyErr_SetString(PyExc_TypeError, "FrameReader.decode takes the frame as bytes");
+        return NULL;
+    }
+    return decode_frame(r, frame);
+}
+
+PyDoc_STRVAR(reader_scan_doc,
+"scan(buf, final, keep_skipped) -> (consumed, items, counts)\n\n"
+"Every frame in ``buf`` (bytes or bytearray) whose CRC is good, in order: ``items`` is a list of (frame,\n"
+"message), with (frame, None) for a good frame whose id is not wanted when ``keep_skipped``. A candidate that\n"
+"fails its CRC, has an id outside ``crc_extras`` or that ``slow`` refuses (any Exception) is not a frame: the\n"
+"scan resumes at the next magic byte after its first byte; after ``max_failed`` failed candidates the rest of\n"
+"``buf`` is junk. ``final``: ``buf`` is a whole datagram (a frame cut at its end is junk); otherwise an\n"
+"unfinished frame at the end is left, unconsumed. ``counts``: None when all are 0, else (junk_bytes,\n"
+"bad_frames, truncated, unknown_ids, skipped, abandoned).");
+
+static PyObject *reader_scan(ReaderObject *r, PyObject *const *args, Py_ssize_t nargs) {
+    if (takes("FrameReader.scan", nargs, 3) < 0)
+        return NULL;
+    int final = PyObject_IsTrue(args[1]), keep_skipped = PyObject_IsTrue(args[2]);
+    if (final < 0 || keep_skipped < 0)
+        return NULL;
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0)
+        return NULL;
+    const unsigned char *b = (const unsigned char *)view.buf;
+    Py_ssize_t n = view.len, i = 0, junk = 0, bad = 0, truncated = 0, unknown = 0, skipped = 0, abandoned = 0;
+    long failed = 0;
+    PyObject *items = PyList_New(0);
+    if (items == NULL)
+        goto fail;
+    while (i < n) {
+        if (failed > r->max_failed) { /* garbage: what is left of it costs nothing more */
+            abandoned++;
+            junk += n - i;
+            i = n;
+            break;
+        }
+        Py_ssize_t total = frame_length(b, n, i);
+        if (total < 0) {
+            failed += b[i] == MAGIC_V2 || b[i] == MAGIC_V1;
+            Py_ssize_t next = next_magic(b, n, i + 1);
+            junk += next - i;
+            i = next;
+            continue;
+        }
+        if (total == 0 || n - i < total)
+            break;
+        const unsigned char *f = b + i;
+        unsigned long msgid = frame_id(f);
+        Py_ssize_t at = find_id(r->ids, r->n_ids, msgid);
+        int good = 0;
+        if (at < 0) { /* no CRC_EXTRA: nothing can vouch for it */
+            unknown++;
+        } else {
+            Py_ssize_t crc_at = total - CHECKSUM_LEN - (f[0] == MAGIC_V2 && (f[2] & IFLAG_SIGNED) ? SIGNATURE_LEN : 0);
+            unsigned int crc = x25(&r->extras[at], 1, x25(f + 1, crc_at - 1, 0xFFFF));
+            good = crc == ((unsigned int)f[crc_at] | ((unsigned int)f[crc_at + 1] << 8));
+            bad += !good;
+        }
+        PyObject *msg = NULL, *frame = NULL;
+        if (good) {
+            int wanted = r->any_wanted || find_id(r->wanted, r->n_wanted, msgid) >= 0;
+            if (!wanted && !keep_skipped) {
+                skipped++;
+                i += total;
+                continue;
+            }
+            frame = PyBytes_FromStringAndSize((const char *)f, total);
+            if (frame == NULL)
+                goto fail;
+            if (!wanted) {
+                skipped++;
+                i += total;
+                PyObject *item = PyTuple_Pack(2, frame, Py_None);
+                Py_DECREF(frame);
+                if (item == NULL || PyList_Append(items, item) < 0) {
+                    Py_XDECREF(item);
+                    goto fail;
+                }
+                Py_DECREF(item);
+                continue;
+            }
+            msg = decode_frame(r, frame);
+            if (msg == NULL) {
+                Py_DECREF(frame);
+                if (!PyErr_ExceptionMatches(PyExc_Exception))
+                    goto fail; /* KeyboardInterrupt and the like are not a bad frame */
+                PyErr_Clear();
+                bad++;
+                good = 0;
+            }
+        }
+        if (!good) {
+            failed++;
+            Py_ssize_t next = next_magic(b, n, i + 1);
+            junk += next - i;
+            i = next;
+            continue;
+        }
+        PyObject *item = PyTuple_Pack(2, frame, msg);
+        Py_DECREF(frame);
+        Py_DECREF(msg);
+        if (item == NULL || PyList_Append(items, item) < 0) {
+            Py_XDECREF(item);
+            goto fail;
+        }
+        Py_DECREF(item);
+        i += total;
+    }
+    if (final && i < n) {
+        truncated++;
+        junk += n - i;
+        i = n;
+    }
+    PyBuffer_Release(&view);
+    if (junk || bad || truncated || unknown || skipped || abandoned)
+        return Py_BuildValue("(nN(nnnnnn))", i, items, junk, bad, truncated, unknown, skipped, abandoned);
+    return Py_BuildValue("(nNO)", i, items, Py_None);
+fail:
+    Py_XDECREF(items);
+    PyBuffer_Release(&view);
+    return NULL;
+}
+
+static PyMethodDef reader_methods[] = {
+    {"scan", (PyCFunction)(void (*)(void))reader_scan, METH_FASTCALL, reader_scan_doc},
+    {"decode", (PyCFunction)reader_decode, METH_O, reader_decode_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+PyDoc_STRVAR(reader_doc,
+"FrameReader(crc_extras, wanted, fast, slow, max_failed)\n\n"
+"The frame scanner's loop (qnav.link.framing): frames cut out of untrusted bytes, each candidate's X.25 CRC\n"
+"checked with its id's byte of ``crc_extras`` ({id: CRC_EXTRA}) before anything is decoded. ``wanted``: the\n"
+"ids worth decoding (None: all). ``fast``: {id: class} of the ids decoded here from their wire layout (see\n"
+"FAST_WIRE_FORMATS); every other wanted id is ``slow(frame)``'s.");
+
+static PyTypeObject ReaderType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "qnav.core._hotpath.FrameReader",
+    .tp_basicsize = sizeof(ReaderObject),
+    .tp_dealloc = (destructor)reader_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = reader_doc,
+    .tp_traverse = (traverseproc)reader_traverse,
+    .tp_clear = (inquiry)reader_clear,
+    .tp_methods = reader_methods,
+    .tp_init = (initproc)reader_init,
+    .tp_new = PyType_GenericNew,
+};
+
 /* ------------------------------------------------------------------------------------------- module */
 
 static PyMethodDef module_methods[] = {
@@ -599,13 +1181,21 @@ static struct PyModuleDef module = {
 };
 
 PyMODINIT_FUNC PyInit__hotpath(void) {
-    if (PyType_Ready(&GuardType) < 0)
+    if (PyType_Ready(&GuardType) < 0 || PyType_Ready(&ReaderType) < 0)
+        return NULL;
+    str_seq = PyUnicode_InternFromString("_seq");
+    str_src_system = PyUnicode_InternFromString("_src_system");
+    str_src_component = PyUnicode_InternFromString("_src_component");
+    if (str_seq == NULL || str_src_system == NULL || str_src_component == NULL)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)
         return NULL;
     Py_INCREF(&GuardType);
+    Py_INCREF(&ReaderType);
     if (PyModule_AddObject(m, "OneEpisodeGuard", (PyObject *)&GuardType) < 0 ||
+        PyModule_AddObject(m, "FrameReader", (PyObject *)&ReaderType) < 0 ||
+        PyModule_AddObject(m, "FAST_WIRE_FORMATS", wire_formats()) < 0 ||
         PyModule_AddIntConstant(m, "STATE_DIM", STATE_DIM) < 0 ||
         PyModule_AddIntConstant(m, "N_RANGES", N_RANGES) < 0 ||
         PyModule_AddIntConstant(m, "N_OBSTACLE_SLOTS", N_SLOTS) < 0 ||

@@ -1,15 +1,14 @@
 """The MAVLink wire format, written once for the sim's front end, its packers and the runtime's link.
 
 Frame layouts (MAVLink 1: ``FE len seq sys comp id payload crc``; MAVLink 2: ``FD len incompat compat seq
-sys comp id(24 bit) payload crc [signature]``), the X.25 CRC (CRC-16/MCRF4XX) and the one function that
-finds where a frame in a byte buffer ends. Decoding stays with pymavlink; what to count and whom to trust
-stays with each link.
+sys comp id(24 bit) payload crc [signature]``) and the X.25 CRC (CRC-16/MCRF4XX). Cutting frames out of
+received bytes is the frame scanner's (:mod:`qnav.link.framing`, its loop compiled in ``core/_hotpath.c``);
+what to count and whom to trust stays with each link.
 """
 
 from __future__ import annotations
 
 import binascii
-import re
 import struct
 
 MAGIC_V2 = 0xFD
@@ -28,8 +27,6 @@ HEADER_V2 = struct.Struct("<BBBBBBBHB")
 #: Bit reversal of every byte value.
 REVERSE_BITS = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
 
-_MAGIC = re.compile(b"[\xfd\xfe]")
-
 
 def x25_crc(data: bytes) -> int:
     """MAVLink's CRC-16/MCRF4XX (X.25, reflected polynomial 0x1021, init 0xFFFF) of ``data``.
@@ -39,31 +36,3 @@ def x25_crc(data: bytes) -> int:
     """
     c = binascii.crc_hqx(data.translate(REVERSE_BITS), 0xFFFF)
     return (REVERSE_BITS[c & 0xFF] << 8) | REVERSE_BITS[c >> 8]
-
-
-def frame_length(buf: bytes | bytearray, i: int) -> int:
-    """The length of the frame that starts at ``buf[i]``, all of it (header, payload, CRC, signature).
-
-    0: ``buf`` ends before the length is known. −1: no frame starts here (not a magic byte, or MAVLink 2
-    incompatibility flags no MAVLink version defines). A positive length is only what the header claims;
-    the CRC, checked by the decoder, says whether it is a frame.
-    """
-    b = buf[i]
-    if b == MAGIC_V2:
-        if len(buf) - i < 3:
-            return 0
-        flags = buf[i + 2]
-        if flags & ~IFLAG_SIGNED:
-            return -1
-        return HEADER_V2_LEN + buf[i + 1] + CHECKSUM_LEN + (SIGNATURE_LEN if flags else 0)
-    if b == MAGIC_V1:
-        if len(buf) - i < 2:
-            return 0
-        return HEADER_V1_LEN + buf[i + 1] + CHECKSUM_LEN
-    return -1
-
-
-def next_magic(buf: bytes | bytearray, start: int) -> int:
-    """The index of the first byte at or after ``start`` that may begin a frame, else ``len(buf)``."""
-    found = _MAGIC.search(buf, start)
-    return len(buf) if found is None else found.start()

@@ -11,7 +11,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from qnav.link.fastdecode import FAST_TYPES, decode_fast
+from qnav.link.fastdecode import FAST_TYPES, WIRE_FORMATS, decode_fast
 from qnav.link.framing import FrameScanner, LinkStats
 from qnav.link.mavwire import x25_crc
 
@@ -62,7 +62,7 @@ def pymavlink_decode(frame: bytes):
 @pytest.mark.parametrize("msgid", FAST_IDS)
 def test_the_wire_layout_is_pymavlinks(msgid):
     cls, ref = FAST_TYPES[msgid], mavlink.mavlink_map[msgid]
-    assert cls.unpacker.format == ref.unpacker.format
+    assert WIRE_FORMATS[msgid] == ref.unpacker.format
     assert cls.msgname == ref.msgname
     assert list(cls.fieldnames) == list(ref.fieldnames)
 
@@ -70,7 +70,7 @@ def test_the_wire_layout_is_pymavlinks(msgid):
 @pytest.mark.parametrize("msgid", FAST_IDS)
 def test_random_payloads_of_every_length_decode_as_pymavlink_decodes_them(msgid):
     rng = random.Random(msgid)
-    size = FAST_TYPES[msgid].unpacker.size
+    size = mavlink.mavlink_map[msgid].unpacker.size
     for trial in range(3000):
         n = trial % (size + 6)  # empty, truncated, whole, and longer than this version's message
         if n == 0:
@@ -79,16 +79,16 @@ def test_random_payloads_of_every_length_decode_as_pymavlink_decodes_them(msgid)
         if trial % 3 == 0:  # many zeros: what a truncated real payload looks like
             payload = bytes(b if rng.random() < 0.3 else 0 for b in payload)
         frame = frame_of(msgid, payload, seq=trial % 256, sysid=rng.randrange(1, 256), compid=rng.randrange(256))
-        assert_same_message(decode_fast(frame, msgid), pymavlink_decode(frame))
+        assert_same_message(decode_fast(frame), pymavlink_decode(frame))
 
 
 @pytest.mark.parametrize("msgid", [i for i in FAST_IDS if i <= 255])  # MAVLink 1 ids are one byte
 def test_mavlink1_frames_decode_as_pymavlink_decodes_them(msgid):
     rng = random.Random(1000 + msgid)
-    size = FAST_TYPES[msgid].unpacker.size
+    size = mavlink.mavlink_map[msgid].unpacker.size
     for n in range(1, size + 1):
         frame = frame_of(msgid, bytes(rng.getrandbits(8) for _ in range(n)), v1=True)
-        assert_same_message(decode_fast(frame, msgid), pymavlink_decode(frame))
+        assert_same_message(decode_fast(frame), pymavlink_decode(frame))
 
 
 def test_encoded_messages_with_real_values_signed_and_unsigned():
@@ -111,7 +111,7 @@ def test_encoded_messages_with_real_values_signed_and_unsigned():
         for m in msgs:
             frame = m.pack(mav)
             mav.seq = (mav.seq + 1) % 256
-            assert_same_message(decode_fast(frame, m.get_msgId()), pymavlink_decode(frame))
+            assert_same_message(decode_fast(frame), pymavlink_decode(frame))
 
 
 def _datagram() -> bytes:

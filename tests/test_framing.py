@@ -7,12 +7,13 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.link import signing
-from qnav.link.framing import MAX_FAILED_CANDIDATES, FrameScanner, LinkStats, crc_ok, crc_ok_at
-from qnav.link.mavwire import REVERSE_BITS, x25_crc
+from qnav.link.framing import MAX_FAILED_CANDIDATES, FrameScanner, LinkStats
+from qnav.link.mavwire import x25_crc
 
 
 def _frames(n: int = 3, key: bytes | None = None) -> list[bytes]:
@@ -38,17 +39,26 @@ class _CountingDecoder:
 @given(st.sampled_from([0, 32, 132, 250, 11037]), st.binary(min_size=0, max_size=60), st.integers(0, 0xFFFF),
        st.booleans(), st.binary(min_size=0, max_size=20))
 def test_the_crc_check_is_the_x25_crc_of_the_frame_and_its_crc_extra(msgid, payload, crc, signed, before):
-    """The check compares a bit-reflected CRC with the reflected stored bytes: the same verdict as computing
-    the X.25 CRC and comparing it with the stored value, for right and wrong CRCs, anywhere in a buffer."""
+    """A candidate is a frame exactly when its stored checksum is the X.25 CRC of everything after the magic
+    byte and then its id's CRC_EXTRA, anywhere in a buffer, signed or not; an id outside the dialect has
+    nothing to check it with and is never a frame."""
     header = bytes((0xFD, len(payload), int(signed), 0, 7, 1, 1)) + msgid.to_bytes(3, "little")
     extra = mavlink.mavlink_map[msgid].crc_extra
     right = x25_crc(header[1:] + payload + bytes((extra,)))
+    before = before.replace(b"\xfd", b"").replace(b"\xfe", b"")  # junk that starts no candidate of its own
     for stored in (right, crc):
         frame = header + payload + stored.to_bytes(2, "little") + (bytes(13) if signed else b"")
-        assert crc_ok(frame, msgid) is (stored == right)
-        buf = before + frame + b"\xfd\x00"
-        assert crc_ok_at(buf, buf.translate(REVERSE_BITS), len(before), len(frame), msgid) is (stored == right)
-    assert crc_ok(header + payload + bytes(2), 0xFFFFFF) is None  # an id outside the dialect: nothing to check
+        stats = LinkStats()
+        scanner = FrameScanner(stats, wanted=frozenset())  # a good frame is counted as skipped, never decoded
+        scanner.scan(before + frame, print, final=True)
+        if stored == right:
+            assert (stats.skipped, stats.bad_frames) == (1, 0)
+        else:  # refused; a magic byte inside its payload may be one more candidate
+            assert stats.skipped == 0 and stats.bad_frames >= 1
+    stats = LinkStats()
+    unknown = header[:7] + b"\xff\xff\xff" + payload + bytes(2 + (13 if signed else 0))
+    FrameScanner(stats, wanted=frozenset()).scan(unknown, print, True)
+    assert stats.unknown_ids >= 1 and stats.skipped == 0
 
 
 def _scanner(**kw) -> tuple[FrameScanner, _CountingDecoder]:
@@ -145,3 +155,135 @@ def test_a_tcp_server_keeps_a_bounded_number_of_clients():
         for c in clients:
             c.close()
         link.close()
+
+
+# ------------------------------------------------------------------ the compiled loop against a reference
+def _reference_scan(buf: bytes, final: bool, wanted: frozenset[int] | None) -> tuple[int, list[bytes], dict]:
+    """The scan written plainly in Python from the MAVLink frame format: the test's oracle for the compiled
+    loop (frames delivered in order, bytes consumed, every counter)."""
+    counts = dict.fromkeys(("junk_bytes", "bad_frames", "truncated", "unknown_ids", "skipped", "abandoned"), 0)
+    out, i, n, failed = [], 0, len(buf), 0
+    decoder = mavlink.MAVLink(None)
+
+    def resync(at: int) -> int:
+        nxt = next((k for k in range(at + 1, n) if buf[k] in (0xFD, 0xFE)), n)
+        counts["junk_bytes"] += nxt - at
+        return nxt
+
+    while i < n:
+        if failed > MAX_FAILED_CANDIDATES:
+            counts["abandoned"] += 1
+            counts["junk_bytes"] += n - i
+            return n, out, counts
+        b = buf[i]
+        if b == 0xFD:
+            total = 0 if n - i < 3 else -1 if buf[i + 2] & ~1 else 12 + buf[i + 1] + (13 if buf[i + 2] else 0)
+        elif b == 0xFE:
+            total = 0 if n - i < 2 else 8 + buf[i + 1]
+        else:
+            total = -1
+        if total < 0:
+            failed += b in (0xFD, 0xFE)
+            i = resync(i)
+            continue
+        if total == 0 or n - i < total:
+            break
+        frame = buf[i : i + total]
+        msgid = int.from_bytes(frame[7:10], "little") if b == 0xFD else frame[5]
+        info = mavlink.mavlink_map.get(msgid)
+        if info is None:
+            counts["unknown_ids"] += 1
+            failed += 1
+            i = resync(i)
+            continue
+        end = total - 2 - (13 if b == 0xFD and frame[2] & 1 else 0)
+        if x25_crc(frame[1:end] + bytes((info.crc_extra,))) != int.from_bytes(frame[end : end + 2], "little"):
+            counts["bad_frames"] += 1
+            failed += 1
+            i = resync(i)
+            continue
+        if wanted is not None and msgid not in wanted:
+            counts["skipped"] += 1
+            i += total
+            continue
+        try:
+            decoder.decode(bytearray(frame))
+        except Exception:
+            counts["bad_frames"] += 1
+            failed += 1
+            i = resync(i)
+            continue
+        out.append(frame)
+        i += total
+    if final and i < n:
+        counts["truncated"] += 1
+        counts["junk_bytes"] += n - i
+        return n, out, counts
+    return i, out, counts
+
+
+def _world_frames() -> list[bytes]:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    msgs = [mav.heartbeat_encode(10, 3, 0, 0, 4), mav.local_position_ned_encode(5, 1.0, 2.0, 0, 0, 0, 0),
+            mav.distance_sensor_encode(5, 10, 3000, 100, 0, 1, 2, 0), mav.debug_vect_encode(b"goal", 5, 1, 2, 3),
+            mav.obstacle_distance_3d_encode(5, 0, 1, 3, 1.0, -1.0, 0, 0, 2), mav.statustext_encode(6, b"hi"),
+            mavlink.MAVLink_sys_status_message(*([0] * 13))]
+    out = []
+    for m in msgs:
+        out.append(m.pack(mav))
+        mav.seq = (mav.seq + 1) % 256
+    return out
+
+
+_PIECES = _world_frames()
+
+
+@given(st.lists(st.one_of(
+    st.sampled_from(_PIECES),
+    st.binary(max_size=12),
+    st.sampled_from(_PIECES).flatmap(lambda f: st.integers(0, len(f) - 1).map(lambda k: f[:k])),  # cut short
+    st.sampled_from(_PIECES).flatmap(  # one byte changed
+        lambda f: st.tuples(st.integers(0, len(f) - 1), st.integers(0, 255)).map(
+            lambda kv: f[: kv[0]] + bytes((kv[1],)) + f[kv[0] + 1 :])),
+    st.sampled_from([b"\xfe\x00" * 40, b"\xfd", b"\xfe", b"\xfd\x00\x02"]),
+), max_size=24), st.booleans(), st.booleans(), st.booleans())
+def test_the_compiled_scan_is_the_reference_scan(pieces, final, fast, only_some):
+    """Every delivered frame, the bytes consumed and every counter equal the plain reference's, on buffers of
+    real frames, garbage, frames cut short and frames with a byte changed, with and without the fast decode
+    and a wanted set."""
+    buf = b"".join(pieces)
+    wanted = frozenset({32, 132, 250, 11037, 0}) if only_some else None
+    stats, got = LinkStats(), []
+    consumed = FrameScanner(stats, wanted=wanted, fast_decode=fast).scan(buf, lambda m, f: got.append(f), final)
+    ref_consumed, ref_frames, ref_counts = _reference_scan(buf, final, wanted)
+    assert consumed == ref_consumed and got == ref_frames
+    assert {k: getattr(stats, k) for k in ref_counts} == ref_counts
+    assert stats.frames_in == len(ref_frames)
+    # The same bytes as a stream's buffer (a bytearray) give the same frames.
+    again: list[bytes] = []
+    FrameScanner(LinkStats(), wanted=wanted, fast_decode=fast).scan(bytearray(buf), lambda m, f: again.append(f),
+                                                                  final)
+    assert again == got and all(type(f) is bytes for f in again)
+
+
+def test_the_reader_refuses_what_it_cannot_decode_and_lets_interrupts_through():
+    from qnav.core.state import _hotpath
+    from qnav.link.fastdecode import FAST_TYPES
+
+    class Wrong:
+        msgname = "LOCAL_POSITION_NED"
+        fieldnames = ("time_boot_ms", "x", "y")
+
+    with pytest.raises(ValueError, match="does not have the fields"):
+        _hotpath.FrameReader({}, None, {32: Wrong}, print, 1)
+    with pytest.raises(ValueError, match="no layout for message id 0"):
+        _hotpath.FrameReader({}, None, {0: FAST_TYPES[32]}, print, 1)
+    with pytest.raises(TypeError, match="callable"):
+        _hotpath.FrameReader({}, None, {}, None, 1)
+
+    def interrupted(frame):
+        raise KeyboardInterrupt
+
+    reader = _hotpath.FrameReader({0: mavlink.mavlink_map[0].crc_extra}, None, {}, interrupted, 1)
+    with pytest.raises(KeyboardInterrupt):
+        reader.scan(_PIECES[0], True, False)

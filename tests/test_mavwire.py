@@ -11,6 +11,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v10 import ardupilotmega as mavlink1
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qnav.link import mavwire, signing
+from qnav.link.framing import FrameScanner, LinkStats
 
 
 @given(st.binary(min_size=0, max_size=300))
@@ -55,30 +56,34 @@ def _frames() -> list[bytes]:
     return out
 
 
-def test_frame_length_of_real_frames():
-    """MAVLink 1, 2 and signed 2 frames: the whole frame, from the header alone; 0 before it is known."""
+def test_the_scanner_cuts_real_frames_from_their_headers():
+    """MAVLink 1, 2 and signed 2 frames: each is cut whole from its header's length, anywhere in a buffer; a
+    stream's unfinished frame waits, byte by byte, until its last byte has come."""
     frames = _frames()
     assert sum(f[0] == mavwire.MAGIC_V2 and bool(f[2] & mavwire.IFLAG_SIGNED) for f in frames) == 3
     assert sum(f[0] == mavwire.MAGIC_V1 for f in frames) == 1
+    got: list[bytes] = []
+
+    def keep(msg, frame: bytes) -> None:
+        got.append(frame)
+
     for frame in frames:
-        assert mavwire.frame_length(frame, 0) == len(frame)
-        assert mavwire.frame_length(b"junk" + frame, 4) == len(frame)
-        assert mavwire.frame_length(frame[:1], 0) == 0
-        if frame[0] == mavwire.MAGIC_V2:
-            assert mavwire.frame_length(frame[:2], 0) == 0
-            unsigned = frame[:2] + bytes((frame[2] & ~mavwire.IFLAG_SIGNED,))
-            signature = mavwire.SIGNATURE_LEN if frame[2] & mavwire.IFLAG_SIGNED else 0
-            assert mavwire.frame_length(unsigned, 0) == len(frame) - signature
+        got.clear()
+        stats = LinkStats()
+        scanner = FrameScanner(stats)
+        assert scanner.scan(b"junk" + frame + b"\x00", keep, final=True) == len(frame) + 5
+        assert got == [frame] and stats.junk_bytes == 5
+        got.clear()
+        for end in range(1, len(frame)):  # a stream: nothing is consumed before the frame is complete
+            assert scanner.scan(frame[:end], keep, final=False) == 0
+        assert scanner.scan(frame, keep, final=False) == len(frame) and got == [frame]
 
 
 def test_no_frame_starts_at_other_bytes_or_unknown_flags():
-    assert mavwire.frame_length(b"\x00\x10\x00", 0) == -1
-    assert mavwire.frame_length(b"\xfd\x10\x02", 0) == -1  # incompatibility flag 0x02 is not defined
-    assert mavwire.frame_length(b"\xfd\x10\x01", 0) == 10 + 16 + 2 + 13
-    assert mavwire.frame_length(b"\xfe\x10", 0) == 6 + 16 + 2
-
-
-def test_next_magic():
-    assert mavwire.next_magic(b"ab\xfecd\xfd", 0) == 2
-    assert mavwire.next_magic(b"ab\xfecd\xfd", 3) == 5
-    assert mavwire.next_magic(b"abcd", 1) == 4
+    """A MAVLink 2 header with an incompatibility flag no version defines starts no frame: the scan goes on at
+    the next magic byte, and the frame behind it comes out."""
+    frame = _frames()[0]
+    got: list[bytes] = []
+    stats = LinkStats()
+    FrameScanner(stats).scan(b"\x00\x10" + b"\xfd\x10\x02" + frame, lambda m, f: got.append(f), final=True)
+    assert got == [frame] and stats.junk_bytes == 5 and stats.bad_frames == 0
