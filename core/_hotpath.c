@@ -13,6 +13,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <structmember.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -722,14 +723,13 @@ typedef struct {
     Py_ssize_t n_wanted;
     int any_wanted;
     long max_failed;
-    /* Per layout: the class its messages are made of (NULL: decoded by `slow`), its field names interned. */
+    /* Per layout: the class its messages are made of (NULL: decoded by `slow`), where in an instance each
+     * field's slot lies (then _seq, _src_system, _src_component), and the payload's size. */
     PyTypeObject *cls[N_LAYOUTS];
-    PyObject *names[N_LAYOUTS][MAX_FIELDS];
+    Py_ssize_t offset[N_LAYOUTS][MAX_FIELDS + 3];
     int size[N_LAYOUTS];
     PyObject *slow;
 } ReaderObject;
-
-static PyObject *str_seq, *str_src_system, *str_src_component;
 
 static int reader_traverse(ReaderObject *r, visitproc visit, void *arg) {
     for (int k = 0; k < N_LAYOUTS; k++)
@@ -752,9 +752,6 @@ static void reader_dealloc(ReaderObject *r) {
     PyMem_Free(r->ids);
     PyMem_Free(r->extras);
     PyMem_Free(r->wanted);
-    for (int k = 0; k < N_LAYOUTS; k++)
-        for (int j = 0; j < MAX_FIELDS; j++)
-            Py_XDECREF(r->names[k][j]);
     Py_TYPE(r)->tp_free((PyObject *)r);
 }
 
@@ -775,9 +772,29 @@ static Py_ssize_t find_id(const unsigned long *ids, Py_ssize_t n, unsigned long 
     return lo < n && ids[lo] == id ? lo : -1;
 }
 
+static Py_ssize_t slot_offset(PyObject *cls, const char *name) {
+    /* Where the instances of `cls` (a class with __slots__) hold attribute `name`; -1 with an error if it is
+     * not an object slot of the class. */
+    PyObject *d = PyObject_GetAttrString(cls, name);
+    if (d == NULL && PyErr_ExceptionMatches(PyExc_AttributeError))
+        PyErr_Clear();
+    else if (d == NULL)
+        return -1;
+    Py_ssize_t offset = -1;
+    if (d != NULL && Py_IS_TYPE(d, &PyMemberDescr_Type) && ((PyMemberDescrObject *)d)->d_member->type == T_OBJECT_EX &&
+        !(((PyMemberDescrObject *)d)->d_member->flags & READONLY) &&
+        PyType_IsSubtype((PyTypeObject *)cls, ((PyDescrObject *)d)->d_type))
+        offset = ((PyMemberDescrObject *)d)->d_member->offset;
+    else
+        PyErr_Format(PyExc_ValueError, "FrameReader: %s is not a slot of the class %R", name, cls);
+    Py_XDECREF(d);
+    return offset;
+}
+
 static int set_fast_class(ReaderObject *r, PyObject *key, PyObject *cls) {
     /* One entry of `fast`: a message id FrameReader has a layout for, and a class whose `fieldnames` and
-     * `msgname` are the layout's (its instances get the fields, `_seq`, `_src_system`, `_src_component`). */
+     * `msgname` are the layout's and whose __slots__ hold each field, `_seq`, `_src_system` and
+     * `_src_component` (the reader writes them there). */
     unsigned long msgid = PyLong_AsUnsignedLong(key);
     if (msgid == (unsigned long)-1 && PyErr_Occurred())
         return -1;
@@ -801,7 +818,7 @@ static int set_fast_class(ReaderObject *r, PyObject *key, PyObject *cls) {
     for (int j = 0; ok && j < l->n_fields; j++) {
         PyObject *name = PyUnicode_InternFromString(l->fields[j].name);
         ok = name != NULL && PySet_Add(mine, name) == 0;
-        Py_XSETREF(r->names[k][j], name);
+        Py_XDECREF(name);
     }
     if (ok) {
         int same = PyUnicode_Check(msgname) && PyUnicode_CompareWithASCIIString(msgname, l->msgname) == 0 &&
@@ -816,6 +833,11 @@ static int set_fast_class(ReaderObject *r, PyObject *key, PyObject *cls) {
     Py_XDECREF(fieldnames);
     Py_XDECREF(wire);
     Py_XDECREF(mine);
+    static const char *header[3] = {"_seq", "_src_system", "_src_component"};
+    for (int j = 0; ok && j < l->n_fields + 3; j++) {
+        r->offset[k][j] = slot_offset(cls, j < l->n_fields ? l->fields[j].name : header[j - l->n_fields]);
+        ok = r->offset[k][j] >= 0;
+    }
     if (!ok)
         return -1;
     Py_INCREF(cls);
@@ -941,13 +963,6 @@ static int fast_layout(const ReaderObject *r, unsigned long msgid) {
     return -1;
 }
 
-static int set_int_attr(PyObject *o, PyObject *name, unsigned long v) {
-    PyObject *value = PyLong_FromUnsignedLong(v);
-    int rc = value == NULL ? -1 : PyObject_SetAttr(o, name, value);
-    Py_XDECREF(value);
-    return rc;
-}
-
 static PyObject *decode_layout(const ReaderObject *r, int k, const unsigned char *f, Py_ssize_t total) {
     /* The message of layout k in the complete frame f: its payload zero-padded to the layout's size (MAVLink 2
      * cuts trailing zeros) and cut to it (bytes past this version's fields are ignored), as pymavlink does. */
@@ -965,22 +980,21 @@ static PyObject *decode_layout(const ReaderObject *r, int k, const unsigned char
     if (o == NULL)
         return NULL;
     const Layout *l = &LAYOUTS[k];
-    const unsigned char *p = payload;
-    for (int j = 0; j < l->n_fields; j++) {
-        PyObject *value = field_value(&l->fields[j], p);
-        if (value == NULL || PyObject_SetAttr(o, r->names[k][j], value) < 0) {
-            Py_XDECREF(value);
+    const unsigned char *p = payload, *h = v2 ? f + 4 : f + 2; /* h: seq, sysid, compid */
+    for (int j = 0; j < l->n_fields + 3; j++) {
+        PyObject *value;
+        if (j < l->n_fields) {
+            value = field_value(&l->fields[j], p);
+            p += field_size(&l->fields[j]);
+        } else {
+            value = PyLong_FromUnsignedLong(h[j - l->n_fields]);
+        }
+        if (value == NULL) {
             Py_DECREF(o);
             return NULL;
         }
-        Py_DECREF(value);
-        p += field_size(&l->fields[j]);
-    }
-    const unsigned char *h = v2 ? f + 4 : f + 2; /* seq, sysid, compid */
-    if (set_int_attr(o, str_seq, h[0]) < 0 || set_int_attr(o, str_src_system, h[1]) < 0 ||
-        set_int_attr(o, str_src_component, h[2]) < 0) {
-        Py_DECREF(o);
-        return NULL;
+        PyObject **slot = (PyObject **)((char *)o + r->offset[k][j]); /* empty: the instance is new */
+        Py_XSETREF(*slot, value);
     }
     return o;
 }
@@ -1182,11 +1196,6 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__hotpath(void) {
     if (PyType_Ready(&GuardType) < 0 || PyType_Ready(&ReaderType) < 0)
-        return NULL;
-    str_seq = PyUnicode_InternFromString("_seq");
-    str_src_system = PyUnicode_InternFromString("_src_system");
-    str_src_component = PyUnicode_InternFromString("_src_component");
-    if (str_seq == NULL || str_src_system == NULL || str_src_component == NULL)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)

@@ -17,6 +17,7 @@ passed all checks, so garbage cannot redirect the telemetry.
 
 from __future__ import annotations
 
+import array
 import contextlib
 import errno
 import socket
@@ -26,6 +27,14 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from qnav.core.errors import QnavError
+
+try:  # the bytes queued on a socket (for UDP: the next datagram's size), where the platform says
+    import fcntl
+    import termios
+
+    _FIONREAD: int | None = termios.FIONREAD
+except (ImportError, AttributeError):
+    _FIONREAD = None
 
 MAX_UDP_PEERS = 8
 #: A ``tcpin:`` server keeps at most this many clients; more are accepted and closed at once.
@@ -178,6 +187,7 @@ class UdpTransport(Transport):
         self._sock = socket.socket(_family(spec.host), socket.SOCK_DGRAM)
         self._peers: OrderedDict[tuple, float] = OrderedDict()
         self._fixed: tuple | None = None
+        self._queued_bytes = array.array("i", [0])
         try:
             if spec.kind == "udpin":
                 self._sock.bind(address)
@@ -209,7 +219,20 @@ class UdpTransport(Transport):
             except OSError:  # e.g. ICMP port unreachable reported on the socket
                 continue
             out.append((data, addr, time.perf_counter_ns()))
+            if not self._queued():  # nothing more: known without a read that fails (a raised error)
+                break
         return out
+
+    def _queued(self) -> bool:
+        """Whether another datagram may be queued (False only when the kernel says none is; a zero-length
+        datagram then waits for the next poll, which the socket's readiness brings)."""
+        if _FIONREAD is None:
+            return True
+        try:
+            fcntl.ioctl(self._sock, _FIONREAD, self._queued_bytes)
+        except OSError:
+            return True
+        return self._queued_bytes[0] > 0
 
     def confirm_peer(self, peer: object) -> None:
         if self._fixed is not None or not isinstance(peer, tuple):

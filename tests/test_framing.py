@@ -278,6 +278,12 @@ def test_the_reader_refuses_what_it_cannot_decode_and_lets_interrupts_through():
         _hotpath.FrameReader({}, None, {32: Wrong}, print, 1)
     with pytest.raises(ValueError, match="no layout for message id 0"):
         _hotpath.FrameReader({}, None, {0: FAST_TYPES[32]}, print, 1)
+    class NoSlots:  # the layout's names, but kept in a __dict__: the reader writes slots
+        msgname = "LOCAL_POSITION_NED"
+        fieldnames = FAST_TYPES[32].fieldnames
+
+    with pytest.raises(ValueError, match="is not a slot"):
+        _hotpath.FrameReader({}, None, {32: NoSlots}, print, 1)
     with pytest.raises(TypeError, match="callable"):
         _hotpath.FrameReader({}, None, {}, None, 1)
 
@@ -287,3 +293,33 @@ def test_the_reader_refuses_what_it_cannot_decode_and_lets_interrupts_through():
     reader = _hotpath.FrameReader({0: mavlink.mavlink_map[0].crc_extra}, None, {}, interrupted, 1)
     with pytest.raises(KeyboardInterrupt):
         reader.scan(_PIECES[0], True, False)
+
+
+def test_a_udp_poll_reads_every_queued_datagram_and_an_empty_one_stalls_nothing():
+    """One poll reads all the datagrams queued on the socket (the kernel says when none is left); a
+    zero-length datagram among them ends that poll's reads, and the next poll goes on behind it."""
+    import socket
+
+    from qnav.link.link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", 1, 1)
+    port = int(link.url.rsplit(":", 1)[1])
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        frames = _frames(5)
+        for f in frames[:3]:
+            sender.sendto(f, ("127.0.0.1", port))
+        sender.sendto(b"", ("127.0.0.1", port))
+        for f in frames[3:]:
+            sender.sendto(f, ("127.0.0.1", port))
+        first = link.poll(5.0)
+        assert [inc.frame for inc in first] == frames[:3]
+        got = list(first)
+        for _ in range(5):
+            got += link.poll(1.0)
+            if len(got) == 5:
+                break
+        assert [inc.frame for inc in got] == frames and link.stats.datagrams == 6
+    finally:
+        sender.close()
+        link.close()
