@@ -33,7 +33,7 @@ from qnav.core.cliargs import add_out_dir, add_quiet
 from qnav.core.errors import QnavError
 from qnav.core.fileio import atomic_write_text, machine_description
 from qnav.core.frames import MapFrame
-from qnav.core.shipped import shipped_model_path
+from qnav.core.shipped import SHIPPED_MODEL, shipped_model_path
 from qnav.link import protocol
 from qnav.link.link import MavlinkLink
 from qnav.link.protocol import RoverMode, mavlink
@@ -613,7 +613,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     model = args.model or shipped_model_path()
     if model is None:
-        raise AutopilotError("no model: pass --model FILE (no shipped models/qnav-default.onnx here)")
+        raise AutopilotError(f"no model: pass --model FILE (no shipped {SHIPPED_MODEL} here)")
     policy = load_onnx_policy(str(model))
     frame, origin = session_frame()
     drives = drive_scenarios(args.static, args.moving, args.obstacles, args.seed, args.kappa,

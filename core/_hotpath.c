@@ -1,10 +1,12 @@
 /* The runtime step's per-call paths in C: the state builder's one-state path, the fallback's gate, the
- * one-episode loop guard and the MAVLink frame checksum (docs/runtime.md, "Latency budget and timing").
+ * one-episode loop guard, the MAVLink frame checksum and the frame scanner's loop with the decode of the four
+ * messages a step reads (docs/runtime.md, "Latency budget and timing" and "Decode").
  *
- * Each function here is the fast path of a reference that stays in Python and numpy, and a test holds the
- * two equal value for value: fill_state ≡ qnav.core.state.build_state, is_unsure ≡ qnav.core.fallback.unsure,
- * OneEpisodeGuard.choose ≡ qnav.runtime.loop_guard.LoopGuard.choose, append_crc ≡ qnav.link.mavwire.x25_crc
- * (tests/test_runtime_fastpaths.py, tests/test_mavwire.py).
+ * Each function here is the fast path of a reference, and a test holds the two equal value for value:
+ * fill_state ≡ qnav.core.state.build_state, is_unsure ≡ qnav.core.fallback.unsure, OneEpisodeGuard.choose ≡
+ * qnav.runtime.loop_guard.LoopGuard.choose, append_crc ≡ qnav.link.mavwire.x25_crc, FrameReader.scan ≡ a plain
+ * Python scan of the MAVLink frame format and its decode ≡ pymavlink's (tests/test_runtime_fastpaths.py,
+ * tests/test_mavwire.py, tests/test_framing.py, tests/test_fastdecode.py).
  * The arithmetic is the references' own, in the same order, in IEEE doubles; the build turns floating-point
  * contraction off (no fused multiply-add), so a squared distance rounds as numpy's does on every CPU.
  *
@@ -918,6 +920,8 @@ static int reader_init(ReaderObject *r, PyObject *args, PyObject *kwargs) {
         qsort(r->wanted, (size_t)m, sizeof *r->wanted, by_id);
         r->n_wanted = m;
     }
+    for (int j = 0; j < N_LAYOUTS; j++) /* __init__ again: only the new `fast` counts */
+        Py_CLEAR(r->cls[j]);
     pos = 0;
     while (PyDict_Next(fast, &pos, &key, &value))
         if (set_fast_class(r, key, value) < 0)
@@ -1189,7 +1193,8 @@ static PyMethodDef module_methods[] = {
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "qnav.core._hotpath",
-    "The runtime step's per-call paths in C (fill_state, is_unsure, finite_argmax, append_crc, OneEpisodeGuard).",
+    "The runtime step's per-call paths in C (fill_state, is_unsure, finite_argmax, append_crc, OneEpisodeGuard, "
+    "FrameReader).",
     -1,
     module_methods, NULL, NULL, NULL, NULL,
 };

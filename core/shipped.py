@@ -12,8 +12,9 @@ from pathlib import Path
 #: The paper-sized model (the paper's 24-512-512-8 network) and the distilled one.
 PAPER_MODEL = Path("models") / "qnav-default.onnx"
 DISTILLED_MODEL = Path("models") / "qnav-distilled.onnx"
-#: The default model (the distilled one once it meets its bar against the paper-sized one: docs/model.md).
-SHIPPED_MODEL = PAPER_MODEL
+#: The default model: the distilled one, which met its bar against the paper-sized one (docs/model.md,
+#: "Distillation"; docs/runtime.md, "Benchmarks").
+SHIPPED_MODEL = DISTILLED_MODEL
 
 
 def _find(relative: Path) -> Path | None:
@@ -25,7 +26,7 @@ def _find(relative: Path) -> Path | None:
 
 
 def shipped_model_path() -> Path | None:
-    """The default model, else the paper-sized one (./models, else the source tree's)."""
+    """The default model (the distilled one), else the paper-sized one (./models, else the source tree's)."""
     return _find(SHIPPED_MODEL) or _find(PAPER_MODEL)
 
 
