@@ -649,6 +649,14 @@ static const Layout LAYOUTS[N_LAYOUTS] = {
     {250, "DEBUG_VECT", DEBUG_VECT_FIELDS, 5},
 };
 
+static int layout_of(unsigned long msgid) {
+    /* The index in LAYOUTS of the message id's layout, -1 if there is none. */
+    for (int k = 0; k < N_LAYOUTS; k++)
+        if (LAYOUTS[k].msgid == msgid)
+            return k;
+    return -1;
+}
+
 static int field_size(const FieldSpec *f) {
     switch (f->type) {
     case 'B': case 's': return f->count;
@@ -800,10 +808,8 @@ static int set_fast_class(ReaderObject *r, PyObject *key, PyObject *cls) {
     unsigned long msgid = PyLong_AsUnsignedLong(key);
     if (msgid == (unsigned long)-1 && PyErr_Occurred())
         return -1;
-    int k = 0;
-    while (k < N_LAYOUTS && LAYOUTS[k].msgid != msgid)
-        k++;
-    if (k == N_LAYOUTS) {
+    int k = layout_of(msgid);
+    if (k < 0) {
         PyErr_Format(PyExc_ValueError, "FrameReader has no layout for message id %lu", msgid);
         return -1;
     }
@@ -961,10 +967,9 @@ static unsigned long frame_id(const unsigned char *f) {
 }
 
 static int fast_layout(const ReaderObject *r, unsigned long msgid) {
-    for (int k = 0; k < N_LAYOUTS; k++)
-        if (LAYOUTS[k].msgid == msgid)
-            return r->cls[k] != NULL ? k : -1;
-    return -1;
+    /* The layout the reader decodes this id with itself (it has a class for it), else -1. */
+    int k = layout_of(msgid);
+    return k >= 0 && r->cls[k] != NULL ? k : -1;
 }
 
 static PyObject *decode_layout(const ReaderObject *r, int k, const unsigned char *f, Py_ssize_t total) {

@@ -35,7 +35,7 @@ def parse_goal(text: str) -> tuple[float, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``qnav run`` flags."""
     from qnav.runtime.loop_guard import DEFAULT_BALL_MARGIN, DEFAULT_MARGIN
-    from qnav.runtime.options import DEFAULT_SPIN_MS, DEFAULT_WARM_LEAD_MS
+    from qnav.runtime.options import DEFAULT_SPIN_MS, DEFAULT_WARM_LEAD_MS, REWARM_MS
 
     p.add_argument(
         "--model", metavar="FILE",
@@ -151,8 +151,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"warm caches (default {DEFAULT_WARM_LEAD_MS:g}; 0 off; never in lockstep)")
     p.add_argument("--spin", type=float, default=DEFAULT_SPIN_MS, metavar="MS",
                    help="after the warm-up, poll without sleeping for up to MS until the telemetry comes, re-running "
-                        "the network every 0.1 ms: the core and its caches stay warm, at the cost of up to MS of CPU "
-                        f"a step (default {DEFAULT_SPIN_MS:g}; 0: sleep)")
+                        f"the network every {REWARM_MS:g} ms: the core and its caches stay warm, at the cost of up to "
+                        f"MS of CPU a step (default {DEFAULT_SPIN_MS:g}; 0: sleep)")
     p.add_argument(
         "--sysid", type=int, default=1, metavar="N", help="own MAVLink system id (default 1, the vehicle's)"
     )
