@@ -19,13 +19,13 @@ from qnav.core.errors import QnavError
 from qnav.core.fallback import gated_q, is_unsure
 from qnav.core.fileio import file_sha256
 from qnav.core.model_metadata import (
-    ACTION_OUTPUT,
     INPUT_NAME,
     METADATA_KEY,
     Q_OUTPUT,
     ModelMetadata,
     ModelMetadataError,
 )
+from qnav.runtime.onnx_prune import OnnxFormatError, prune_outputs
 
 
 class ModelLoadError(QnavError):
@@ -57,6 +57,16 @@ def files_beside(path: str | Path) -> list[Path]:
     return [] if policy.fallback is None else [policy.fallback.path]
 
 
+def _graph_to_run(path: Path) -> bytes | str:
+    """The model's bytes with only the ``q`` output and the nodes it needs (runtime/onnx_prune.py: onnxruntime
+    would run the export's ArgMax at every call); the path itself where the file cannot be pruned."""
+    data = path.read_bytes()
+    try:
+        return prune_outputs(data, [Q_OUTPUT])
+    except OnnxFormatError:  # not a graph with a q output: loading the file names the problem
+        return str(path)
+
+
 class OnnxPolicy:
     """An exported qnav model run by onnxruntime on the CPU (with its fallback, if its metadata names one and
     ``fallback`` is true; :attr:`fallback` is then that model's policy, else None)."""
@@ -68,10 +78,16 @@ class OnnxPolicy:
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelLoadError(f"model not found: {self.path}")
+        options = session_options(intra_threads, optimized_path)
         try:
-            self.session = ort.InferenceSession(
-                str(self.path), session_options(intra_threads, optimized_path), providers=["CPUExecutionProvider"]
-            )
+            source = _graph_to_run(self.path)
+            try:
+                self.session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+            except Exception:
+                if isinstance(source, str):
+                    raise
+                # e.g. weights in external files, which a model given as bytes cannot find: the file as it is
+                self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:
             first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
             raise ModelLoadError(f"cannot load ONNX model {self.path}: {first}") from None
@@ -90,8 +106,9 @@ class OnnxPolicy:
         outputs = {o.name: o for o in self.session.get_outputs()}
         if Q_OUTPUT not in outputs or len(outputs[Q_OUTPUT].shape) != 2 or outputs[Q_OUTPUT].shape[1] != 8:
             raise ModelMetadataError(f"{self.path}: expected output {Q_OUTPUT!r} float32 [N, 8]")
-        self.has_action = ACTION_OUTPUT in outputs
         self._q_only = [Q_OUTPUT]
+        #: One RunOptions for every call: without one, onnxruntime builds a default per call (≈ 2 µs).
+        self.run_options = ort.RunOptions()
         self.fallback: OnnxPolicy | None = None
         self.min_gap_q = 0.0
         if fallback and self.metadata.fallback:
@@ -117,7 +134,7 @@ class OnnxPolicy:
 
     def q_values_alone(self, x: np.ndarray) -> np.ndarray:
         """This network's own Q-values of states (N, 24) float32, C-contiguous, without its fallback."""
-        return self.session.run(self._q_only, {INPUT_NAME: x})[0]
+        return self.session.run(self._q_only, {INPUT_NAME: x}, self.run_options)[0]
 
     def q_values(self, states: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(states, dtype=np.float32).reshape(-1, S.STATE_DIM)
@@ -139,8 +156,9 @@ class SingleStateRunner:
     """One state in, its Q-values out, through buffers bound once (onnxruntime IOBinding).
 
     Write the state into :attr:`state` (24,) float32, call :meth:`run`, read :attr:`q` (8,) float32. No
-    array is allocated per call; only the ``q`` output is computed (the graph's ``action`` output is
-    not requested). Same Q-values as :meth:`OnnxPolicy.q_values` of the same state (a test proves it).
+    array is allocated per call; only the ``q`` output is computed (the session runs the graph pruned to
+    it, :func:`_graph_to_run`), with one RunOptions bound once. Same Q-values as :meth:`OnnxPolicy.q_values`
+    of the same state (a test proves it).
     A policy with a fallback binds the fallback's session to the same two buffers: where the student is
     unsure, the teacher runs on the same state and overwrites :attr:`q` (:attr:`fallback_runs` counts it).
     """
@@ -154,6 +172,7 @@ class SingleStateRunner:
         self.runs = 0
         self.fallback_runs = 0
         # The C++ session's method directly: InferenceSession.run_with_iobinding is a thin Python wrapper.
+        self._options = policy.run_options
         self._run, self._native_binding, self._binding = self._bind(policy.session)
         self._fallback = None
         self._teacher_q = np.zeros(8, dtype=np.float32)  # run_both's copy of the teacher's values
@@ -169,11 +188,11 @@ class SingleStateRunner:
 
     def run(self) -> np.ndarray:
         """Q-values (8,) of :attr:`state`, written into :attr:`q` (returned)."""
-        self._run(self._native_binding, None)
+        self._run(self._native_binding, self._options)
         self.runs += 1
         fallback = self._fallback
         if fallback is not None and is_unsure(self.q, fallback[3]):
-            fallback[0](fallback[1], None)
+            fallback[0](fallback[1], self._options)
             self.fallback_runs += 1
         return self.q
 
@@ -183,11 +202,11 @@ class SingleStateRunner:
         caches — the teacher's first, so that the student's, needed at every step, are the most recent."""
         fallback = self._fallback
         if fallback is None:
-            self._run(self._native_binding, None)
+            self._run(self._native_binding, self._options)
             return self.q
-        fallback[0](fallback[1], None)
+        fallback[0](fallback[1], self._options)
         np.copyto(self._teacher_q, self.q)
-        self._run(self._native_binding, None)
+        self._run(self._native_binding, self._options)
         if is_unsure(self.q, fallback[3]):
             np.copyto(self.q, self._teacher_q)
         return self.q
@@ -195,7 +214,7 @@ class SingleStateRunner:
     def run_student(self) -> np.ndarray:
         """The model's own network (a fallback's student) on :attr:`state`, into :attr:`q`, nothing counted and
         no fallback: the spin's re-warm between steps."""
-        self._run(self._native_binding, None)
+        self._run(self._native_binding, self._options)
         return self.q
 
     def warm_up(self, states: np.ndarray | None = None, rounds: int = 200) -> None:

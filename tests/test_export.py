@@ -70,12 +70,14 @@ def test_onnxruntime_matches_torch_on_100k_states(exported, small_checkpoint):
 
 
 def test_dynamic_batch_and_action_output(exported, small_checkpoint):
+    import onnxruntime as ort
+
     path, _ = exported
-    pol = OnnxPolicy(path)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])  # the file, as other tools see it
     net = dqn.network_from_checkpoint(load_checkpoint(small_checkpoint))
     for n in (1, 7, 300):
         x = (np.random.default_rng(n).random((n, 24)) * 600).astype(np.float32)
-        q, a = pol.session.run(["q", "action"], {"state": x})
+        q, a = session.run(["q", "action"], {"state": x})
         with torch.no_grad():
             ref = net(torch.from_numpy(x)).numpy()
         assert q.shape == (n, 8) and a.shape == (n,) and a.dtype == np.int64
