@@ -172,6 +172,13 @@ class SetpointPacker:
         msgid = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
         self._msgid = (msgid & 0xFFFF, msgid >> 16)
 
+    def wire(self) -> dict:
+        """What a compiled encoder of these frames needs (``core/_hotpath.c`` StepCore's arguments): the link
+        encoder ``mav``, the message id, CRC_EXTRA, payload ``length``, the constant ``tail`` after the four
+        varying fields, and ``finish`` (:func:`finish_frame`, for signed links)."""
+        return {"mav": self.mav, "msgid": self._msgid[0] | self._msgid[1] << 16, "crc_extra": self._crc_extra,
+                "length": self._length, "tail": self._tail, "finish": finish_frame}
+
     def pack(self, time_boot_ms: int, north: float, east: float, down: float) -> bytes:
         """One frame with position (north, east, down) metres; advances the sequence number."""
         mav = self.mav

@@ -16,12 +16,29 @@ finite_argmax = _hotpath.finite_argmax
 
 
 # ------------------------------------------------------------------------------------- the hot path
-class StepPlanner:
+class StepPlanner(_hotpath.StepCore):
     """The per-step hot path: telemetry values → state → Q-values → action → setpoint frame.
 
-    ``runner`` is anything with a ``state`` (24,) float32 buffer, a ``q`` (8,) output and ``run()``
-    (:class:`~qnav.runtime.policy.SingleStateRunner` in the runtime; the benchmarks plug torch and numpy
-    runners into the same step). No numpy array is allocated per step.
+    ``runner`` is anything with a ``state`` (24,) float32 buffer, a ``q`` (8,) float32 output, both kept for
+    its life, and ``run()`` (:class:`~qnav.runtime.policy.SingleStateRunner` in the runtime; the benchmarks
+    plug torch and numpy runners into the same step). ``guard``: the loop guard (None: the first best action,
+    like argmax); ``moves``: the 8 actions' (dx, dy) px; ``frame``: map px → NED; ``packer``: the link's
+    setpoint layout, sequence and signing; ``budget_ns``: a step whose inference ends later than this after
+    the telemetry arrived holds.
+
+    The two per-step calls are compiled (``core/_hotpath.c``, StepCore), one call each:
+
+    * ``plan(x, y, ranges, obstacles, goal_x, goal_y, rx_ns) -> (target_x, target_y, action)`` — the state
+      into the runner's buffer (fill_state), ``runner.run()`` (any Exception is a hold, not a crash), the
+      finite argmax (a NaN or ±inf Q-value is a hold), the budget check, the guard's choice from the Q-values
+      and the state as float32 holds it (as in eval), the move. Action −1: hold at (x, y), :attr:`hold_reason`
+      says why ("inference" or "budget"); :attr:`inference_ns` times run() and the argmax.
+    * ``setpoint(time_ms, x, y, down) -> bytes | None`` — target px → NED (:meth:`ScalarFrame.to_ned`) and its
+      SET_POSITION_TARGET_LOCAL_NED frame, byte for byte :meth:`~qnav.link.packers.SetpointPacker.pack`'s;
+      None if it would not be finite. :attr:`last_ned` is the last frame's (north, east).
+
+    Nothing is allocated per step but the returned tuple and frame; the only call back into Python is the
+    runner's ``run()`` (and, on a signed link, the signature).
     """
 
     def __init__(
@@ -33,47 +50,12 @@ class StepPlanner:
         packer,
         budget_ns: int,
     ):
+        # The guard's C chooser, bound once (LoopGuard.reset clears it in place).
+        one = guard.one_episode() if guard is not None else None
+        super().__init__(state=runner.state, q=runner.q, run=runner.run, clock=time.perf_counter_ns, guard=one,
+                         moves=moves, budget_ns=budget_ns, ned=frame.ned_coefficients, **packer.wire())
         self.runner, self.guard, self.moves, self.frame, self.packer = runner, guard, moves, frame, packer
-        self.budget_ns = budget_ns
-        # The guard's C chooser, bound once (LoopGuard.reset clears it in place); no guard: the first best.
-        self._choose = guard.one_episode().choose if guard is not None else None
-        self.inference_ns = 0
-        self.hold_reason = ""
-        self.last_ned = (0.0, 0.0)
-
-    def plan(
-        self,
-        x: float,
-        y: float,
-        ranges: list[float],
-        obstacles: list[tuple[float, float]],
-        goal_x: float,
-        goal_y: float,
-        rx_ns: int,
-    ) -> tuple[float, float, int]:
-        """Target (x, y) px and the action (−1: hold at (x, y), see :attr:`hold_reason`)."""
-        runner = self.runner
-        S.fill_state(runner.state, x, y, ranges, obstacles, goal_x, goal_y)
-        t0 = time.perf_counter_ns()
-        try:
-            runner.run()
-            action = finite_argmax(runner.q)  # −1 if any value is NaN or ±inf
-        except Exception:  # any failure of the session is a hold, not a crash
-            action = -1
-        t1 = time.perf_counter_ns()
-        self.inference_ns = t1 - t0
-        if action < 0:
-            self.hold_reason = "inference"
-            return x, y, -1
-        if t1 - rx_ns > self.budget_ns:
-            self.hold_reason = "budget"
-            return x, y, -1
-        # The guard reads the state as float32 holds it, as in eval; without one, the first best, like argmax.
-        choose = self._choose
-        if choose is not None:
-            action = choose(runner.q, runner.state)
-        mx, my = self.moves[action]
-        return x + mx, y + my, action
+        self._choose = one.choose if one is not None else None
 
     def warm(self, x: float, y: float, ranges: list[float], obstacles: list[tuple[float, float]],
              goal_x: float, goal_y: float) -> None:
@@ -88,7 +70,7 @@ class StepPlanner:
                 self._choose(runner.q, runner.state, commit=False)
         except Exception:  # the real step will find and count whatever is wrong
             return
-        self.frame.to_ned(x, y)
+        self.to_ned(x, y)
 
     def rewarm(self) -> None:
         """The network that runs at every step (a fallback's student) once more on the state of the last
@@ -98,11 +80,3 @@ class StepPlanner:
             getattr(runner, "run_student", runner.run)()
         except Exception:  # the real step will find and count whatever is wrong
             return
-
-    def setpoint(self, time_ms: int, x: float, y: float, down: float) -> bytes | None:
-        """The SET_POSITION_TARGET_LOCAL_NED frame of target (x, y) px; None if it would not be finite."""
-        north, east = self.frame.to_ned(x, y)
-        if not (north - north == 0.0 and east - east == 0.0):
-            return None
-        self.last_ned = (north, east)
-        return self.packer.pack(time_ms, north, east, down)

@@ -54,6 +54,11 @@ class ScalarFrame:
         o, a, b = self.px_origin, self.px_per_north, self.px_per_east
         return o[0] + north * a[0] + east * b[0], o[1] + north * a[1] + east * b[1]
 
+    @property
+    def ned_coefficients(self) -> tuple[float, float, float, float, float, float]:
+        """:meth:`to_ned` as six numbers: the NED of px (0, 0), then d(NED)/dx, then d(NED)/dy."""
+        return (*self.ned_origin, *self.ned_per_x, *self.ned_per_y)
+
     def to_ned(self, x: float, y: float) -> tuple[float, float]:
         o, a, b = self.ned_origin, self.ned_per_x, self.ned_per_y
         return o[0] + x * a[0] + y * b[0], o[1] + x * a[1] + y * b[1]
