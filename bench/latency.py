@@ -16,6 +16,7 @@ an episode starts, so that the state, the guard's history and — for a model wi
 * **step** — the runtime's whole per-step hot path (:class:`qnav.runtime.step.StepPlanner`: state,
   inference, loop guard, setpoint → LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED encode; no network) with
   each inference back end plugged in; the torch-eager step is the baseline of the ratios;
+* **overhead** — the same step with a runner that computes nothing: what the step costs around its inference;
 * **cadence** — the runtime step and the torch-eager and numpy steps again, timed at the live loop's 10 Hz
   (the thread sleeps between calls as the runtime does between steps): what a step costs with cold caches;
 * **paper-sized** (``--paper-model``, by default the shipped paper-sized model when ``--model`` is another
@@ -229,6 +230,20 @@ class GatedRunner:
             q = self.teacher.run()
             self.fallback_runs += 1
         self.q[:] = q
+        return self.q
+
+
+class NoInference:
+    """A runner that computes nothing (its Q-values stay ``q``): the step's own work around the inference —
+    state, the call, finite check, guard, move, frame transform, setpoint frame — timed on its own."""
+
+    def __init__(self, q):
+        import numpy as np
+
+        self.state = np.zeros(24, dtype=np.float32)
+        self.q = np.array(q, dtype=np.float32).reshape(8)
+
+    def run(self):
         return self.q
 
 
@@ -473,6 +488,9 @@ def build_cases(
         cases.append(Case(name, step, step.advance))
         if cadence and not label.startswith("student alone"):
             cases += cadence_rows(f"cadence: step, {label}", step)
+
+    own = step_of(NoInference(policy.q_values_alone(tape[0].state[None].astype(np.float32))[0]))
+    cases.append(Case("overhead: the step around its inference (a runner that does nothing)", own, own.advance))
 
     if paper_model is not None:
         paper = OnnxPolicy(paper_model).single_state_runner()
