@@ -1359,21 +1359,25 @@ done:
     return ok ? 0 : -1;
 }
 
-static int now_ns(StepObject *c, long long *t) {
-    PyObject *r = PyObject_CallNoArgs(c->clock);
+static int take_long(PyObject *r, long long *v) {
+    /* The integer value of a new reference `r` (released); -1 with an exception set if r is NULL or no int. */
     if (r == NULL)
         return -1;
-    *t = PyLong_AsLongLong(r);
+    *v = PyLong_AsLongLong(r);
     Py_DECREF(r);
-    return (*t == -1 && PyErr_Occurred()) ? -1 : 0;
+    return (*v == -1 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int now_ns(StepObject *c, long long *t) {
+    return take_long(PyObject_CallNoArgs(c->clock), t);
 }
 
 PyDoc_STRVAR(step_plan_doc,
 "plan(x, y, ranges, obstacles, goal_x, goal_y, rx_ns) -> (target_x, target_y, action)\n\n"
-"The step's target in px and its action; action -1: hold at (x, y), for the reason :attr:`hold` gives\n"
-"(1: the inference failed or gave a non-finite value, 2: the budget from ``rx_ns`` (the clock's time the\n"
-"telemetry arrived) ran out). The state goes into the runner's input buffer; any Exception of run() is a\n"
-"hold, not an error. :attr:`inference_ns` is the time of run() and the argmax.");
+"The step's target in px and its action; action -1: hold at (x, y), for the reason :attr:`hold_reason`\n"
+"gives (\"inference\": run() raised or gave a non-finite value; \"budget\": the budget from ``rx_ns``, the\n"
+"clock's time the telemetry arrived, ran out). The state goes into the runner's input buffer; any Exception\n"
+"of run() is a hold, not an error. :attr:`inference_ns` is the time of run() and the argmax.");
 
 static PyObject *step_plan(StepObject *c, PyObject *const *args, Py_ssize_t nargs) {
     if (takes("plan", nargs, 7) < 0)
@@ -1459,24 +1463,23 @@ static void put_f32(unsigned char *p, double v) {
     memcpy(p, &f, 4);
 }
 
-static int attr_long(PyObject *obj, PyObject *name, long *v) {
-    PyObject *a = PyObject_GetAttr(obj, name);
-    if (a == NULL)
-        return -1;
-    *v = PyLong_AsLong(a);
-    Py_DECREF(a);
-    return (*v == -1 && PyErr_Occurred()) ? -1 : 0;
+static int attr_long(PyObject *obj, PyObject *name, long long *v) {
+    return take_long(PyObject_GetAttr(obj, name), v);
 }
 
 PyDoc_STRVAR(step_setpoint_doc,
 "setpoint(time_ms, x, y, down) -> bytes | None\n\n"
 "The SET_POSITION_TARGET_LOCAL_NED frame of target (x, y) px at ``down`` metres, with the link encoder's\n"
 "sequence number (advanced), ids and signing, as SetpointPacker.pack makes it; None, and nothing advanced,\n"
-"if north, east or down would not be a finite float32. :attr:`north` and :attr:`east` keep the last target.");
+"if north, east or down would not be a finite float32. :attr:`last_ned` keeps the last frame's target.");
 
 static PyObject *step_setpoint(StepObject *c, PyObject *const *args, Py_ssize_t nargs) {
     if (takes("setpoint", nargs, 4) < 0)
         return NULL;
+    if (c->mav == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "StepCore: not initialised");
+        return NULL;
+    }
     double x, y, down, north, east;
     unsigned long long time_ms = PyLong_AsUnsignedLongLongMask(args[0]);
     if ((time_ms == (unsigned long long)-1 && PyErr_Occurred()) || as_double(args[1], &x) < 0 ||
@@ -1485,7 +1488,7 @@ static PyObject *step_setpoint(StepObject *c, PyObject *const *args, Py_ssize_t 
     to_ned(c, x, y, &north, &east);
     if (!(fits_float32(north) && fits_float32(east) && fits_float32(down)))
         Py_RETURN_NONE;
-    long seq, sysid, compid;
+    long long seq, sysid, compid;
     if (attr_long(c->mav, S_seq, &seq) < 0 || attr_long(c->mav, S_srcSystem, &sysid) < 0 ||
         attr_long(c->mav, S_srcComponent, &compid) < 0)
         return NULL;
@@ -1518,7 +1521,7 @@ static PyObject *step_setpoint(StepObject *c, PyObject *const *args, Py_ssize_t 
     put_f32(p + 8, east);
     put_f32(p + 12, down);
     memcpy(p + 16, c->tail, (size_t)c->tail_len);
-    PyObject *next = PyLong_FromLong((seq + 1) % 256);
+    PyObject *next = PyLong_FromLongLong((seq + 1) & 0xFF); /* Python's (seq + 1) % 256 */
     if (next == NULL || PyObject_SetAttr(c->mav, S_seq, next) < 0) {
         Py_XDECREF(next);
         return NULL;

@@ -186,3 +186,8 @@ def test_the_core_refuses_what_it_cannot_hold():
     ]:
         with pytest.raises((ValueError, TypeError), match=words):
             _hotpath.StepCore(**(good | change))
+    bare = _hotpath.StepCore.__new__(_hotpath.StepCore)  # never initialised: an error, not a crash
+    with pytest.raises(RuntimeError, match="not initialised"):
+        bare.plan(1.0, 2.0, [150.0] * 8, [], 3.0, 4.0, 0)
+    with pytest.raises(RuntimeError, match="not initialised"):
+        bare.setpoint(0, 1.0, 2.0, 0.0)
