@@ -722,11 +722,12 @@ def machine() -> str:
 
 
 def format_table(rows: list[dict], label: str) -> str:
+    width = max([66, *(len(r["name"]) for r in rows)])
     lines = [
         f"qnav bench latency — {label}",
         "times in µs; wall = perf_counter around each call, cpu = the thread's CPU time of the call; "
         "× = times faster than torch eager",
-        f"{'':66s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s} {'cpu p99':>8s}  {'× p50':>6s} {'× p99':>6s}"
+        f"{'':{width}s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s} {'cpu p99':>8s}  {'× p50':>6s} {'× p99':>6s}"
         f" {'× cpu p99':>9s}",
     ]
 
@@ -736,7 +737,8 @@ def format_table(rows: list[dict], label: str) -> str:
     for r in rows:
         cpu99 = f"{r['cpu_p99_us']:8.1f}" if "cpu_p99_us" in r else " " * 8
         lines.append(
-            f"{r['name']:66s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['p99.9_us']:8.1f} {r['max_us']:8.1f} {cpu99}"
+            f"{r['name']:{width}s} {r['p50_us']:8.1f} {r['p99_us']:8.1f} {r['p99.9_us']:8.1f} {r['max_us']:8.1f}"
+            f" {cpu99}"
             f"  {ratio(r, 'x_vs_torch_p50', 6)} {ratio(r, 'x_vs_torch_p99', 6)} {ratio(r, 'x_vs_torch_cpu_p99', 9)}"
         )
     return "\n".join(lines)
