@@ -192,8 +192,8 @@ static int state_into(PyObject *out_obj, float *out, PyObject *rx_obj, PyObject 
     Py_DECREF(seq);
 
     Py_buffer view;
-    view.obj = NULL;
-    if (out == NULL) {
+    int held = out == NULL;
+    if (held) {
         if (PyObject_GetBuffer(out_obj, &view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
             PyErr_SetString(PyExc_ValueError, "fill_state: out must be a writable C-contiguous float32 buffer");
             return -1;
@@ -215,7 +215,7 @@ static int state_into(PyObject *out_obj, float *out, PyObject *rx_obj, PyObject 
     }
     out[GOAL_AT] = (float)gx;
     out[GOAL_AT + 1] = (float)gy;
-    if (view.obj != NULL)
+    if (held)
         PyBuffer_Release(&view);
     return 0;
 }
