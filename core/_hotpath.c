@@ -139,6 +139,21 @@ PyDoc_STRVAR(fill_state_doc,
 "robot (stable on ties), the nearest 6 kept; a pair with a non-finite distance counts as missing; empty\n"
 "slots get PAD_POINT. Doubles round to float32 to nearest (beyond float32: ±inf, as numpy).");
 
+static int float_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t n, const char *who, const char *what) {
+    /* A writable C-contiguous buffer of exactly n float32 values, taken into `view` (the caller releases it);
+     * -1 with a ValueError naming `who` and `what` otherwise. */
+    if (PyObject_GetBuffer(obj, view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Format(PyExc_ValueError, "%s: %s must be a writable C-contiguous float32 buffer", who, what);
+        return -1;
+    }
+    if (view->itemsize != 4 || !is_format(view->format, 'f') || view->len != n * 4) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_ValueError, "%s: %s must hold %zd float32 values", who, what, n);
+        return -1;
+    }
+    return 0;
+}
+
 static int state_into(PyObject *out_obj, float *out, PyObject *rx_obj, PyObject *ry_obj, PyObject *ranges_obj,
                       PyObject *obstacles, PyObject *gx_obj, PyObject *gy_obj) {
     /* fill_state's work: the inputs are all read before anything is written. `out` NULL: the buffer of
@@ -194,15 +209,8 @@ static int state_into(PyObject *out_obj, float *out, PyObject *rx_obj, PyObject 
     Py_buffer view;
     int held = out == NULL;
     if (held) {
-        if (PyObject_GetBuffer(out_obj, &view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-            PyErr_SetString(PyExc_ValueError, "fill_state: out must be a writable C-contiguous float32 buffer");
+        if (float_buffer(out_obj, &view, STATE_DIM, "fill_state", "out") < 0)
             return -1;
-        }
-        if (view.itemsize != 4 || !is_format(view.format, 'f') || view.len != STATE_DIM * 4) {
-            PyBuffer_Release(&view);
-            PyErr_SetString(PyExc_ValueError, "fill_state: out must hold 24 float32 values");
-            return -1;
-        }
         out = (float *)view.buf;
     }
     out[0] = (float)rx;
@@ -1273,19 +1281,6 @@ static void step_dealloc(StepObject *c) {
     Py_TYPE(c)->tp_free((PyObject *)c);
 }
 
-static int hold_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t n, const char *what) {
-    if (PyObject_GetBuffer(obj, view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-        PyErr_Format(PyExc_ValueError, "StepCore: %s must be a writable C-contiguous float32 buffer", what);
-        return -1;
-    }
-    if (view->itemsize != 4 || !is_format(view->format, 'f') || view->len != n * 4) {
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_ValueError, "StepCore: %s must hold %zd float32 values", what, n);
-        return -1;
-    }
-    return 0;
-}
-
 static int step_init(StepObject *c, PyObject *args, PyObject *kwargs) {
     static char *names[] = {"state", "q", "run", "clock", "guard", "moves", "budget_ns", "ned", "mav", "msgid",
                             "crc_extra", "length", "tail", "finish", NULL};
@@ -1328,9 +1323,9 @@ static int step_init(StepObject *c, PyObject *args, PyObject *kwargs) {
             goto done;
     if (read_exactly(ned, c->ned, 6, "StepCore: ned") < 0)
         goto done;
-    if (hold_buffer(state, &c->state, STATE_DIM, "state") < 0)
+    if (float_buffer(state, &c->state, STATE_DIM, "StepCore", "state") < 0)
         goto done;
-    if (hold_buffer(q, &c->q, N_ACTIONS, "q") < 0) {
+    if (float_buffer(q, &c->q, N_ACTIONS, "StepCore", "q") < 0) {
         PyBuffer_Release(&c->state);
         goto done;
     }

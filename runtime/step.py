@@ -54,7 +54,7 @@ class StepPlanner(_hotpath.StepCore):
         one = guard.one_episode() if guard is not None else None
         super().__init__(state=runner.state, q=runner.q, run=runner.run, clock=time.perf_counter_ns, guard=one,
                          moves=moves, budget_ns=budget_ns, ned=frame.ned_coefficients, **packer.wire())
-        self.runner, self.guard, self.moves, self.frame, self.packer = runner, guard, moves, frame, packer
+        self.runner, self.guard = runner, guard  # the warm-up's; moves, frame and packer live in the core
         self._choose = one.choose if one is not None else None
 
     def warm(self, x: float, y: float, ranges: list[float], obstacles: list[tuple[float, float]],
