@@ -118,7 +118,8 @@ class Telemetry:
         self.yaw_rate = 0.0
         self.attitude_time_ms = -1
 
-    def _count(self, what: str) -> None:
+    def count(self, what: str) -> None:
+        """One more fix of the kind ``what`` (the summary's ``sanitised``)."""
         self.sanitised[what] = self.sanitised.get(what, 0) + 1
 
     @property
@@ -133,15 +134,15 @@ class Telemetry:
         """LOCAL_POSITION_NED; True when it is a new, usable sample (a step may follow)."""
         north, east, down = msg.x, msg.y, msg.z
         if not (finite(north) and finite(east)):
-            self._count("position_non_finite")
+            self.count("position_non_finite")
             return False
         t = int(msg.time_boot_ms)
         if t < self.time_ms:
-            self._count("position_out_of_order")
+            self.count("position_out_of_order")
             return False
         x, y = self.fast.to_px(north, east)
         if not (0.0 <= x <= self.width and 0.0 <= y <= self.height):
-            self._count("position_outside_arena")
+            self.count("position_outside_arena")
             x = min(max(x, 0.0), self.width)
             y = min(max(y, 0.0), self.height)
         self.x, self.y = x, y
@@ -157,7 +158,7 @@ class Telemetry:
     def _take_velocity(self, vn: float, ve: float) -> None:
         """LOCAL_POSITION_NED's velocity, kept when finite and within :data:`MAX_SPEED_MS` (else counted)."""
         if not (finite(vn) and finite(ve)) or math.hypot(vn, ve) > MAX_SPEED_MS:
-            self._count("velocity_unusable")
+            self.count("velocity_unusable")
             return
         scale = self.frame.scale
         self.velocity_px = (ve / scale, -vn / scale)
@@ -166,11 +167,11 @@ class Telemetry:
         """ATTITUDE: the heading (NED yaw → map px ψ) and yaw rate, when finite and within bounds."""
         yaw, rate = msg.yaw, msg.yawspeed
         if not (finite(yaw) and finite(rate)) or abs(yaw) > MAX_YAW_RAD or abs(rate) > MAX_YAW_RATE:
-            self._count("attitude_unusable")
+            self.count("attitude_unusable")
             return
         t = int(msg.time_boot_ms)
         if t < self.attitude_time_ms:
-            self._count("attitude_out_of_order")
+            self.count("attitude_out_of_order")
             return
         self.attitude_time_ms = t
         self.heading_psi = math.remainder(yaw - math.pi / 2.0, 2.0 * math.pi)
@@ -186,7 +187,7 @@ class Telemetry:
     def on_distance(self, msg) -> None:
         i = self.sensor_of_orientation.get(int(msg.orientation))
         if i is None:
-            self._count("range_unknown_orientation")
+            self.count("range_unknown_orientation")
             return
         cm = int(msg.current_distance)
         if msg.max_distance and cm > msg.max_distance:
@@ -201,15 +202,15 @@ class Telemetry:
 
     def on_obstacle(self, msg) -> None:
         if msg.frame != mavlink.MAV_FRAME_LOCAL_NED:
-            self._count("obstacle_frame")
+            self.count("obstacle_frame")
             return
         if not (finite(msg.x) and finite(msg.y)):
-            self._count("obstacle_non_finite")
+            self.count("obstacle_non_finite")
             return
         x, y = self.fast.to_px(msg.x, msg.y)
         lo_x, hi_x, lo_y, hi_y = -self.width, 2 * self.width, -self.height, 2 * self.height
         if not (lo_x <= x <= hi_x and lo_y <= y <= hi_y):
-            self._count("obstacle_out_of_range")
+            self.count("obstacle_out_of_range")
             x, y = min(max(x, lo_x), hi_x), min(max(y, lo_y), hi_y)
         # Aged by when it was heard (the vehicle's position time at receipt), never by the sender's stamp.
         heard = self.time_ms
@@ -218,7 +219,7 @@ class Telemetry:
             if len(self.tracks) >= MAX_TRACKS:
                 stalest = min(self.tracks, key=lambda k: self.tracks[k][2])
                 del self.tracks[stalest]
-                self._count("obstacle_track_evicted")
+                self.count("obstacle_track_evicted")
             self.tracks[int(msg.obstacle_id)] = [x, y, heard]
         else:
             track[0], track[1], track[2] = x, y, heard
@@ -230,7 +231,7 @@ class Telemetry:
             return False
         if not (finite(msg.x) and finite(msg.y)):  # before any arithmetic: numpy warns on ±inf
             if _names_goal(msg):
-                self._count("goal_non_finite")
+                self.count("goal_non_finite")
             return False
         decoded = protocol.decode_goal(msg, self.frame)
         if decoded is None:
@@ -238,10 +239,10 @@ class Telemetry:
         (gx, gy), radius = decoded
         goal = (float(gx), float(gy))
         if not (finite(goal[0]) and finite(goal[1])):
-            self._count("goal_non_finite")
+            self.count("goal_non_finite")
             return False
         if not (0.0 <= goal[0] <= self.width and 0.0 <= goal[1] <= self.height):
-            self._count("goal_out_of_range")
+            self.count("goal_out_of_range")
             return False
         if CORE["goal_radius_px"].contains(radius):
             self.goal_radius = radius
