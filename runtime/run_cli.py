@@ -233,7 +233,7 @@ def signals_end_the_run():
     thread, whatever the process inherited: a background job of a non-interactive shell starts with SIGINT
     ignored, and Python then never raises KeyboardInterrupt on its own. The first signal raises it in the loop;
     later ones are ignored while the run ends (a HOLD's ack is waited for at most
-    :data:`qnav.runtime.handshake.INTERRUPT_HOLD_WAIT_S`, then the logs are closed and the summary written)."""
+    :data:`qnav.runtime.ends.INTERRUPT_HOLD_WAIT_S`, then the logs are closed and the summary written)."""
     import threading
 
     if threading.current_thread() is not threading.main_thread():

@@ -432,20 +432,15 @@ def test_an_error_in_the_loop_holds_the_vehicle_then_stops(policy, long_episode,
         ("takeover", False, False), ("disarmed", False, False),
     ],
 )
-def test_which_ends_command_hold(policy, outcome, hold, leave):
+def test_which_ends_command_hold(outcome, hold, leave):
     """Normal ends always hold; abnormal ones hold unless told to leave; a takeover or a disarm never (the
     vehicle is someone else's then)."""
-    from qnav.link.link import MavlinkLink
-    from qnav.runtime.companion import Companion
+    from qnav.runtime.ends import RunEnd
 
     for abnormal_end, expected in (("hold", hold), ("leave", leave)):
-        link = MavlinkLink("udpin:127.0.0.1:0", 1, 191)
-        try:
-            c = Companion(policy, link, RunOptions(abnormal_end=abnormal_end))
-            c.outcome = outcome
-            assert c._should_hold() is expected, (outcome, abnormal_end)
-        finally:
-            link.close()
+        end = RunEnd(RunOptions(abnormal_end=abnormal_end).validate())
+        end.record(outcome)
+        assert end.should_hold() is expected, (outcome, abnormal_end)
 
 
 # ----------------------------------------------------------------------------------- world ownership
@@ -469,22 +464,22 @@ def test_the_world_is_taken_only_from_the_component_that_owns_it(policy):
         def msg(mav, m):  # a message as received: packed and decoded with its source ids
             return dialect.MAVLink(None).parse_char(m.pack(mav))
 
-        c._handle(msg(autopilot, hb), 0)
+        c.handle(msg(autopilot, hb), 0)
         assert c.vehicle.known and c.world_component == 1
 
         def ranges(mav, cm):
             return [msg(mav, mav.distance_sensor_encode(5, 0, 1500, cm, 0, i, i, 0)) for i in range(8)]
 
         for m in ranges(perception, 1000):
-            c._handle(m, 0)
+            c.handle(m, 0)
         assert c.world_component == protocol.PERCEPTION_COMPONENT_ID
         assert c.telemetry.ranges == pytest.approx([100.0] * 8)
         for m in ranges(autopilot, 200):  # the autopilot's echo of other values
-            c._handle(m, 0)
+            c.handle(m, 0)
         down = autopilot.distance_sensor_encode(5, 0, 1500, 30, 0, 9, mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0)
-        c._handle(msg(autopilot, down), 0)
-        c._handle(msg(autopilot, autopilot.obstacle_distance_3d_encode(5, 0, mavlink.MAV_FRAME_LOCAL_NED, 3,
-                                                                       10.0, 10.0, 0.0, 0.0, 100.0)), 0)
+        c.handle(msg(autopilot, down), 0)
+        c.handle(msg(autopilot, autopilot.obstacle_distance_3d_encode(5, 0, mavlink.MAV_FRAME_LOCAL_NED, 3,
+                                                                      10.0, 10.0, 0.0, 0.0, 100.0)), 0)
         assert c.telemetry.ranges == pytest.approx([100.0] * 8) and c.telemetry.tracks == {}
         assert c.ignored_world_messages == 10 and "range_unknown_orientation" not in c.telemetry.sanitised
     finally:
@@ -500,7 +495,7 @@ def test_the_goal_record_of_a_run_is_bounded(policy):
     try:
         c = Companion(policy, link, RunOptions())
         for k in range(3 * MAX_GOAL_RECORDS):
-            c._set_goal((100.0 + k % 300, 200.0), "gcs")
+            c.set_goal((100.0 + k % 300, 200.0), "gcs")
         assert len(c.goals) == MAX_GOAL_RECORDS and c.goals[0][1] == 100.0
         assert c.goals_dropped == 2 * MAX_GOAL_RECORDS and c.goals[-1][1] == 100.0 + (3 * MAX_GOAL_RECORDS - 1) % 300
     finally:

@@ -33,33 +33,33 @@ def companion_of():
 
 def test_waypoint_mode_steps_only_near_the_last_target_or_after_its_timeout(companion_of):
     c = companion_of(waypoint_radius_px=10.0, waypoint_timeout_s=1e6)
-    tel = c.telemetry
-    assert c._step_due()  # no target yet: the first position gets a step
-    c._waypoint, c._waypoint_from, c._waypoint_wall = (100.0, 100.0), (70.0, 100.0), time.monotonic()
+    tel, stepper, wp = c.telemetry, c.stepper, c.stepper.waypoint
+    assert stepper.due()  # no target yet: the first position gets a step
+    wp.target, wp.origin, wp.sent_wall = (100.0, 100.0), (70.0, 100.0), time.monotonic()
     tel.x, tel.y = 85.0, 100.0  # half way
-    assert not c._step_due()
+    assert not stepper.due()
     tel.x, tel.y = 80.0, 115.0  # beside the move, not as far along it
-    assert not c._step_due()
+    assert not stepper.due()
     tel.x, tel.y = 106.0, 107.0  # 9.2 px away
-    assert c._step_due()
+    assert stepper.due()
     tel.x, tel.y = 91.0, 125.0  # 25 px beside the target but past the line 10 px before it
-    assert c._step_due()
+    assert stepper.due()
     tel.x, tel.y = 60.0, 100.0
-    c._waypoint_wall = -math.inf  # sent long ago: the timeout steps anyway, and counts
-    assert c._step_due() and c.waypoint_timeouts == 1
-    c._waypoint = None  # after a hold: the next position gets a step
-    assert c._step_due()
+    wp.sent_wall = -math.inf  # sent long ago: the timeout steps anyway, and counts
+    assert stepper.due() and wp.timeouts == 1
+    wp.target = None  # after a hold: the next position gets a step
+    assert stepper.due()
 
 
 def test_without_waypoint_mode_or_in_lockstep_every_position_gets_a_step(companion_of):
     off = companion_of()
-    off._waypoint, off._waypoint_wall = (100.0, 100.0), time.monotonic()
+    off.stepper.waypoint.target, off.stepper.waypoint.sent_wall = (100.0, 100.0), time.monotonic()
     off.telemetry.x, off.telemetry.y = 300.0, 300.0
-    assert off._step_due()
+    assert off.stepper.due()
     lockstep = companion_of(waypoint_radius_px=10.0, lockstep=True)
-    lockstep._waypoint, lockstep._waypoint_wall = (100.0, 100.0), time.monotonic()
+    lockstep.stepper.waypoint.target, lockstep.stepper.waypoint.sent_wall = (100.0, 100.0), time.monotonic()
     lockstep.telemetry.x, lockstep.telemetry.y = 300.0, 300.0
-    assert lockstep._step_due()
+    assert lockstep.stepper.due()
 
 
 @pytest.mark.parametrize("flag", ["guard_margin_px", "ball_margin_px", "warm_lead_ms", "spin_ms", "waypoint_radius_px"])
@@ -127,20 +127,22 @@ def test_the_links_warm_up_delivers_counts_and_logs_nothing(tmp_path):
 def test_the_warm_ups_period_is_the_median_of_the_last_position_intervals(companion_of):
     """The period is measured on every position, engaged or not: the short first interval (telemetry heard
     before arming) and one late datagram do not move it, and a gap starts it again."""
-    c = companion_of()
+    pacing = companion_of().stepper.pacing
     t = 100.0
-    c._time_position(t)
-    assert c._period_s is None  # one position: no interval yet
+    pacing.time_position(t)
+    assert pacing.period_s is None  # one position: no interval yet
     for dt in (0.046, 0.1, 0.1004, 0.0993, 0.1, 0.13, 0.0998):
         t += dt
-        c._time_position(t)
-    assert c._period_s == pytest.approx(0.1)
-    c._schedule_warm(t)
-    assert c._warm_due == pytest.approx(t + 0.1 - c.options.warm_lead_ms / 1000.0)
-    c._time_position(t + 5.0)  # a gap: measured again, and no warm-up until then
-    assert c._period_s is None
-    c._schedule_warm(t + 5.0)
-    assert c._warm_due == math.inf
+        pacing.time_position(t)
+    assert pacing.period_s == pytest.approx(0.1)
+    pacing.schedule(t, lockstep=False)
+    assert pacing.warm_due == pytest.approx(t + 0.1 - pacing.lead_ms / 1000.0)
+    pacing.schedule(t, lockstep=True)  # never in lockstep
+    assert pacing.warm_due == math.inf
+    pacing.time_position(t + 5.0)  # a gap: measured again, and no warm-up until then
+    assert pacing.period_s is None
+    pacing.schedule(t + 5.0, lockstep=False)
+    assert pacing.warm_due == math.inf
 
 
 def test_a_real_time_run_warms_up_and_spins_before_its_steps():
