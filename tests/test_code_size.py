@@ -12,9 +12,7 @@ MAX_FILE_LINES = 600
 MAX_FUNCTION_LINES = 80
 #: Files and functions (``path:Qualified.name``) over the limits today, each waiting for its split. This list
 #: must shrink to empty: remove an entry when its file or function is split.
-KNOWN_OFFENDERS = {
-    "runtime/companion.py",
-}
+KNOWN_OFFENDERS: set[str] = set()
 #: Folders that hold no source of the project (tests, build output, virtual environments, caches).
 SKIPPED = {"tests", "build", "dist", "node_modules"}
 
