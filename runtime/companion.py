@@ -47,6 +47,7 @@ from qnav.core import state as S
 from qnav.core.frames import MapFrame
 from qnav.link import protocol
 from qnav.link.dialect import mavlink
+from qnav.link.notices import NoticeLimiter
 from qnav.runtime.handshake import VehicleHandshake, VehicleState, obstacle_notice, result_name
 from qnav.runtime.loop_guard import LoopGuard
 from qnav.runtime.options import (
@@ -117,6 +118,7 @@ class Companion(VehicleHandshake):
         self.goal_radius = float(self.meta.goal_radius)
         self.goals: list[list] = []
         self.goals_dropped = 0
+        self.notices = NoticeLimiter(clock=options.notice_clock)  # of the run's refusals (docs/runtime.md, Bounds)
         self.latency = LatencyRecorder()
         self.path = StepLog() if path is None else path
         self.steps = 0
@@ -286,24 +288,6 @@ class Companion(VehicleHandshake):
             if tag is not None:
                 v.map_hash = tag
         return False
-
-    def _on_goal_message(self, msg) -> None:
-        """A goal from a GCS: SET_POSITION_TARGET_LOCAL_NED addressed to this companion (docs/runtime.md)."""
-        if msg.target_component != self.link.component_id or msg.target_system not in (
-            0,
-            self.link.system_id,
-        ):
-            return
-        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or not (finite(msg.x) and finite(msg.y)):
-            self.telemetry._count("goal_message_invalid")
-            return
-        x, y = self.telemetry.fast.to_px(float(msg.x), float(msg.y))
-        if not (0 <= x <= self.telemetry.width and 0 <= y <= self.telemetry.height):
-            self.telemetry._count("goal_message_outside_arena")
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, "qnav: goal outside the map, ignored")
-            return
-        self._set_goal((x, y), "gcs")
-        self._statustext(mavlink.MAV_SEVERITY_NOTICE, f"qnav: new goal N {msg.x:.1f} E {msg.y:.1f}")
 
     def _set_goal(self, goal: tuple[float, float] | None, source: str) -> None:
         if goal is None or goal == self.goal:

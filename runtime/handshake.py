@@ -1,6 +1,6 @@
 """The companion's side of the vehicle handshake: heartbeats, commands and their ACKs, modes, arming, the
-parameter and version questions that decide whether the model fits the vehicle (:class:`VehicleHandshake`,
-a base of :class:`qnav.runtime.companion.Companion`)."""
+parameter and version questions that decide whether the model fits the vehicle, a GCS's goal messages and the
+rate-limited refusal notices (:class:`VehicleHandshake`, a base of :class:`qnav.runtime.companion.Companion`)."""
 
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from qnav.runtime.options import (
     RunError,
 )
 from qnav.runtime.step import StepPlanner
+from qnav.runtime.telemetry import finite
 
 #: After SIGINT/SIGTERM the end's HOLD is sent once and its ack waited for at most this long (s), so that the
 #: process ends within a second even when nobody answers (docs/runtime.md, What a run does: Stop).
@@ -135,6 +136,30 @@ class VehicleHandshake:
 
     def _statustext(self, severity: int, text: str) -> None:
         self.link.send_one(self.link.encoder.statustext_encode(severity, text[: protocol.STATUSTEXT_MAX].encode()))
+
+    def _on_goal_message(self, msg) -> None:
+        """A goal from a GCS: SET_POSITION_TARGET_LOCAL_NED addressed to this companion (docs/runtime.md)."""
+        if msg.target_component != self.link.component_id or msg.target_system not in (
+            0,
+            self.link.system_id,
+        ):
+            return
+        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or not (finite(msg.x) and finite(msg.y)):
+            self.telemetry._count("goal_message_invalid")
+            return
+        x, y = self.telemetry.fast.to_px(float(msg.x), float(msg.y))
+        if not (0 <= x <= self.telemetry.width and 0 <= y <= self.telemetry.height):
+            self.telemetry._count("goal_message_outside_arena")
+            self._notice("goal outside the map", mavlink.MAV_SEVERITY_WARNING, "qnav: goal outside the map, ignored")
+            return
+        self._set_goal((x, y), "gcs")
+        self._statustext(mavlink.MAV_SEVERITY_NOTICE, f"qnav: new goal N {msg.x:.1f} E {msg.y:.1f}")
+
+    def _notice(self, kind: str, severity: int, text: str) -> None:
+        """A refusal's STATUSTEXT, when its kind's is due (:mod:`qnav.link.notices`: one per kind and second)."""
+        if self.notices.due(kind):
+            self._statustext(severity, text)
+            self.notices.settle()
 
     def _send_command(self, component: int, command: int, *params: float, confirmation: int = 0) -> tuple[int, int]:
         """COMMAND_LONG to a component of the vehicle's system; returns the key its COMMAND_ACK is kept under

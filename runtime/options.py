@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -122,6 +123,8 @@ class RunOptions:
     #: Called once with a one-line notice when the vehicle tracks more obstacles than the model was
     #: trained with (the run goes on: the nearest six fill the state's slots).
     notice: Callable[[str], None] | None = None
+    #: The clock (seconds) the rate limit of the run's STATUSTEXT notices runs on (:mod:`qnav.link.notices`).
+    notice_clock: Callable[[], float] = time.monotonic
 
     def validate(self) -> RunOptions:
         """Every number inside its declared range (runtime/bounds.py, core/bounds.py): a one-line error naming

@@ -1,20 +1,19 @@
 """Rejection notices: the ``STATUSTEXT "Rejected: …"`` a sim component sends when it refuses something.
 
-Every refusal a peer can provoke goes through one :class:`NoticeLimiter`: at most one notice per *kind* and
-:data:`NOTICE_INTERVAL_S`, whatever the refused values were, so a peer can neither raise the notice rate by
-varying them nor grow the limiter's table (docs/sim.md, Notices, lists the kinds). The refusal itself — the
-COMMAND_ACK, the unchanged PARAM_VALUE, the counters — is never limited; only the text is. What a notice
-echoes of the peer's values is bounded: numbers to what their MAVLink field can carry, names to printable
-ASCII of a parameter id's length.
+Every refusal a peer can provoke goes through one :class:`~qnav.link.notices.NoticeLimiter` (the runtime's
+notices go through another): at most one notice per *kind* and :data:`NOTICE_INTERVAL_S`, whatever the refused
+values were, so a peer can neither raise the notice rate by varying them nor grow the limiter's table
+(docs/sim.md, Notices, lists the kinds). The refusal itself — the COMMAND_ACK, the unchanged PARAM_VALUE, the
+counters — is never limited; only the text is. What a notice echoes of the peer's values is bounded: numbers
+to what their MAVLink field can carry, names to printable ASCII of a parameter id's length.
 """
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
+from qnav.link.notices import NOTICE_INTERVAL_S, NoticeLimiter
 
-#: Repeated notices of one kind are sent at most this often (wall seconds).
-NOTICE_INTERVAL_S = 1.0
+__all__ = ["MAX_ECHOED_NAME", "NOTICE_INTERVAL_S", "NoticeLimiter", "notice_kind", "printable"]
+
 #: The kind of a refusal's notice by the first word of its detail text (texts that qnav writes itself).
 _KIND_BY_FIRST_WORD = {
     "mode": "mode",
@@ -36,24 +35,3 @@ def notice_kind(detail: str) -> str:
 def printable(name: str, limit: int = MAX_ECHOED_NAME) -> str:
     """A peer's name as a notice may echo it: printable ASCII only (others become ``?``), at most ``limit``."""
     return "".join(c if c.isascii() and c.isprintable() else "?" for c in name[:limit])
-
-
-class NoticeLimiter:
-    """One notice per kind and ``interval_s`` (the kinds are a fixed few labels, so the table stays small)."""
-
-    def __init__(self, interval_s: float = NOTICE_INTERVAL_S, clock: Callable[[], float] = time.monotonic):
-        self.interval_s = interval_s
-        self._clock = clock
-        self._last: dict[str, float] = {}
-        #: Notices not sent because their kind had one within the interval.
-        self.suppressed = 0
-
-    def due(self, kind: str) -> bool:
-        """Whether a notice of ``kind`` may go out now (and, if so, that it went)."""
-        now = self._clock()
-        last = self._last.get(kind)
-        if last is not None and now - last < self.interval_s:
-            self.suppressed += 1
-            return False
-        self._last[kind] = now
-        return True

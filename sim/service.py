@@ -159,13 +159,16 @@ class SimService:
             self.close()
 
     def _handle_safely(self, incoming: Incoming) -> None:
-        """A message that trips a handler must not take the service down: count it, keep serving."""
+        """A message that trips a handler must not take the service down: count it, keep serving. The notices
+        the handler sent are out when it returns: their kinds' intervals run from then."""
         try:
             self._handle(incoming)
         except Exception as exc:
             self.handler_errors += 1
             if self.first_handler_error is None:
                 self.first_handler_error = f"{incoming.msg.get_type()}: {type(exc).__name__}: {exc}"
+        finally:
+            self.notices.settle()
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -229,7 +232,8 @@ class SimService:
 
     def notice_due(self, kind: str) -> bool:
         """Whether a rejection notice of ``kind`` may be sent now: the one rate limit of every refusal
-        (:mod:`qnav.sim.notices`; a kind is a fixed label, never a text carrying a peer's values)."""
+        (:mod:`qnav.sim.notices`; a kind is a fixed label, never a text carrying a peer's values). Only a
+        handler asks (:meth:`_handle_safely` settles its notices after it)."""
         return self.notices.due(kind)
 
     def command_ack(self, mav, incoming: Incoming, command: int, result: int):
