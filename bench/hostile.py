@@ -29,11 +29,20 @@ from pathlib import Path
 
 import numpy as np
 from qnav.bench.bounds import BENCH
-from qnav.bench.hostile_input import FLOOD_DATAGRAM, GENUINE_KEY, hostile_datagrams, templates, vehicle_lookalikes
+from qnav.bench.hostile_input import (
+    FLOOD_DATAGRAM,
+    GENUINE_KEY,
+    companion_goals,
+    hostile_datagrams,
+    templates,
+    vehicle_lookalikes,
+)
+from qnav.bench.hostile_notices import NoticeCount
 from qnav.bench.hostile_senders import Flooder, start_fuzzer
 from qnav.core.cliargs import add_out_dir
 from qnav.core.errors import QnavError
 from qnav.core.fileio import atomic_write_json, machine_description, make_folder
+from qnav.link import protocol
 from qnav.link.protocol import mavlink
 
 
@@ -50,79 +59,101 @@ def _finite_telemetry(msgs: list) -> bool:
 
 # ------------------------------------------------------------------------------------------ fuzz: sim
 def fuzz_sim(n: int, per_step: int = 100, flood_every: int = 1000, seed: int = 1234) -> dict:
-    """``n`` fuzzed datagrams at a lockstep sim, ``per_step`` before each genuine step; compared with a clean
-    run of the same seed and setpoints."""
+    """``n`` fuzzed datagrams at a lockstep sim, ``per_step`` before each genuine step: half at a signed sim (the
+    fuzz forges signatures: everything must be refused unread), half at an unsigned one (its hostile values under
+    the vehicle's name reach the handlers, which refuse them with rate-limited notices). Each half is compared
+    with a clean run of the same seed and setpoints; the genuine client counts the STATUSTEXTs it received."""
+    from qnav.sim.scenario import Scenario
+
+    scenario = Scenario(map="default", obstacles=6, kappa=5.0, noise=True, seed=21)
+    notices = NoticeCount()
+    halves, t0 = {}, time.monotonic()
+    for signed, half in ((True, n - n // 2), (False, n // 2)):
+        steps = max(1, half // per_step)
+        clean = _sim_drive(scenario, steps, signed, None, per_step, flood_every)
+        fuzzed = _sim_drive(scenario, steps, signed, np.random.default_rng(seed), per_step, flood_every)
+        notices.add_instance(fuzzed["texts"])
+        halves["signed" if signed else "unsigned"] = {"clean": clean, "fuzzed": fuzzed}
+    runs = list(halves.values())
+    fuzzed_runs = [h["fuzzed"] for h in runs]
+    return {
+        "what": "fuzz-sim", "datagrams": sum(f["sent"] for f in fuzzed_runs),
+        "flood_datagrams": sum(f["floods"] for f in fuzzed_runs), "steps": sum(f["steps"] for f in fuzzed_runs),
+        "wall_s": round(time.monotonic() - t0, 1),
+        "crashes": sum(f["handler_errors"] for f in fuzzed_runs),
+        "non_finite_out": not all(f["finite"] for f in fuzzed_runs),
+        "trajectory_equal": all(np.array_equal(h["fuzzed"]["traj"], h["clean"]["traj"]) for h in runs),
+        "balls_equal": all(np.array_equal(h["fuzzed"]["balls"], h["clean"]["balls"]) for h in runs),
+        # The state a peer can set (parameters, mode, armed) at the end, against the clean run's at its end.
+        "state_unchanged": all(h["fuzzed"]["state"] == h["clean"]["state"] for h in runs),
+        "state_differences": [f"{name}: {d}" for name, h in halves.items()
+                              for d in _differences(h["clean"]["state"], h["fuzzed"]["state"])],
+        "state_changed_in_clean_run": [f"{name}: {d}" for name, h in halves.items()
+                                       for d in _differences(h["clean"]["state_before"], h["clean"]["state"])],
+        "complete_steps": sum(f["complete"] for f in fuzzed_runs),
+        "notices": notices.report(),
+        "link": {name: h["fuzzed"]["link"] for name, h in halves.items()},
+    }
+
+
+def _sim_drive(scenario, steps: int, signed: bool, rng, per_step: int, flood_every: int) -> dict:
+    """One lockstep drive of ``steps`` genuine steps; with ``rng``, ``per_step`` fuzzed datagrams before each."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from _sim_client import SimClient  # the tests' independent pymavlink client
-    from qnav.sim.scenario import Scenario
     from qnav.sim.sitl import SimConfig, VehicleSim
 
-    steps = max(1, n // per_step)
-    scenario = Scenario(map="default", obstacles=6, kappa=5.0, noise=True, seed=21)
-    key = GENUINE_KEY  # the forged frames use another
+    key = GENUINE_KEY if signed else None  # the forged frames use another
+    sim = VehicleSim(SimConfig(scenario=scenario, mavlink="udpin:127.0.0.1:0", lockstep=True,
+                               lockstep_timeout_s=0.0, failsafe_timeout_s=0.0, signing_key=key)).start()
+    port = int(sim.endpoint.rsplit(":", 1)[1])
+    client = SimClient(port, key=key, receive_times=True)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
+    # Unsigned, the forged frames are valid commands of a peer (a disarm, a setpoint): not hostile input there.
+    frames = templates(forged=signed)
+    sent = floods = 0
+    finite, texts = True, []
 
-    def drive(hostile: bool) -> dict:
-        sim = VehicleSim(SimConfig(scenario=scenario, mavlink="udpin:127.0.0.1:0", lockstep=True,
-                                   lockstep_timeout_s=0.0, failsafe_timeout_s=0.0, signing_key=key)).start()
-        port = int(sim.endpoint.rsplit(":", 1)[1])
-        client = SimClient(port, key=key)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
-        rng = np.random.default_rng(seed)
-        frames = templates(forged=True)
-        sent = floods = 0
-        finite = True
-        try:
-            client.heartbeat()
-            first = client.collect_step(after_ms=-1)
-            client.arm()
-            client.guided()
-            before = sim.snapshot()
-            targets = np.random.default_rng(5).uniform(-3.0, 3.0, (steps, 2))
-            traj, balls, complete = [], [], 0
-            for k in range(steps):
-                if hostile:
-                    for d in hostile_datagrams(rng, per_step, frames, flood_every):
-                        sock.sendto(d, ("127.0.0.1", port))
-                        floods += d is FLOOD_DATAGRAM
-                    sent += per_step
-                s = client.step_to(first.ne[0] + targets[k, 0], first.ne[1] + targets[k, 1], timeout=60.0)
-                complete += len(s.ranges_cm) == 8 and len(s.obstacles) == 6 and s.goal is not None
-                traj.append((s.lpn.x, s.lpn.y))
-                balls.append([s.obstacles[j] for j in range(6)])
-                if k % 100 == 0:
-                    finite &= _finite_telemetry(client.history)
-                    client.history.clear()
-            finite &= _finite_telemetry(client.history)
-            snap = sim.snapshot()
-            return {
-                "traj": np.array(traj), "balls": np.array(balls), "complete": complete, "sent": sent, "floods": floods,
-                "finite": finite, "handler_errors": snap["handler_errors"], "link": snap["link"],
-                "state": {"params": snap["params"], "mode": snap["mode"], "armed": snap["armed"]},
-                "state_before": {"params": before["params"], "mode": before["mode"], "armed": before["armed"]},
-                "signing_rejected": snap["link"]["rejected_signing"],
-            }
-        finally:
-            client.close()
-            sock.close()
-            sim.stop()
+    def take_history() -> bool:
+        texts.extend((m._received, m.text) for m in client.history if m.get_type() == "STATUSTEXT")
+        ok = _finite_telemetry(client.history)
+        client.history.clear()
+        return ok
 
-    t0 = time.monotonic()
-    clean = drive(False)
-    fuzzed = drive(True)
-    return {
-        "what": "fuzz-sim", "datagrams": fuzzed["sent"], "flood_datagrams": fuzzed["floods"],
-        "steps": steps, "wall_s": round(time.monotonic() - t0, 1),
-        "crashes": fuzzed["handler_errors"], "non_finite_out": not fuzzed["finite"],
-        "trajectory_equal": bool(np.array_equal(fuzzed["traj"], clean["traj"])),
-        "balls_equal": bool(np.array_equal(fuzzed["balls"], clean["balls"])),
-        # The state a peer can set (parameters, mode, armed) at the end, against the clean run's at its end.
-        "state_unchanged": fuzzed["state"] == clean["state"],
-        "state_differences": _differences(clean["state"], fuzzed["state"]),
-        "state_changed_in_clean_run": _differences(clean["state_before"], clean["state"]),
-        "complete_steps": fuzzed["complete"],
-        "link": fuzzed["link"],
-    }
+    try:
+        client.heartbeat()
+        first = client.collect_step(after_ms=-1)
+        client.arm()
+        client.guided()
+        before = sim.snapshot()
+        targets = np.random.default_rng(5).uniform(-3.0, 3.0, (steps, 2))
+        traj, balls, complete = [], [], 0
+        for k in range(steps):
+            if rng is not None:
+                for d in hostile_datagrams(rng, per_step, frames, flood_every):
+                    sock.sendto(d, ("127.0.0.1", port))
+                    floods += d is FLOOD_DATAGRAM
+                sent += per_step
+            s = client.step_to(first.ne[0] + targets[k, 0], first.ne[1] + targets[k, 1], timeout=60.0)
+            complete += len(s.ranges_cm) == 8 and len(s.obstacles) == 6 and s.goal is not None
+            traj.append((s.lpn.x, s.lpn.y))
+            balls.append([s.obstacles[j] for j in range(6)])
+            if k % 100 == 0:
+                finite &= take_history()
+        client.sync()  # the replies to the last datagrams are in
+        finite &= take_history()
+        snap = sim.snapshot()
+        return {
+            "traj": np.array(traj), "balls": np.array(balls), "complete": complete, "sent": sent, "floods": floods,
+            "steps": steps, "finite": finite, "handler_errors": snap["handler_errors"], "link": snap["link"],
+            "state": {"params": snap["params"], "mode": snap["mode"], "armed": snap["armed"]},
+            "state_before": {"params": before["params"], "mode": before["mode"], "armed": before["armed"]},
+            "texts": texts,
+        }
+    finally:
+        client.close()
+        sock.close()
+        sim.stop()
 
 
 def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -144,7 +175,11 @@ def fuzz_runtime(n: int, per_step: int = 50, flood_every: int = 1000, seed: int 
     forged signatures included, must be refused. Even ones run unsigned: there a valid frame with the
     vehicle's identity *is* the vehicle (a spoofed HEARTBEAT saying HOLD ends the run as a takeover, which is
     right), so the unsigned fuzzer sends only invalid input under the vehicle's name — NaN and out-of-range
-    values, garbage, broken frames — and valid frames of other senders."""
+    values, garbage, broken frames — and valid frames of other senders. Both send goals a ground station must
+    not set (outside the map, non-finite, another frame) to the runtime; the sim's tlog of each fuzzed episode
+    gives the STATUSTEXTs the runtime sent it, with the times it received them."""
+    import tempfile
+
     from qnav.agent import evaluate as ev
     from qnav.core.shipped import shipped_model_path
     from qnav.runtime.options import RunOptions
@@ -154,20 +189,22 @@ def fuzz_runtime(n: int, per_step: int = 50, flood_every: int = 1000, seed: int 
 
     policy = load_onnx_policy(str(shipped_model_path()))
     forger = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    unsigned_frames = templates(senders=((255, 190), (42, 7))) + vehicle_lookalikes(forger)
-    signed_frames = templates(forged=True) + vehicle_lookalikes(forger)
+    unsigned_frames = templates(senders=((255, 190), (42, 7))) + vehicle_lookalikes(forger) + companion_goals()
+    signed_frames = templates(forged=True) + vehicle_lookalikes(forger) + companion_goals()
     key = GENUINE_KEY
     rng = np.random.default_rng(seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
     counts = {"sent": 0, "floods": 0, "crashes": 0, "non_finite_setpoints": 0}
+    notices = NoticeCount()
+    logs = tempfile.TemporaryDirectory(prefix="qnav-fuzz-runtime-")
 
     def episode(index: int, fuzz: bool) -> tuple[str, list]:
         signed = index % 2 == 1
         frames = signed_frames if signed else unsigned_frames
         sc = Scenario(seed=ev.EVAL_SEED + index, obstacles=6, kappa=5.0, noise=True, max_steps=300)
         sim = VehicleSim(SimConfig(scenario=sc, mavlink="udpin:127.0.0.1:0", lockstep=True, lockstep_timeout_s=0.0,
-                                   signing_key=key if signed else None)).start()
+                                   signing_key=key if signed else None, log_dir=logs.name if fuzz else None)).start()
 
         def at_step(p) -> None:
             peers = sim.link.transport.peers
@@ -186,6 +223,8 @@ def fuzz_runtime(n: int, per_step: int = 50, flood_every: int = 1000, seed: int 
         finally:
             counts["non_finite_setpoints"] += sum(v for k, v in sim.vehicle.setpoints_rejected.items() if "finite" in k)
             sim.stop()
+        if fuzz:
+            notices.add_instance(_texts_received(sim, protocol.RUNTIME_COMPONENT_ID))
         return sim.env.current.outcome, sim.env.current.trajectory
 
     t0 = time.monotonic()
@@ -197,10 +236,27 @@ def fuzz_runtime(n: int, per_step: int = 50, flood_every: int = 1000, seed: int 
         outcomes[outcome] = outcomes.get(outcome, 0) + 1
         episodes += 1
     sock.close()
+    logs.cleanup()
     return {"what": "fuzz-runtime", "datagrams": counts["sent"], "flood_datagrams": counts["floods"],
             "episodes": episodes, "outcomes": outcomes,
             "crashes": counts["crashes"], "non_finite_setpoints": counts["non_finite_setpoints"],
-            "trajectories_as_clean": same, "wall_s": round(time.monotonic() - t0, 1)}
+            "trajectories_as_clean": same, "notices": notices.report(), "wall_s": round(time.monotonic() - t0, 1)}
+
+
+def _texts_received(sim, component: int) -> list[tuple[float, bytes]]:
+    """(time received, text) of the STATUSTEXTs ``component`` sent a stopped sim, from its tlog (which it then
+    removes, with its summary)."""
+    from qnav.link.tlog import read_tlog
+
+    parser = mavlink.MAVLink(None)
+    out = []
+    for t, frame in read_tlog(sim.tlog_path):
+        for m in parser.parse_buffer(frame) or []:
+            if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == component:
+                out.append((t, m.text))
+    for path in (sim.tlog_path, sim.summary_path):
+        path.unlink(missing_ok=True)
+    return out
 
 
 # ------------------------------------------------------------------------------------------ flood

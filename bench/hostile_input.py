@@ -134,3 +134,18 @@ def vehicle_lookalikes(forger) -> list[bytes]:
     ):
         f.append(msg.pack(forger))
     return f
+
+
+def companion_goals() -> list[bytes]:
+    """Goals a ground station sends to the companion (component 191) that it must refuse: outside the map (the
+    runtime's rate-limited notice "qnav: goal outside the map, ignored"), non-finite, in another frame."""
+    from qnav.link.protocol import RUNTIME_COMPONENT_ID
+
+    nan = math.nan
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    out = []
+    for frame, north, east in ((mavlink.MAV_FRAME_LOCAL_NED, -500.0, 9000.0), (mavlink.MAV_FRAME_LOCAL_NED, 1e30, 5.0),
+                               (mavlink.MAV_FRAME_LOCAL_NED, nan, 5.0), (mavlink.MAV_FRAME_BODY_NED, 5.0, 5.0)):
+        out.append(gcs.set_position_target_local_ned_encode(0, 1, RUNTIME_COMPONENT_ID, frame, 0x0DF8, north, east,
+                                                            0, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs))
+    return out

@@ -46,11 +46,19 @@ class SimClient:
         key: bytes | None = None,
         link_id: int = 1,
         host: str = "127.0.0.1",
+        receive_times: bool = False,
     ):
+        """``receive_times``: stamp each message with its datagram's kernel receive time (``msg._received``,
+        UNIX s), what the notice counts of ``qnav bench hostile`` go by."""
         self.addr = (host, port)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        self.receive_times = receive_times
+        if receive_times:
+            from qnav.bench.hostile_notices import receive_times as stamp
+
+            stamp(self.sock)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         if key is not None:
             signing.configure_outgoing(self.mav, key, link_id)
@@ -112,11 +120,19 @@ class SimClient:
     def _read(self, timeout: float) -> list:
         self.sock.settimeout(max(timeout, 1e-4))
         try:
-            data, _ = self.sock.recvfrom(65536)
+            if self.receive_times:
+                from qnav.bench.hostile_notices import recv_stamped
+
+                data, received = recv_stamped(self.sock)
+            else:
+                data, _ = self.sock.recvfrom(65536)
         except TimeoutError:
             return []
         parser = mavlink.MAVLink(None)
         msgs = parser.parse_buffer(data) or []
+        if self.receive_times:
+            for m in msgs:
+                m._received = received if received is not None else time.time()
         self.history.extend(msgs)
         return msgs
 
