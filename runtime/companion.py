@@ -52,6 +52,7 @@ from qnav.core import state as S
 from qnav.core.frames import MapFrame
 from qnav.link import protocol
 from qnav.link.dialect import mavlink
+from qnav.link.notices import NoticeLimiter
 from qnav.runtime.ends import RunEnd
 from qnav.runtime.handshake import Handshake
 from qnav.runtime.loop_guard import LoopGuard
@@ -112,6 +113,7 @@ class Companion:
         self.goal_radius = float(meta.goal_radius)
         self.goals: list[list] = []
         self.goals_dropped = 0
+        self.notices = NoticeLimiter(clock=options.notice_clock)  # of the run's refusals (docs/runtime.md, Bounds)
         #: A perception component (qnav sim --perception) has been heard: it owns the world.
         self.perception_seen = False
         self.ignored_world_messages = 0
@@ -371,7 +373,9 @@ class Companion:
         x, y = tel.fast.to_px(float(msg.x), float(msg.y))
         if not (0 <= x <= tel.width and 0 <= y <= tel.height):
             tel.count("goal_message_outside_arena")
-            self.commands.statustext(mavlink.MAV_SEVERITY_WARNING, "qnav: goal outside the map, ignored")
+            if self.notices.due("goal outside the map"):  # one per kind and second (qnav.link.notices)
+                self.commands.statustext(mavlink.MAV_SEVERITY_WARNING, "qnav: goal outside the map, ignored")
+                self.notices.settle()
             return
         self.set_goal((x, y), "gcs")
         self.commands.statustext(mavlink.MAV_SEVERITY_NOTICE, f"qnav: new goal N {msg.x:.1f} E {msg.y:.1f}")
