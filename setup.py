@@ -20,8 +20,9 @@ NATIVE = {
     "qnav.core._native": (["core/_native.c"], ["core/_native.h"]),
     "qnav.link._native": (["link/_framing.c", "link/_fastdecode.c"],
                           ["link/_fastdecode.h", "link/_mavwire.h", "core/_native.h"]),
-    "qnav.runtime._native": (["runtime/_step.c", "runtime/_loop_guard.c"],
-                             ["runtime/_loop_guard.h", "link/_mavwire.h", "core/_native.h"]),
+    "qnav.runtime._native": (["runtime/_step.c", "runtime/_loop_guard.c", "runtime/_vehicle_guard.c"],
+                             ["runtime/_loop_guard.h", "runtime/_vehicle_guard.h", "link/_mavwire.h",
+                              "core/_native.h"]),
 }
 
 

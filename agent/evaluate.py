@@ -31,6 +31,9 @@ SCENARIOS = {
 }
 
 ActFn = Callable[[np.ndarray], np.ndarray]
+#: ``carrots(states (N, 24), vehicle) -> carrots (N, 2) px``: a rover-world planner that sets its carrots itself
+#: (the vehicle guard, :class:`VehicleGuardedPolicy`) instead of the actions' ``q + B·a``.
+CarrotFn = Callable[[np.ndarray, object], np.ndarray]
 #: ``exact(world, env, path) -> (path cost to the goal ball, exact optimum)`` of one successful episode:
 #: the exact shortest path is a planner (``qnav.planners.bounds.against_exact``), handed in by the caller.
 ExactFn = Callable[[BatchWorld, int, np.ndarray], tuple[float, float]]
@@ -62,14 +65,47 @@ def guarded(policy, n: int):
     return GuardedPolicy(policy, n, model.ACTIONS, model.B_GAIN)
 
 
+class VehicleGuardedPolicy:
+    """The deployed planner of a rover: ``policy``'s Q-values, the carrot the vehicle guard
+    (runtime/vehicle_guard.py) picks for the vehicle's predicted path."""
+
+    def __init__(self, policy, guard):
+        self.policy, self.guard = policy, guard
+        self.reports = 0
+        self.overridden = 0
+        self.brakes = 0
+
+    def carrots(self, states: np.ndarray, vehicle) -> np.ndarray:
+        carrots = self.guard.choose(self.policy.q_values(states), states, vehicle)
+        index = self.guard.last_index
+        self.reports += len(index)
+        self.overridden += int(np.count_nonzero(index))
+        self.brakes += int(np.count_nonzero(index == self.guard.n_candidates - 1))
+        return carrots
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        return self.policy.act(states)
+
+
+def vehicle_guarded(policy, world_config: WorldConfig, rover: RoverWorldConfig) -> VehicleGuardedPolicy:
+    """``policy`` with the vehicle guard of ``rover``'s vehicle on ``world_config``'s map."""
+    from qnav.core.clearance_field import ClearanceField
+    from qnav.core.maps import load_map
+    from qnav.runtime.vehicle_guard import VehicleGuard, VehicleGuardConfig
+
+    config = VehicleGuardConfig(report_period_s=rover.report_period_s)
+    return VehicleGuardedPolicy(policy, VehicleGuard(ClearanceField(load_map(world_config.map)), rover.params, config))
+
+
 
 
 def run_episodes(
     act: ActFn, config: WorldConfig, episodes: int, seed: int = EVAL_SEED, record_paths: bool = False,
-    rover: RoverWorldConfig | None = None,
+    rover: RoverWorldConfig | None = None, carrots: CarrotFn | None = None,
 ) -> tuple[list[EpisodeRecord], list[np.ndarray] | None, BatchWorld]:
     """Roll ``act`` out greedily on ``episodes`` seeded episodes (all in one batch world): the point world, or
-    with ``rover`` the rover world (one decision per report; steps count reports)."""
+    with ``rover`` the rover world (one decision per report; steps count reports), where ``carrots``, if
+    given, sets the carrots instead of ``act``."""
     world = make_world(episodes, config, rover, seeds=[seed + i for i in range(episodes)], autoreset=False)
     start, goal, balls0 = world.pos.copy(), world.goal.copy(), world.balls.copy()
     active = np.ones(episodes, dtype=bool)
@@ -79,8 +115,10 @@ def run_episodes(
     paths = [[p.copy()] for p in start] if record_paths else None
     obs = world.obs
     while active.any():
-        actions = np.asarray(act(obs), dtype=np.int64)
-        r = world.step(actions)
+        if carrots is not None and rover is not None:
+            r = world.step_carrots(carrots(obs, world.vehicle))
+        else:
+            r = world.step(np.asarray(act(obs), dtype=np.int64))
         cost[active] += r.moved[active]
         steps[active] += 1
         finished = active & (r.terminated | r.truncated)
@@ -145,10 +183,12 @@ def evaluate(
     with_lattice: bool = False,
     exact: ExactFn | None = None,
     rover: RoverWorldConfig | None = None,
+    carrots: CarrotFn | None = None,
 ) -> tuple[dict, list[EpisodeRecord]]:
     """Success / collision / timeout rates, steps and path cost; optionally against the lattice optimum
     and (``exact``) the exact shortest path; ``rover``: in the rover world."""
-    records, paths, world = run_episodes(act, config, episodes, seed, record_paths=exact is not None, rover=rover)
+    records, paths, world = run_episodes(act, config, episodes, seed, record_paths=exact is not None, rover=rover,
+                                         carrots=carrots)
     if exact is not None and paths is not None:
         for i, rec in enumerate(records):
             if rec.outcome == "goal":

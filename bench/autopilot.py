@@ -146,10 +146,10 @@ def drive_scenarios(n_static: int, n_moving: int, obstacles: int, seed: int, kap
     return drives
 
 
-def lockstep_outcome(policy, d: Drive, rover=None, max_steps: int = 300) -> str:
+def lockstep_outcome(policy, d: Drive, rover=None, max_steps: int = 300, guard: dict | None = None) -> str:
     """The same scenario in ``qnav sim`` lockstep: the point robot of training, or (``rover``, a
     :class:`~qnav.core.kinematics.RoverParams`) the fitted rover from where the drive really started, with the
-    drive's runtime step limit ``max_steps``."""
+    drive's runtime step limit ``max_steps`` and its planner options ``guard`` (the vehicle guard)."""
     from qnav.runtime.options import RunOptions
     from qnav.runtime.run_cli import drive
     from qnav.sim.sitl import SimConfig, VehicleSim
@@ -159,7 +159,7 @@ def lockstep_outcome(policy, d: Drive, rover=None, max_steps: int = 300) -> str:
     if rover is not None:
         start = d.actual_start_px or d.start_px
         scenario = scenario.with_overrides(max_steps=0, start=tuple(start))
-        options = RunOptions(connect_timeout_s=20, max_steps=max_steps)
+        options = RunOptions(connect_timeout_s=20, max_steps=max_steps, **(guard or {}))
     sim = VehicleSim(SimConfig(scenario=scenario, mavlink="udpin:127.0.0.1:0", lockstep=True, lockstep_timeout_s=0.0,
                                rover=rover)).start()
     try:
@@ -254,6 +254,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rover", metavar="NAME|FILE",
                    help="rover parameters of the `qnav sim --dynamics rover` lockstep beside each drive "
                         "(default: the autopilot's fitted set, docs/vehicle.md)")
+    p.add_argument("--vehicle-guard", action=argparse.BooleanOptionalAction, default=None,
+                   help="drive with the runtime's vehicle guard on the --rover set (runtime/vehicle_guard.py; default: "
+                        "on where the autopilot has a fitted set, docs/vehicle.md); --no-vehicle-guard: the bare "
+                        "network's carrots with the loop guard")
     p.add_argument("--tlogs", action=argparse.BooleanOptionalAction, default=True,
                    help="keep the runtime's tlog of every drive in OUT/tlogs/ (default on: `qnav rover fit` reads "
                         "them)")
@@ -317,6 +321,17 @@ def _rover_for(args: argparse.Namespace, speed_ms: float):
     return None if name is None else load_rover_params(name).with_speed(speed_ms)
 
 
+def _vehicle_guard_set(args: argparse.Namespace) -> str | None:
+    """The rover set the runtime's vehicle guard drives with (``--vehicle-guard``: by default the lockstep's
+    set where there is one), or None: the network's own carrots."""
+    from qnav.core.kinematics import builtin_rover_names
+
+    name = args.rover or (args.autopilot if args.autopilot in builtin_rover_names() else None)
+    if args.vehicle_guard and name is None:
+        raise AutopilotError("--vehicle-guard needs a rover set: pass --rover NAME|FILE")
+    return name if args.vehicle_guard is not False else None
+
+
 def run(args: argparse.Namespace) -> int:
     from qnav.core.fileio import file_sha256
     from qnav.runtime.run_cli import load_onnx_policy
@@ -352,18 +367,21 @@ def run(args: argparse.Namespace) -> int:
             vars(d).update(done[d.index])
     guard = {k: v for k, v in (("guard_margin_px", args.guard_margin), ("ball_margin_px", args.ball_margin),
                                ("waypoint_radius_px", args.waypoint_radius)) if v is not None}
+    vehicle = None if oa else _vehicle_guard_set(args)
+    if vehicle is not None:
+        guard.update(vehicle_guard=vehicle, vehicle_speed_ms=speed)
     todo = [d for d in drives if d.index not in done and (args.drives is None or d.index in args.drives)]
     header = {"autopilot": autopilot.name, "machine": machine_description(load=True), "speed_ms": speed,
               "planner": oa_label(args) if oa else "qnav",
               "model": None if oa else {"file": Path(model).name, "sha256": file_sha256(Path(model))},
               "lockstep_rover": None if rover is None or oa else rover.as_dict(), "instance": args.instance,
-              "start_clearance_m": args.start_clearance, "max_steps": args.max_steps}
+              "start_clearance_m": args.start_clearance, "max_steps": args.max_steps, "vehicle_guard": vehicle}
     if oa:
         header["oa"] = {"oa_type": args.oa_type, "params": oa_params(args), "arena_fence": args.oa_arena_fence}
     if args.lockstep_only:
         if not done:
             raise AutopilotError(f"--lockstep-only: no finished drives of these scenarios in {out / 'drives.json'}")
-        _lockstep_again(args, policy, [d for d in drives if d.index in done], drives, rover, header, out)
+        _lockstep_again(args, policy, [d for d in drives if d.index in done], drives, rover, header, out, guard)
     elif oa:
         drive_oa_all(args, autopilot, frame, origin, todo, drives, header, out)
     else:
@@ -380,14 +398,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _lockstep_again(args, policy, finished: list[Drive], drives: list[Drive], rover, header: dict, out: Path) -> None:
+def _planner_of(guard: dict) -> dict:
+    """The drive options that make the planner (the vehicle guard) for its rover lockstep."""
+    return {k: v for k, v in guard.items() if k in ("vehicle_guard", "vehicle_speed_ms")}
+
+
+def _lockstep_again(args, policy, finished: list[Drive], drives: list[Drive], rover, header: dict, out: Path,
+                    guard: dict) -> None:
     """The lockstep outcomes of drives already driven, with this run's rover parameters."""
     old = json.loads((out / "drives.json").read_text())
     header = {**header, "machine": old.get("machine", header["machine"]), "speed_ms": old.get("speed_ms"),
               "model": old.get("model", header["model"])}
     for d in finished:
         d.lockstep_outcome = lockstep_outcome(policy, d)
-        d.rover_lockstep_outcome = "" if rover is None else lockstep_outcome(policy, d, rover, args.max_steps)
+        d.rover_lockstep_outcome = ("" if rover is None else
+                                    lockstep_outcome(policy, d, rover, args.max_steps, _planner_of(guard)))
     write_drives(out, header, drives)
 
 
@@ -412,7 +437,7 @@ def _drive_all(args, policy, autopilot: Autopilot, frame: MapFrame, origin, todo
                 d.outcome, d.notes = "error", [str(exc)]
             d.lockstep_outcome = lockstep_outcome(policy, d)
             if rover is not None:
-                d.rover_lockstep_outcome = lockstep_outcome(policy, d, rover, args.max_steps)
+                d.rover_lockstep_outcome = lockstep_outcome(policy, d, rover, args.max_steps, _planner_of(guard))
             if not args.quiet:
                 print(f"drive {d.index} ({d.kind}): {d.outcome} in {d.steps} steps, {d.time_s:.1f} s; lockstep "
                       f"point {d.lockstep_outcome}, rover {d.rover_lockstep_outcome or '-'}; moved "

@@ -195,5 +195,6 @@ CORE = BoundTable("core", [
     Bound("episodes", 1, 10**7, "", "evaluated episodes",
           integer=True, doors="`qnav eval --episodes`, `qnav card --episodes`, `qnav sweep --card-episodes`"),
     Bound("cruise_speed_ms", 0.1, 10.0, "m/s", "a rover's cruise speed (WP_SPEED, RO_SPEED_LIM)",
-          doors="`bench autopilot --speed`, `--rover-speed` of sim and eval, `rover fit --speed`"),
+          doors="`bench autopilot --speed`, `--rover-speed` of sim and eval, `rover fit --speed`, "
+                "`run --vehicle-speed`"),
 ])

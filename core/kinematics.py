@@ -231,6 +231,31 @@ def follow_step(s: RoverState, carrot: np.ndarray, p: PxParams, dt: float) -> No
     s.pos = s.pos + (s.v * dt)[:, None] * np.stack([np.cos(s.psi), np.sin(s.psi)], axis=1)
 
 
+def follow_step_one(x: float, y: float, psi: float, v: float, w: float, cx: float, cy: float, p: PxParams,
+                    dt: float) -> tuple[float, float, float, float, float]:
+    """:func:`follow_step` of one vehicle in plain floats: the new (x, y, psi, v, w)."""
+    ex, ey = cx - x, cy - y
+    dist = math.sqrt(ex * ex + ey * ey)  # (not math.hypot: the compiled twin's arithmetic, operation for operation)
+    alpha = (math.atan2(ey, ex) - psi + math.pi) % (2.0 * math.pi) - math.pi
+    cos_a = math.cos(alpha)
+    if cos_a < 0.0:
+        curvature = 1e9 if alpha >= 0.0 else -1e9
+    else:
+        curvature = 2.0 * math.sin(alpha) / max(dist, p.lookahead_min)
+    tightest = min(abs(curvature), 1.0 / p.min_turn_radius)
+    corner = math.sqrt(p.max_lat_accel / max(tightest, 1e-12))
+    brake = math.sqrt(2.0 * p.decel * max(dist - p.stop_radius, 0.0))
+    v_cmd = min(min(p.max_speed, brake), corner) * max(p.turn_speed_frac, cos_a) if dist > p.stop_radius else 0.0
+    dv = (v_cmd - v) * min(1.0, dt / p.speed_tau_s)
+    v = max(v + min(max(dv, -p.decel * dt), p.accel * dt), 0.0)
+    limit = min(min(p.max_yaw_rate, p.max_lat_accel / max(v, 1e-9)), v / p.min_turn_radius)
+    w_cmd = min(max(v * curvature, -limit), limit)
+    w = w + (w_cmd - w) * min(1.0, dt / p.yaw_tau_s)
+    w = min(max(w, -limit), limit)
+    psi = (psi + w * dt + math.pi) % (2.0 * math.pi) - math.pi
+    return x + v * dt * math.cos(psi), y + v * dt * math.sin(psi), psi, v, w
+
+
 def follow(s: RoverState, carrot: np.ndarray, p: PxParams, duration_s: float, substeps: int) -> np.ndarray:
     """Follow the carrots for ``duration_s`` in ``substeps`` equal control steps; returns the travel (N,) px."""
     dt = duration_s / substeps

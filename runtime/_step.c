@@ -9,6 +9,7 @@
  * (link/_mavwire.h), compiled into this module from the rooms below.
  */
 #include "_loop_guard.h"
+#include "_vehicle_guard.h"
 #include "../link/_mavwire.h"
 #include <structmember.h>
 
@@ -383,13 +384,14 @@ static PyTypeObject StepType = {
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "qnav.runtime._native",
-    "The runtime's compiled paths: StepCore and OneEpisodeGuard (runtime/_step.c, runtime/_loop_guard.c).",
+    "The runtime's compiled paths: StepCore, OneEpisodeGuard and VehicleGuardCore (runtime/_step.c, "
+    "runtime/_loop_guard.c, runtime/_vehicle_guard.c).",
     -1,
     NULL, NULL, NULL, NULL, NULL,
 };
 
 PyMODINIT_FUNC PyInit__native(void) {
-    if (PyType_Ready(&GuardType) < 0 || PyType_Ready(&StepType) < 0)
+    if (PyType_Ready(&GuardType) < 0 || PyType_Ready(&StepType) < 0 || PyType_Ready(&VehicleGuardType) < 0)
         return NULL;
     S_seq = PyUnicode_InternFromString("seq");
     S_srcSystem = PyUnicode_InternFromString("srcSystem");
@@ -403,8 +405,10 @@ PyMODINIT_FUNC PyInit__native(void) {
         return NULL;
     Py_INCREF(&GuardType);
     Py_INCREF(&StepType);
+    Py_INCREF(&VehicleGuardType);
     if (PyModule_AddObject(m, "OneEpisodeGuard", (PyObject *)&GuardType) < 0 ||
-        PyModule_AddObject(m, "StepCore", (PyObject *)&StepType) < 0 || add_layout_constants(m) < 0) {
+        PyModule_AddObject(m, "StepCore", (PyObject *)&StepType) < 0 ||
+        PyModule_AddObject(m, "VehicleGuardCore", (PyObject *)&VehicleGuardType) < 0 || add_layout_constants(m) < 0) {
         Py_DECREF(m);
         return NULL;
     }

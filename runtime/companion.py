@@ -62,6 +62,7 @@ from qnav.runtime.steplog import StepLog
 from qnav.runtime.stepper import Stepper
 from qnav.runtime.telemetry import Telemetry, finite
 from qnav.runtime.vehicle import Commander, VehicleState, result_name
+from qnav.runtime.vehicle_guard import vehicle_guard_of, vehicle_guard_summary
 
 #: The run summary keeps the first goal and at most this many in all (a GCS may change the goal without end).
 MAX_GOAL_RECORDS = 256
@@ -97,7 +98,7 @@ class Companion:
         self.guard = (
             LoopGuard(1, np.asarray(meta.actions, dtype=np.float64), meta.b_px,
                       margin=options.guard_margin_px, ball_margin=options.ball_margin_px)
-            if options.loop_guard
+            if options.loop_guard and options.vehicle_guard is None  # the vehicle guard replaces it on a car
             else None
         )
         self.moves = (meta.b_px * np.asarray(meta.actions, dtype=np.float64)).tolist()
@@ -105,7 +106,8 @@ class Companion:
         self.commands = Commander(link, self.vehicle, options.command_timeout_s, self.poll, self.tick)
         self.handshake = Handshake(link, options, self.vehicle, self.commands, self.poll, self.tick)
         self.stepper = Stepper(self.telemetry, link, options, self.runner, self.guard, self.moves,
-                               meta.max_trained_balls, StepLog() if path is None else path)
+                               meta.max_trained_balls, StepLog() if path is None else path,
+                               vehicle_guard_of(options, meta))
         self.end = RunEnd(options)
         self.engaged = False
         self.goal: tuple[float, float] | None = options.goal_px
@@ -428,6 +430,7 @@ class Companion:
             },
             "lockstep": stepper.lockstep,
             "loop_guard": self.guard is not None,
+            "vehicle_guard": vehicle_guard_summary(self.stepper),
             "outcome": end.outcome,
             "outcome_detail": end.detail,
             "end_hold": None if end.hold_result is None else result_name(end.hold_result),

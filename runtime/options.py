@@ -92,6 +92,11 @@ class RunOptions:
     #: A vehicle that lags its setpoints (a car turning on a radius) needs more than the point robot's.
     guard_margin_px: float = DEFAULT_MARGIN
     ball_margin_px: float = DEFAULT_BALL_MARGIN
+    #: The vehicle guard (runtime/vehicle_guard.py): the rover parameter set (name or JSON file) whose predicted
+    #: path checks every carrot; None: off (the point robot's carrots as the network picks them).
+    vehicle_guard: str | None = None
+    #: The guarded rover's cruise speed (m/s; None: the set's), the autopilot's WP_SPEED / RO_SPEED_LIM.
+    vehicle_speed_ms: float | None = None
     #: LOCAL_NED (north, east) in metres of the map's bottom-left corner.
     map_origin_ned: tuple[float, float] = (0.0, 0.0)
     #: Arena (width, height) in px; None: the model's (metadata architecture), else 600 × 600.
@@ -100,6 +105,8 @@ class RunOptions:
     obstacle_max_age_ms: int = 500
     #: Map content hash the vehicle's map must have (from ``--map``), checked before connecting.
     map_hash: str | None = None
+    #: The ``--map`` given (a built-in name or a file): the vehicle guard's obstacles; None: the model's map.
+    map_spec: str | None = None
     #: The world's sensors (range readings) older than this many wall seconds while the vehicle still reports
     #: positions: the perception is lost and the run ends ("world_lost").
     world_timeout_s: float = 3.0
@@ -143,6 +150,8 @@ class RunOptions:
                 CORE.check("position_px", v, "--goal")
         for v in self.map_origin_ned:
             CORE.check("map_origin_ned_m", v, "--map-origin-ned")
+        if self.vehicle_speed_ms is not None:
+            CORE.check("cruise_speed_ms", self.vehicle_speed_ms, "--vehicle-speed")
         return self
 
 

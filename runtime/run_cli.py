@@ -89,6 +89,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ball-margin", type=RUNTIME.arg("ball_margin_px"), default=DEFAULT_BALL_MARGIN, metavar="PX",
                    help=f"once the world is uncertain, a move's end keeps PX from a ball's edge "
                         f"(default {DEFAULT_BALL_MARGIN:g})")
+    p.add_argument("--vehicle-guard", metavar="ROVER",
+                   help="check every carrot against the rover's predicted path (runtime/vehicle_guard.py): "
+                        "ardupilot, px4 (fitted sets, docs/vehicle.md) or a JSON file; for a car, not a point")
+    p.add_argument("--vehicle-speed", type=CORE.arg("cruise_speed_ms"), metavar="M/S",
+                   help="with --vehicle-guard: the autopilot's cruise speed (default: the set's)")
     p.add_argument("--waypoint-radius", type=RUNTIME.arg("waypoint_radius_px"), default=0.0, metavar="PX",
                    help="waypoint mode: plan the next move only when the vehicle is within PX of the last target "
                         "(default 0: on every position; a car: docs/runtime.md, 'A real autopilot')")
@@ -205,6 +210,8 @@ def options_from_args(args: argparse.Namespace, progress=None):
         waypoint_radius_px=args.waypoint_radius,
         waypoint_timeout_s=args.waypoint_timeout,
         map_origin_ned=tuple(args.map_origin_ned),
+        vehicle_guard=args.vehicle_guard,
+        vehicle_speed_ms=args.vehicle_speed,
         progress=progress,
         notice=print_notice,
     ).validate()
@@ -224,6 +231,7 @@ def check_map(policy, map_spec: str | None, options) -> None:
     world_map = load_map(map_spec)
     policy.metadata.check_fits(map_hash=world_map.hash, source=str(policy.path))
     options.map_hash = world_map.hash
+    options.map_spec = map_spec
     options.arena_px = (float(world_map.width), float(world_map.height))
 
 

@@ -15,6 +15,7 @@ from qnav.runtime.options import Progress, RunOptions
 from qnav.runtime.step import StepPlanner
 from qnav.runtime.steplog import StepLog
 from qnav.runtime.telemetry import LatencyRecorder, Telemetry
+from qnav.runtime.vehicle_guard import VehicleGuard
 
 #: Telemetry periods (s) between which the step is warmed up before the next arrival (the live loop's
 #: 10 Hz is in; a lockstep or burst rate, or a gap, is not).
@@ -106,9 +107,12 @@ class Stepper:
     ``lockstep``: one setpoint per step — no re-sends, no warm-up, no waypoint mode."""
 
     def __init__(self, telemetry: Telemetry, link, options: RunOptions, runner, guard: LoopGuard | None,
-                 moves: list[list[float]], max_trained: int, path: StepLog):
+                 moves: list[list[float]], max_trained: int, path: StepLog, vehicle_guard: VehicleGuard | None = None):
         self.telemetry, self.link, self.options = telemetry, link, options
         self.runner, self.guard, self.moves = runner, guard, moves
+        #: The vehicle guard (None: off) and the steps it moved the network's carrot.
+        self.vehicle_guard = vehicle_guard
+        self.guard_overrides = 0
         self.max_trained = max_trained
         self.path = path
         self.lockstep = bool(options.lockstep) if options.lockstep is not None else False
@@ -163,6 +167,8 @@ class Stepper:
             tx, ty, action = planner.plan(x, y, tel.ranges, obstacles, goal[0], goal[1], rx_ns)
             if action < 0:
                 self.holds[planner.hold_reason] += 1
+            elif self.vehicle_guard is not None:
+                tx, ty = self._guard_carrot(x, y)
         else:
             tx, ty, action = x, y, -1
             planner.inference_ns = 0
@@ -191,6 +197,15 @@ class Stepper:
             dist = math.hypot(x - goal[0], y - goal[1])
             self.options.progress(Progress(self.steps, t_ms, (x, y), goal, dist, action, step_ns / 1000.0,
                                            (t_out - decoded_ns) / 1000.0, planner.inference_ns / 1000.0))
+
+    def _guard_carrot(self, x: float, y: float) -> tuple[float, float]:
+        """The vehicle guard's carrot for the vehicle at (x, y) px as its telemetry last told its motion."""
+        tel, runner = self.telemetry, self.runner
+        vx, vy = tel.velocity_px
+        tx, ty, index = self.vehicle_guard.choose_one(runner.q, runner.state, x, y, tel.heading_psi,
+                                                      math.hypot(vx, vy), tel.yaw_rate)
+        self.guard_overrides += index != 0
+        return tx, ty
 
     def _more_tracked(self, n: int) -> None:
         """A step saw ``n`` tracks, more than any before: the notice, once, when it exceeds training's."""

@@ -136,6 +136,9 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     add_switch(p, "loop-guard", True, "the deployed planner's guard (runtime/loop_guard.py; default on); "
                "--no-loop-guard evaluates the bare network")
     add_dynamics_arguments(p, "the rover world")
+    add_switch(p, "vehicle-guard", True, "with --dynamics rover: the deployed rover planner, the network with the "
+               "vehicle guard (runtime/vehicle_guard.py; default on; the loop guard is for the point robot); "
+               "--no-vehicle-guard evaluates the bare network")
     p.add_argument("--json", help="also write the results as JSON to this file")
     p.add_argument("--episodes-json", help="write per-episode records as JSON to this file")
     add_ray_arguments(p, "the episodes in chunks of --chunk-episodes (the same results as here)")
@@ -201,11 +204,14 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
         raise QnavError("--exact compares static episodes without noise (drop --noise / --kappa)")
     address = ray_address(args.ray)
     rover = _rover_world(args)
-    if rover is not None and (address is not None or args.loop_guard):
-        raise QnavError("--dynamics rover evaluates the bare network here (add --no-loop-guard; no --ray)")
+    if rover is not None and address is not None:
+        raise QnavError("--dynamics rover evaluates here, not on Ray (drop --ray)")
+    guarded_rover = ev.vehicle_guarded(policy, wc, rover) if rover is not None and args.vehicle_guard else None
+    if rover is not None:
+        act, args.loop_guard = policy.act, False  # the loop guard's memory is of B-steps, not of reports
     if address is None:
         summary, records = ev.evaluate(act, wc, args.episodes, seed=seed, with_lattice=lattice, exact=exact,
-                                       rover=rover)
+                                       rover=rover, carrots=None if guarded_rover is None else guarded_rover.carrots)
     else:
         from qnav.train.eval_ray import evaluate_on_ray
 
@@ -216,7 +222,8 @@ def cmd_eval(args: argparse.Namespace, exact=None) -> int:
                    map=wc.map, loop_guard=args.loop_guard,
                    max_trained_balls=defaults["max_trained_balls"],
                    more_balls_than_trained=notice is not None, fallback=_fallback_of(policy),
-                   dynamics=args.dynamics, rover=None if rover is None else rover.params.as_dict())
+                   dynamics=args.dynamics, rover=None if rover is None else rover.params.as_dict(),
+                   vehicle_guard=_vehicle_guard_summary(guarded_rover))
     print(format_summary(summary))
     if args.json:
         _write_json(args.json, summary)
@@ -232,6 +239,17 @@ def _rover_world(args: argparse.Namespace):
 
     params = rover_of_options(args.dynamics, args.rover, args.rover_speed)
     return None if params is None else RoverWorldConfig(params=params)
+
+
+def _vehicle_guard_summary(guarded) -> dict | None:
+    """The vehicle guard's settings and how often it overrode the network (None without it)."""
+    if guarded is None:
+        return None
+    from dataclasses import asdict
+
+    reports = max(guarded.reports, 1)
+    return {**asdict(guarded.guard.config), "reports": guarded.reports,
+            "overridden": guarded.overridden / reports, "brakes": guarded.brakes / reports}
 
 
 def _fallback_of(policy) -> dict | None:
@@ -267,6 +285,8 @@ def format_summary(s: dict) -> str:
             f"  noise={s.get('noise')}  kappa={s.get('kappa')}"
             f"  loop_guard={s.get('loop_guard')}"
             + (f"  dynamics=rover ({s['rover']['name']}, {s['rover']['max_speed']:g} m/s)" if s.get("rover") else "")
+            + (f"  vehicle_guard=on (overrode {100 * s['vehicle_guard']['overridden']:.1f} % of reports, braked "
+               f"{100 * s['vehicle_guard']['brakes']:.1f} %)" if s.get("vehicle_guard") else "")
             + (f"  fallback={s['fallback']['file']} (gap {s['fallback']['min_gap_q']:g})" if s.get("fallback") else ""))
     return "\n".join([head] + [f"  {k:<{width}}  {v}" for k, v in rows])
 
