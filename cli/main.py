@@ -55,6 +55,9 @@ SUBCOMMANDS: dict[str, Subcommand] = {
                          "add_export_arguments", "cmd_export"),
     "card": Subcommand("build the shipped model (.pt, .onnx) and its model card from a training run",
                        "qnav.export.card", "add_card_arguments", "cmd_card"),
+    "vehicle-card": Subcommand("the vehicle-aware planner's card: a shipped network with the vehicle guard, "
+                               "evaluated in the rover world of each fitted set (docs/vehicle.md)",
+                               "qnav.export.vehicle_card", "add_arguments", "cmd_vehicle_card"),
     "sim": Subcommand("run the SITL vehicle simulator: the paper's world as an ArduPilot-Rover-like MAVLink 2 "
                       "vehicle (or, with --perception, as virtual sensors beside another vehicle)",
                       "qnav.sim.cli", "add_arguments", "run_sim", extra="base"),

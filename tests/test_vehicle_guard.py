@@ -22,8 +22,8 @@ from qnav.sim.scenario import Scenario
 from qnav.sim.world import WorldConfig
 
 ROVER = load_rover_params("ardupilot")
-#: Held-out six-ball static episodes (eval seeds 2⁴¹ + i) where the bare paper-sized network (one episode at a time) drives the fitted ArduPilot
-#: rover into a ball or a polygon.
+#: Held-out six-ball static episodes (eval seeds 2⁴¹ + i) where the bare paper-sized network, one episode at a
+#: time, drives the fitted ArduPilot rover into a ball or a polygon.
 BARE_CRASHES = (5, 32, 40, 51, 52)
 
 
