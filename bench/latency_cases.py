@@ -180,6 +180,37 @@ class _Rows:
         step.advance = cursor.advance  # type: ignore[attr-defined]
         return step
 
+    def vehicle_step_of(self, runner, rover: str = "ardupilot"):
+        """The runtime's step with the vehicle guard (runtime/vehicle_guard.py) of the fitted ``rover`` set:
+        :meth:`step_of`'s plan, then the guard's carrot for a car heading for its goal at its cruise speed."""
+        import math
+
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+        from qnav.core.clearance_field import ClearanceField
+        from qnav.core.kinematics import PxParams, load_rover_params
+        from qnav.core.maps import load_map
+        from qnav.link.packers import SetpointPacker
+        from qnav.runtime.step import StepPlanner
+        from qnav.runtime.vehicle_guard import VehicleGuard
+
+        meta, params = self.meta, load_rover_params(rover)
+        guard = VehicleGuard(ClearanceField(load_map(meta.map_name)), params, scale=meta.px_to_m)
+        cruise = PxParams.of(params, meta.px_to_m).max_speed * 0.7  # ≈ the speed a 3 m carrot gives
+        packer = SetpointPacker(mavlink.MAVLink(None, srcSystem=1, srcComponent=191), 1, 1)
+        planner = StepPlanner(runner, None, self.moves, self.frame, packer, budget_ns=10**12)
+        cursor = TapeCursor(self.tape)
+        psi = [math.atan2(sc.goal[1] - sc.y, sc.goal[0] - sc.x) for sc in self.tape]
+
+        def step() -> bytes:
+            sc = cursor.scene
+            tx, ty, _ = planner.plan(sc.x, sc.y, sc.ranges, sc.obstacles, sc.goal[0], sc.goal[1],
+                                     time.perf_counter_ns())
+            tx, ty, _ = guard.choose_one(runner.q, runner.state, sc.x, sc.y, psi[cursor.i], cruise, 0.0)
+            return planner.setpoint(1000, tx, ty, 0.0)
+
+        step.advance = cursor.advance  # type: ignore[attr-defined]
+        return step
+
     def step_rows(self, runners: dict[str, object], cadence: bool) -> list[Case]:
         """The step with every runner (hot, and with ``cadence`` at the live loop's rate), then the overhead row."""
         import numpy as np
@@ -191,6 +222,9 @@ class _Rows:
             cases.append(Case(name, step, step.advance))
             if cadence and not label.startswith("student alone"):
                 cases += cadence_rows(f"cadence: step, {label}", step)
+        vehicle = self.vehicle_step_of(runners["onnxruntime (runtime)"])
+        cases.append(Case("vehicle: step with the vehicle guard (ardupilot rover), onnxruntime (runtime)", vehicle,
+                          vehicle.advance))
         nothing = NoInference(self.policy.q_values_alone(self.tape[0].state[None].astype(np.float32))[0])
         own = self.step_of(nothing)
         cases.append(Case("overhead: the step around its inference (a runner that does nothing)", own, own.advance))
