@@ -37,10 +37,10 @@ def _session(kind: str, binary: str, tmp_path: Path):
     return autopilot, control, origin
 
 
-#: Two static drives and one with moving balls. The bench measures the rate (ArduPilot 27 / 30, PX4 29 / 30,
-#: docs/runtime.md); these assert behaviour, so they are drives with room around their paths: ArduPilot's the
-#: first two static and the first moving scenario (seeds from 1000), PX4's three of the bench's 30 (20 static,
-#: 10 moving) that reached the goal in every PX4 run — one passing close to an obstacle is chance for a car.
+#: Two static drives and one with moving balls, driven with the vehicle guard. The bench measures the rate
+#: (docs/benchmarks.md, "Real autopilots"); these assert behaviour, so they are drives with room around their
+#: paths: ArduPilot's the first two static and the first moving scenario (seeds from 1000), PX4's three of the
+#: bench's 30 (20 static, 10 moving) that reached the goal in every PX4 run.
 PX4_TEST_DRIVES = (2, 4, 22)
 #: After a goal PX4's rover loiters (AUTO.LOITER) and may still be moving seconds later (1.4 m in the last second of
 #: drive 2 in one 30-drive run): it must stay near where the drive ended — within 3.6 m in every drive of that run.
@@ -54,12 +54,20 @@ def _test_scenarios(kind: str) -> list:
     return ap.drive_scenarios(2, 1, 6, 1000, 5.0, ap.START_CLEARANCE_M / 0.1)
 
 
+def _vehicle_guard(kind: str) -> dict:
+    """The runtime's planner for the autopilot's car, as `qnav bench autopilot` drives it by default: the
+    vehicle guard on the autopilot's fitted set at its cruise speed."""
+    from qnav.bench.autopilot_sitl import PX4_SPEED_LIM_MS, ROVER_WP_SPEED_MS
+
+    return {"vehicle_guard": kind, "vehicle_speed_ms": PX4_SPEED_LIM_MS if kind == "px4" else ROVER_WP_SPEED_MS}
+
+
 def _drives_reach_their_goals(kind: str, binary: str, tmp_path: Path) -> None:
     policy = load_onnx_policy(str(model_path()))
     autopilot, control, origin = _session(kind, binary, tmp_path)
     try:
         for d in _test_scenarios(kind):
-            ap.run_drive(policy, autopilot, control, d, origin, 900)
+            ap.run_drive(policy, autopilot, control, d, origin, 900, guard=_vehicle_guard(kind))
             assert d.outcome == "goal" and d.world_outcome == "goal", (d.index, d.outcome, d.notes)
             if kind == "px4":  # AUTO.LOITER, PX4's hold for a rover, may go on manoeuvring about its loiter point
                 assert d.mode_after_end == "AUTO.LOITER" and d.moved_after_end_m < PX4_LOITER_M, d.index
