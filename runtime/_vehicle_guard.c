@@ -88,13 +88,12 @@ static double field_at(const VGuard *g, double x, double y) {
 
 /* (static, ball, escape) least clearances of the path chasing offset (ox, oy); VehicleGuardPy.clearances. */
 static void clearances(const VGuard *g, double x, double y, double psi, double v, double w, double ox, double oy,
-                       int brake, const double *bx, const double *by, double out[3]) {
-    double fx = x + ox, fy = y + oy;
+                       const double *bx, const double *by, double out[3]) {
     double st = INFINITY, gap = INFINITY, esc = INFINITY;
     for (int r = 0; r < g->horizon; r++) {
         if (r == g->escape)
             esc = PYMIN(st, gap);
-        double cx = brake ? fx : x + ox, cy = brake ? fy : y + oy;
+        double cx = x + ox, cy = y + oy;
         for (int s = 0; s < g->substeps; s++)
             follow_one(&g->p, &x, &y, &psi, &v, &w, cx, cy, g->dt);
         st = PYMIN(st, field_at(g, x, y));
@@ -153,14 +152,14 @@ static PyObject *vg_choose(VGuard *g, PyObject *const *args, Py_ssize_t nargs) {
             if (resting)
                 continue;
             if (n_known == brake)
-                clearances(g, x, y, psi, v, w, ox[brake], oy[brake], 1, bx, by, known[n_known++]);
+                clearances(g, x, y, psi, v, w, ox[brake], oy[brake], bx, by, known[n_known++]);
             if (known[brake][0] >= ms && known[brake][1] >= mb)
                 pick = brake;
             continue;
         }
         for (int k = 0; k < brake; k++) {
             if (k == n_known)
-                clearances(g, x, y, psi, v, w, ox[k], oy[k], 0, bx, by, known[n_known++]);
+                clearances(g, x, y, psi, v, w, ox[k], oy[k], bx, by, known[n_known++]);
             if (known[k][0] >= ms && known[k][1] >= mb) {
                 pick = k;
                 break;
@@ -169,7 +168,7 @@ static PyObject *vg_choose(VGuard *g, PyObject *const *args, Py_ssize_t nargs) {
     }
     if (pick < 0) {
         if (n_known == brake)
-            clearances(g, x, y, psi, v, w, ox[brake], oy[brake], 1, bx, by, known[n_known++]);
+            clearances(g, x, y, psi, v, w, ox[brake], oy[brake], bx, by, known[n_known++]);
         for (int k = 0; k <= brake && pick < 0; k++)
             if (known[k][2] >= g->escape_clearance && !(resting && k == brake))
                 pick = k;

@@ -7,9 +7,8 @@ keeps chasing a candidate carrot for the next ``horizon_reports`` reports, and t
 candidate whose predicted path keeps clear of every obstacle.
 
 **Candidates**, in the order they are tried: for each of the 8 directions, best Q first, a carrot at each of
-``carrot_lengths_px`` (the full step B first; a nearer carrot is a slower vehicle, which turns tighter), then
-the *brake* (a carrot inside the stop radius, straight ahead). A candidate's carrot is re-aimed at every
-predicted report (position + length · direction), as the runtime re-aims it.
+``carrot_lengths_px`` (by default the network's own step B), then the *brake* (a carrot a hair straight ahead: inside any autopilot's waypoint radius). Every
+candidate's carrot is re-aimed at every predicted report (position + offset), as the runtime re-aims it.
 
 **Safe**, in tiers: the first candidate whose predicted path keeps ``margin_px`` from the polygons and walls
 and ``ball_margin_px`` from the balls' edges; else the first that keeps each tier of :data:`FALLBACK_TIERS`;
@@ -34,6 +33,9 @@ from qnav.core.state import N_OBSTACLE_SLOTS, NATIVE_LAYOUT, OBSTACLES
 #: The tiers tried after the configured margins: (static px, ball px) clearances, the last one any path that
 #: is predicted not to touch.
 FALLBACK_TIERS: tuple[tuple[float, float], ...] = ((2.0, 0.0), (0.5, 0.5))
+#: The brake's carrot: this far (px) straight ahead, re-aimed every report — inside any autopilot's waypoint
+#: radius, so the autopilot stops, and along the heading, so the motion model brakes without turning.
+BRAKE_AHEAD_PX = 0.01
 #: At or below this speed (px/s) the vehicle is at rest: the brake is then no candidate but the last resort.
 REST_SPEED_PX = 1.0
 #: The last tier, for a vehicle that no full-horizon path gets out of (stopped facing an obstacle): the first
@@ -58,8 +60,10 @@ class VehicleGuardConfig:
     """Motion-model steps per predicted report."""
     escape_reports: int = 5
     """The escape tier's horizon (reports): where no candidate is clear over the full horizon."""
-    carrot_lengths_px: tuple[float, ...] = (model.B_GAIN, model.B_GAIN / 2)
-    """Carrot distances tried per direction, first preferred."""
+    carrot_lengths_px: tuple[float, ...] = (model.B_GAIN,)
+    """Carrot distances tried per direction, first preferred: the network's B, the carrots the parameter sets
+    were fitted on (a nearer carrot does not slow ArduPilot's Rover down: it holds its speed towards a target
+    re-aimed every report)."""
 
     def validate(self) -> None:
         numbers = (self.margin_px, self.ball_margin_px, self.report_period_s, *self.carrot_lengths_px)
@@ -97,7 +101,7 @@ class VehicleGuard:
         n = len(q)
         order = np.argsort(-np.asarray(q, dtype=np.float64), axis=1, kind="stable")
         dirs = model.ACTIONS[order]  # (N, 8, 2)
-        ahead = np.stack([np.cos(psi), np.sin(psi)], axis=1) * (0.5 * self.px.stop_radius)
+        ahead = np.stack([np.cos(psi), np.sin(psi)], axis=1) * BRAKE_AHEAD_PX
         offsets = np.stack([length * dirs for length in self.config.carrot_lengths_px], axis=2)
         return np.concatenate([offsets.reshape(n, -1, 2), ahead[:, None, :]], axis=1)
 
@@ -108,14 +112,10 @@ class VehicleGuard:
         s = RoverState(np.repeat(vehicle.pos, k, 0), np.repeat(vehicle.psi, k), np.repeat(vehicle.v, k),
                        np.repeat(vehicle.w, k))
         flat = offsets.reshape(-1, 2)
-        brake = np.zeros((n, k), dtype=bool)
-        brake[:, -1] = True
-        brake = brake.reshape(-1, 1)
-        brake_carrot = s.pos + flat
         dt = c.report_period_s / c.substeps
         out = np.empty((n * k, c.horizon_reports, 2))
         for r in range(c.horizon_reports):
-            carrot = np.where(brake, brake_carrot, s.pos + flat)
+            carrot = s.pos + flat
             for _ in range(c.substeps):
                 follow_step(s, carrot, self.px, dt)
             out[:, r] = s.pos
@@ -168,19 +168,18 @@ class VehicleGuardPy:
         self.horizon, self.substeps, self.escape = int(c.horizon_reports), int(c.substeps), int(c.escape_reports)
         self.dt = c.report_period_s / c.substeps
         self.order = guard.order
-        self.brake_ahead = 0.5 * p.stop_radius
+        self.brake_ahead = BRAKE_AHEAD_PX
         self.actions = [(float(a), float(b)) for a, b in model.ACTIONS]
 
-    def clearances(self, x, y, psi, v, w, ox, oy, brake, balls) -> tuple[float, float, float]:
-        """(static, ball, escape) least clearances (px) of the path chasing offset (ox, oy) (``brake``: a fixed
-        carrot); escape: the least of both over the first ``escape_reports``."""
+    def clearances(self, x, y, psi, v, w, ox, oy, balls) -> tuple[float, float, float]:
+        """(static, ball, escape) least clearances (px) of the path chasing offset (ox, oy), re-aimed every
+        report; escape: the least of both over the first ``escape_reports``."""
         p, dt, at_xy = self.px, self.dt, self.field.at_xy
-        bx, by = x + ox, y + oy
         static = gap = escape = math.inf
         for r in range(self.horizon):
             if r == self.escape:
                 escape = min(static, gap)
-            cx, cy = (bx, by) if brake else (x + ox, y + oy)
+            cx, cy = x + ox, y + oy
             for _ in range(self.substeps):
                 x, y, psi, v, w = follow_step_one(x, y, psi, v, w, cx, cy, p, dt)
             static = min(static, at_xy(x, y))
@@ -206,18 +205,18 @@ class VehicleGuardPy:
                 if resting:
                     continue
                 if len(known) == brake:
-                    known.append(self.clearances(x, y, psi, v, w, *offsets[brake], True, balls))
+                    known.append(self.clearances(x, y, psi, v, w, *offsets[brake], balls))
                 if known[brake][0] >= static_margin and known[brake][1] >= ball_margin:
                     return x + offsets[brake][0], y + offsets[brake][1], brake
                 continue
             for k in range(brake):
                 if k == len(known):
-                    known.append(self.clearances(x, y, psi, v, w, *offsets[k], False, balls))
+                    known.append(self.clearances(x, y, psi, v, w, *offsets[k], balls))
                 static, gap, _ = known[k]
                 if static >= static_margin and gap >= ball_margin:
                     return x + offsets[k][0], y + offsets[k][1], k
         if len(known) == brake:
-            known.append(self.clearances(x, y, psi, v, w, *offsets[brake], True, balls))
+            known.append(self.clearances(x, y, psi, v, w, *offsets[brake], balls))
         for k, (ox, oy) in enumerate(offsets):
             if known[k][2] >= ESCAPE_CLEARANCE_PX and not (resting and k == brake):
                 return x + ox, y + oy, k
@@ -237,7 +236,7 @@ class VehicleGuardNative:
             px, np.ascontiguousarray(f.values, dtype=np.float64), f.nx, f.ny, f.cell, f.width, f.height,
             tuple(float(v) for v in c.carrot_lengths_px), int(c.horizon_reports), int(c.substeps),
             int(c.escape_reports), c.report_period_s / c.substeps,
-            tuple((float(m), float(b), float(brake)) for m, b, brake in guard.order), 0.5 * p.stop_radius,
+            tuple((float(m), float(b), float(brake)) for m, b, brake in guard.order), BRAKE_AHEAD_PX,
             tuple(float(v) for v in model.ACTIONS.reshape(-1)), float(model.BALL_RADIUS), ESCAPE_CLEARANCE_PX,
             REST_SPEED_PX)
         self.choose = self.core.choose
