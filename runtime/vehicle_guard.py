@@ -7,8 +7,9 @@ keeps chasing a candidate carrot for the next ``horizon_reports`` reports, and t
 candidate whose predicted path keeps clear of every obstacle.
 
 **Candidates**, in the order they are tried: for each of the 8 directions, best Q first, a carrot at each of
-``carrot_lengths_px`` (by default the network's own step B), then the *brake* (a carrot a hair straight ahead: inside any autopilot's waypoint radius). Every
-candidate's carrot is re-aimed at every predicted report (position + offset), as the runtime re-aims it.
+``carrot_lengths_px`` (by default the network's own step B), then the *brake* (a carrot a hair straight
+ahead: inside any autopilot's waypoint radius). Every candidate's carrot is re-aimed at every predicted
+report (position + offset), as the runtime re-aims it.
 
 **Safe**, in tiers: the first candidate whose predicted path keeps ``margin_px`` from the polygons and walls
 and ``ball_margin_px`` from the balls' edges; else the first that keeps each tier of :data:`FALLBACK_TIERS`;
