@@ -105,7 +105,7 @@ def cmd_vehicle_card(args: argparse.Namespace) -> int:
 def render(card: dict) -> str:
     g = card["guard"]
     lines = [
-        f"# Planner card: {card['name']}", "",
+        f"# Model card: {card['name']} (the vehicle-aware planner)", "",
         f"The vehicle-aware planner: the network `{card['model']['file']}` (sha256 `{card['model']['sha256'][:16]}…`"
         + (f", with its fallback `{card['fallback']['file']}`" if card.get("fallback") else "")
         + ") with the vehicle guard (runtime/vehicle_guard.py, docs/vehicle.md), which checks every carrot against "
