@@ -159,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         r["label"] = str(r.get("planner") or "qnav")
         model = r.get("model") if r["label"] == "qnav" else None
         if isinstance(model, dict) and model.get("file"):
-            r["label"] = f"qnav ({model['file']})"
+            guard = f" + vehicle guard ({r['vehicle_guard']})" if r.get("vehicle_guard") else ""
+            r["label"] = f"qnav ({model['file']}{guard})"
     text = table(runs)
     if args.out:
         atomic_write_text(Path(args.out), text)
