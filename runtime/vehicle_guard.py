@@ -11,10 +11,12 @@ candidate whose predicted path keeps clear of every obstacle.
 ahead: inside any autopilot's waypoint radius). Every candidate's carrot is re-aimed at every predicted
 report (position + offset), as the runtime re-aims it.
 
-**Safe**, in tiers: the first candidate whose predicted path keeps ``margin_px`` from the polygons and walls
-and ``ball_margin_px`` from the balls' edges; else the first that keeps each tier of :data:`FALLBACK_TIERS`;
-else the candidate whose path keeps the most clearance. Balls are where the state says they are (they move
-only as the vehicle travels, once per B: the ball margin covers one ball step).
+**Safe**, in tiers: the first moving candidate whose predicted path keeps ``margin_px`` from the polygons and
+walls and ``ball_margin_px`` from the balls' edges; else the first that keeps each tier of
+:data:`FALLBACK_TIERS`; only then the brake, tier by tier (never at rest: a car that cannot reverse would stand
+there for good); else the first candidate clear for ``escape_reports``; else the one whose path keeps the most
+clearance. Balls are where the state says they are (they move only as the vehicle travels, once per B: the
+ball margin covers one ball step).
 
 :meth:`VehicleGuard.choose` serves N vehicles at once (the rover world's evaluation); :meth:`choose_one`
 the runtime's one vehicle.
