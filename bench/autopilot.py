@@ -313,20 +313,25 @@ def _finished_drives(path: Path, drives: list[Drive]) -> dict[int, dict]:
     return done
 
 
+def _rover_set(args: argparse.Namespace) -> str | None:
+    """``--rover``, else the autopilot's fitted set where there is one (None: no set to use)."""
+    from qnav.core.kinematics import builtin_rover_names
+
+    return args.rover or (args.autopilot if args.autopilot in builtin_rover_names() else None)
+
+
 def _rover_for(args: argparse.Namespace, speed_ms: float):
     """The lockstep's rover parameters at the drives' cruise speed (None when no set is there to use)."""
-    from qnav.core.kinematics import builtin_rover_names, load_rover_params
+    from qnav.core.kinematics import load_rover_params
 
-    name = args.rover or (args.autopilot if args.autopilot in builtin_rover_names() else None)
+    name = _rover_set(args)
     return None if name is None else load_rover_params(name).with_speed(speed_ms)
 
 
 def _vehicle_guard_set(args: argparse.Namespace) -> str | None:
     """The rover set the runtime's vehicle guard drives with (``--vehicle-guard``: by default the lockstep's
     set where there is one), or None: the network's own carrots."""
-    from qnav.core.kinematics import builtin_rover_names
-
-    name = args.rover or (args.autopilot if args.autopilot in builtin_rover_names() else None)
+    name = _rover_set(args)
     if args.vehicle_guard and name is None:
         raise AutopilotError("--vehicle-guard needs a rover set: pass --rover NAME|FILE")
     return name if args.vehicle_guard is not False else None

@@ -154,15 +154,11 @@ class _Rows:
         """The runtime's whole step (StepPlanner: state, inference, guard, setpoint) with ``runner`` on the
         tape; its ``warm`` attribute is the runtime's warm-up of the same planner on the same scene."""
         import numpy as np
-        from pymavlink.dialects.v20 import ardupilotmega as mavlink
-        from qnav.link.packers import SetpointPacker
         from qnav.runtime.loop_guard import LoopGuard
-        from qnav.runtime.step import StepPlanner
 
         meta = self.meta
         guard = LoopGuard(1, np.asarray(meta.actions, dtype=np.float64), meta.b_px)
-        packer = SetpointPacker(mavlink.MAVLink(None, srcSystem=1, srcComponent=191), 1, 1)
-        planner = StepPlanner(runner, guard, self.moves, self.frame, packer, budget_ns=10**12)
+        planner = self._planner(runner, guard)
         cursor = TapeCursor(self.tape, guard=guard)
 
         def step() -> bytes:
@@ -180,24 +176,29 @@ class _Rows:
         step.advance = cursor.advance  # type: ignore[attr-defined]
         return step
 
+    def _planner(self, runner, guard):
+        """The runtime's StepPlanner of ``runner`` and the loop ``guard`` (None: none), no budget to hold on."""
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+        from qnav.link.packers import SetpointPacker
+        from qnav.runtime.step import StepPlanner
+
+        packer = SetpointPacker(mavlink.MAVLink(None, srcSystem=1, srcComponent=191), 1, 1)
+        return StepPlanner(runner, guard, self.moves, self.frame, packer, budget_ns=10**12)
+
     def vehicle_step_of(self, runner, rover: str = "ardupilot"):
         """The runtime's step with the vehicle guard (runtime/vehicle_guard.py) of the fitted ``rover`` set:
         :meth:`step_of`'s plan, then the guard's carrot for a car heading for its goal at its cruise speed."""
         import math
 
-        from pymavlink.dialects.v20 import ardupilotmega as mavlink
         from qnav.core.clearance_field import ClearanceField
         from qnav.core.kinematics import PxParams, load_rover_params
         from qnav.core.maps import load_map
-        from qnav.link.packers import SetpointPacker
-        from qnav.runtime.step import StepPlanner
         from qnav.runtime.vehicle_guard import VehicleGuard
 
         meta, params = self.meta, load_rover_params(rover)
         guard = VehicleGuard(ClearanceField(load_map(meta.map_name)), params, scale=meta.px_to_m)
         cruise = PxParams.of(params, meta.px_to_m).max_speed * 0.7  # ≈ the speed a 3 m carrot gives
-        packer = SetpointPacker(mavlink.MAVLink(None, srcSystem=1, srcComponent=191), 1, 1)
-        planner = StepPlanner(runner, None, self.moves, self.frame, packer, budget_ns=10**12)
+        planner = self._planner(runner, None)
         cursor = TapeCursor(self.tape)
         psi = [math.atan2(sc.goal[1] - sc.y, sc.goal[0] - sc.x) for sc in self.tape]
 
